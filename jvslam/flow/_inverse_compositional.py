@@ -78,30 +78,26 @@ def _evaluate_ic(img1: Array, tmpl: Template, tj: TemplateJacobian, params: Arra
     aw = a * w
     gx = tj.tx[0] * rv[0] + tj.tx[1] * rv[1] + tj.tx[2] * rv[2]
     gy = tj.ty[0] * rv[0] + tj.ty[1] * rv[1] + tj.ty[2] * rv[2]
-    # every per-pixel quantity to be summed, stacked so that one reduction produces them all
-    rows = [gx, gy, -gx * dy + gy * dx]
-    rows += [r[0] * r[0] + r[1] * r[1] + r[2] * r[2], rv[0] * d[0] + rv[1] * d[1] + rv[2] * d[2]]
-    rows += [w, aw[0], aw[1], aw[2], vals[0] * w, vals[1] * w, vals[2] * w]
-    rows += [aw[0] * a[0] + aw[1] * a[1] + aw[2] * a[2]]
-    rows += [vals[0] * vals[0] * w + vals[1] * vals[1] * w + vals[2] * vals[2] * w]
-    rows += [aw[0] * vals[0] + aw[1] * vals[1] + aw[2] * vals[2]]
-    s = jnp.sum(jnp.stack(rows), axis=1)
-    n = jnp.maximum(s[5], 1.0)
-    sa, sb = s[6:9], s[9:12]
-    saa = s[12] - jnp.sum(sa * sa) / n
-    sbb = s[13] - jnp.sum(sb * sb) / n
-    sab = s[14] - jnp.sum(sa * sb) / n
+    # Separate reductions: XLA:CPU fuses each into one pass with the sampling; one stacked
+    # (15, P) reduction was measured ~3.5x slower for 1024 windows (docs/flow_core.md).
+    grad = jnp.stack([jnp.sum(gx), jnp.sum(gy), jnp.sum(-gx * dy + gy * dx)])
+    n_w = jnp.sum(w)
+    n = jnp.maximum(n_w, 1.0)
+    sa, sb = jnp.sum(aw, axis=1), jnp.sum(vals * w, axis=1)
+    saa = jnp.sum(aw * a) - jnp.sum(sa * sa) / n
+    sbb = jnp.sum(vals * vals * w) - jnp.sum(sb * sb) / n
+    sab = jnp.sum(aw * vals) - jnp.sum(sa * sb) / n
     den2 = jnp.maximum(saa, 0.0) * jnp.maximum(sbb, 0.0)
     ok = den2 > 1e-16
     zncc = jnp.clip(jnp.where(ok, sab * jax.lax.rsqrt(jnp.where(ok, den2, 1.0)), 0.0), -1.0, 1.0)
-    frac = s[5] / jnp.maximum(tj.n0, 1.0)
+    frac = n_w / jnp.maximum(tj.n0, 1.0)
     return Evaluation(
-        ssd=s[3],
-        r2_valid=s[4],
-        n_valid=jnp.sum(valid, dtype=jnp.int32),
+        ssd=jnp.sum(r * r),
+        r2_valid=jnp.sum(rv * d),
+        n_valid=n_w.astype(jnp.int32),
         zncc=zncc,
         hess=tj.hess * frac,
-        grad=s[0:3],
+        grad=grad,
     )
 
 

@@ -39,7 +39,7 @@ def _corners(shape: tuple[int, int, int], xy: Array) -> tuple[Array, Array, Arra
 def _gather(img: Array, idx: Array) -> Array:
     c, h, w = img.shape
     flat = img.reshape(c, h * w)
-    return jnp.take(flat, idx.reshape(-1), axis=1, mode="clip").reshape((c,) + idx.shape)
+    return jnp.take(flat, idx.reshape(-1), axis=1, mode="fill").reshape((c,) + idx.shape)
 
 
 def _interp(vals: Array, fx: Array, fy: Array) -> tuple[Array, Array, Array]:
