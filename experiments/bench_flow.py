@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
     import jax
 
-    from jvslam.flow import FlowConfig, build_pyramid, flow_at_points, hierarchical_flow, to_planar
+    from jvslam.flow import FlowConfig, build_pyramid, flow_at_points, hierarchical_flow
     from jvslam.flow._flo import sample_dense, sample_valid
 
     log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
@@ -279,8 +279,8 @@ def main(argv: list[str] | None = None) -> int:
     init = np.zeros((64, 3), np.float32)
     build = jax.jit(
         lambda a, b: (
-            build_pyramid(to_planar(a), cfg.n_levels),
-            build_pyramid(to_planar(b), cfg.n_levels),
+            build_pyramid(a, cfg.n_levels),
+            build_pyramid(b, cfg.n_levels),
         )
     )
     pyr0, pyr1 = jax.block_until_ready(build(pair.img0, pair.img1))

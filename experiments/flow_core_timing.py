@@ -93,7 +93,7 @@ def main() -> None:
         rows.append((name, "cv2 LK 1024 pts win 21, 3 levels", t_lk, epe_lk, None))
         rows.append((name, "cv2 DIS MEDIUM", t_dis, epe_dis, None))
         if not low:
-            pyr = jax.jit(lambda x: F.build_pyramid(F.to_planar(x), 6))
+            pyr = jax.jit(lambda x: F.build_pyramid(x, 6))
             jax.block_until_ready(pyr(a))
             rows.append(
                 (
@@ -104,7 +104,7 @@ def main() -> None:
                     None,
                 )
             )
-            mk = jax.jit(lambda x: F.build_pyramid(F.to_planar(x), 2))
+            mk = jax.jit(lambda x: F.build_pyramid(x, 2))
             pyr0, pyr1 = mk(a), mk(b)
             idx = np.arange(0, 1024, 16)
             # init as an EKF prediction would give it: truth + uniform +-1 px, alpha 1.5 deg

@@ -24,16 +24,16 @@ WIN = (20, 15)
 
 # ----------------------------------------------------------------------------- helpers
 def smooth_texture(xs: np.ndarray, ys: np.ndarray, seed: int = 0, n: int = 12) -> np.ndarray:
-    """(3, ...) smooth RGB texture in [0, 1]: random sinusoids with periods 12..40 px."""
+    """(..., 3) smooth RGB texture in [0, 1]: random sinusoids with periods 12..40 px."""
     rng = np.random.default_rng(seed)
-    out = np.full((3,) + xs.shape, 0.5)
+    out = np.full(xs.shape + (3,), 0.5)
     for c in range(3):
         for _ in range(n):
             period = rng.uniform(12.0, 40.0)
             th = rng.uniform(0, 2 * np.pi)
             ph = rng.uniform(0, 2 * np.pi)
             k = 2 * np.pi / period
-            out[c] += 0.35 / n * 2 * np.cos(k * (np.cos(th) * xs + np.sin(th) * ys) + ph)
+            out[..., c] += 0.35 / n * 2 * np.cos(k * (np.cos(th) * xs + np.sin(th) * ys) + ph)
     return np.clip(out, 0.0, 1.0)
 
 
@@ -83,12 +83,12 @@ def rubberwhale(shared_data):
 def test_binomial_kernel_and_constant_image():
     assert np.isclose(F.BINOMIAL_KERNEL.sum(), 1.0)
     np.testing.assert_allclose(F.BINOMIAL_KERNEL * 16, [1, 4, 6, 4, 1])
-    img = jnp.full((3, 37, 50), 0.3, jnp.float32)
+    img = jnp.full((37, 50, 3), 0.3, jnp.float32)
     pyr = jax.jit(F.build_pyramid, static_argnums=1)(img, 5)
     for lvl in pyr:
         assert lvl.dtype == jnp.float32
         np.testing.assert_allclose(np.asarray(lvl), 0.3, atol=1e-6)
-    assert [p.shape[1:] for p in pyr] == [(37, 50), (19, 25), (10, 13), (5, 7), (3, 4)]
+    assert [p.shape[:2] for p in pyr] == [(37, 50), (19, 25), (10, 13), (5, 7), (3, 4)]
     assert F.pyramid_shapes((480, 640), 6)[-1] == (15, 20)
     assert F.pyramid_shapes((388, 584), 6)[-1] == (13, 19)
 
@@ -96,18 +96,19 @@ def test_binomial_kernel_and_constant_image():
 def test_pyramid_matches_cv2_pyrdown_interior():
     rng = np.random.default_rng(1)
     rgb = (rng.random((60, 80, 3)) * 255).astype(np.uint8)
-    ours = jax.jit(lambda x: F.build_pyramid(F.to_planar(x), 2)[1])(rgb)
-    ours = np.asarray(ours).transpose(1, 2, 0)
+    ours = np.asarray(jax.jit(lambda x: F.build_pyramid(x, 2)[1])(rgb))
     ref = cv2.pyrDown(rgb.astype(np.float32) / 255.0)
     assert ours.shape == ref.shape
     np.testing.assert_allclose(ours[2:-2, 2:-2], ref[2:-2, 2:-2], atol=1e-5)
 
 
-def test_to_planar():
+def test_to_float_image():
     rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
-    p = F.to_planar(rgb)
-    assert p.shape == (3, 2, 3) and p.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(p)[1, 0, 2], rgb[0, 2, 1] / 255.0)
+    p = F.to_float_image(rgb)
+    assert p.shape == (2, 3, 3) and p.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(p), rgb / 255.0, rtol=1e-6)
+    with pytest.raises(ValueError, match="RGB"):
+        F.to_float_image(np.zeros((3, 4, 5), np.uint8))
 
 
 # ----------------------------------------------------------------------------- sampling
@@ -115,25 +116,25 @@ def test_bilinear_matches_cv2_remap():
     rng = np.random.default_rng(2)
     img = rng.random((40, 50, 3)).astype(np.float32)
     pts = rng.uniform([0, 0], [48.9, 38.9], size=(500, 2)).astype(np.float32)
-    vals, valid = jax.jit(F.bilinear_sample)(jnp.asarray(img.transpose(2, 0, 1)), jnp.asarray(pts))
+    vals, valid = jax.jit(F.bilinear_sample)(jnp.asarray(img), jnp.asarray(pts))
     ref = cv2.remap(img, pts[:, 0:1].copy(), pts[:, 1:2].copy(), cv2.INTER_LINEAR)[:, 0, :]
     assert bool(np.all(np.asarray(valid)))
     # OpenCV quantises the weights to 1/32 px
-    np.testing.assert_allclose(np.asarray(vals).T, ref, atol=2.5e-2)
+    np.testing.assert_allclose(np.asarray(vals), ref, atol=2.5e-2)
     _, valid_out = F.bilinear_sample(
-        jnp.asarray(img.transpose(2, 0, 1)), jnp.array([[-0.1, 3.0], [49.01, 3.0], [3.0, 39.5]])
+        jnp.asarray(img), jnp.array([[-0.1, 3.0], [49.01, 3.0], [3.0, 39.5]])
     )
     assert not bool(np.any(np.asarray(valid_out)))
 
 
 def test_sampler_jvp_matches_finite_differences():
     rng = np.random.default_rng(3)
-    img = jnp.asarray(rng.random((3, 20, 20)), jnp.float32)
+    img = jnp.asarray(rng.random((20, 20, 3)), jnp.float32)
     pts = jnp.asarray(rng.uniform(2, 17, size=(30, 2)) + 0.1234, jnp.float32)
 
     f = jax.jit(lambda xy: F.bilinear_sample(img, xy)[0])
-    jac = jax.jit(jax.jacfwd(f))(pts)  # (3, 30, 30, 2)
-    jac = np.einsum("cnnk->cnk", np.asarray(jac))
+    jac = jax.jit(jax.jacfwd(f))(pts)  # (30, 3, 30, 2)
+    jac = np.einsum("ncnk->nck", np.asarray(jac))
     eps = 1e-3
     for k in range(2):
         d = np.zeros((30, 2), np.float32)
@@ -285,7 +286,7 @@ def test_black_frames_no_nan_not_determinable():
     assert r.flow.shape == (4, 2) and r.cov.shape == (4, 2, 2)
     assert not np.any(np.asarray(r.determinable))
     np.testing.assert_allclose(np.asarray(r.quality), 0.0)
-    pyr = jax.jit(lambda x: F.build_pyramid(F.to_planar(x), 2))(black)
+    pyr = jax.jit(lambda x: F.build_pyramid(x, 2))(black)
     rp = F.flow_at_points(pyr, pyr, jnp.array([[20.0, 15.0]]), jnp.zeros((1, 3)), cfg)
     assert np.all(np.isfinite(np.asarray(rp.flow))) and not bool(rp.determinable[0])
 
@@ -331,7 +332,7 @@ def test_flow_at_points_agrees_with_hierarchy(warped_real):
     rng = np.random.default_rng(0)
     init = np.concatenate([np.asarray(r.flow)[idx], np.asarray(r.alpha)[idx, None]], 1)
     init[:, :2] += rng.uniform(-0.7, 0.7, size=(64, 2))
-    mk = jax.jit(lambda x: F.build_pyramid(F.to_planar(x), 2))
+    mk = jax.jit(lambda x: F.build_pyramid(x, 2))
     pyr0, pyr1 = mk(img0), mk(img1)
     rp = F.flow_at_points(pyr0, pyr1, r.centers[idx], jnp.asarray(init, jnp.float32), HIER_CFG)
     d = np.linalg.norm(np.asarray(rp.flow) - np.asarray(r.flow)[idx], axis=1)

@@ -2,8 +2,8 @@
 
 Windows of frame 0 are matched in frame 1 under a translation + rotation model by SSD over the
 RGB channels, coarse to fine over a binomial pyramid (:func:`hierarchical_flow`), or at given
-points only (:func:`flow_at_points`). Images are (H, W, 3) uint8 at the edges and (3, H, W)
-float32 planar inside. See ``docs/flow.md``.
+points only (:func:`flow_at_points`). Images are (H, W, 3) RGB: uint8 at the edges, float32
+in [0, 1] inside. See ``docs/flow.md``.
 """
 
 from ._config import FlowConfig as FlowConfig
@@ -37,7 +37,7 @@ from ._pyramid import binomial_blur as binomial_blur
 from ._pyramid import build_pyramid as build_pyramid
 from ._pyramid import pyr_down as pyr_down
 from ._pyramid import pyramid_shapes as pyramid_shapes
-from ._pyramid import to_planar as to_planar
+from ._pyramid import to_float_image as to_float_image
 from ._quality import MatchQuality as MatchQuality
 from ._quality import match_quality as match_quality
 from ._sampling import bilinear_sample as bilinear_sample

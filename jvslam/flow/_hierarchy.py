@@ -27,10 +27,10 @@ import numpy as np
 
 from ._config import FlowConfig
 from ._inverse_compositional import inverse_compositional
-from ._pyramid import build_pyramid, to_planar
+from ._pyramid import build_pyramid
 from ._quality import MatchQuality, match_quality
 from ._search import SearchResult, descent, gauss_newton, particles
-from ._template import Template, make_template, rotation_2d
+from ._template import Template, make_template, rotation_2d, template_offsets
 
 Array = jax.Array
 
@@ -104,6 +104,7 @@ def _search(
     init: Array,
     key: Array,
     n_iters: int,
+    with_zncc: bool = True,
 ) -> SearchResult:
     if config.strategy == "gauss_newton" and config.gn_variant == "inverse_compositional":
         return inverse_compositional(
@@ -117,6 +118,7 @@ def _search(
             config.rot_radius,
             config.stop_step,
             config.gn_final_step,
+            with_zncc,
         )
     if config.strategy == "gauss_newton":
         return gauss_newton(
@@ -166,14 +168,21 @@ def _match_level(
     config: FlowConfig,
     n_iters: int,
     level_scale: float,
+    on_pixels: bool = False,
+    with_zncc: bool = True,
 ) -> tuple[SearchResult, MatchQuality]:
-    """Match all windows of one level (vmap over windows); centres and params in level px."""
+    """Match all windows of one level (vmap over windows); centres and params in level px.
+
+    ``on_pixels`` (static): every template pixel of every window lies on a pixel centre
+    (see :func:`_on_pixels`), so templates are read without interpolation. ``with_zncc``
+    (static): compute the ZNCC (only the last level reports it; the IC search skips it
+    otherwise)."""
 
     def one(c: Array, p0: Array, key: Array) -> tuple[SearchResult, MatchQuality]:
         tmpl = make_template(
-            img0, c, config.window, config.out_penalty_factor, config.out_penalty_floor
+            img0, c, config.window, config.out_penalty_factor, config.out_penalty_floor, on_pixels
         )
-        res = _search(config, img1, tmpl, p0, key, n_iters)
+        res = _search(config, img1, tmpl, p0, key, n_iters, with_zncc)
         q = match_quality(
             res,
             tmpl,
@@ -186,6 +195,12 @@ def _match_level(
         return res, q
 
     return jax.vmap(one)(centers_l, init_l, keys)
+
+
+def _on_pixels(centers_l: np.ndarray, window: tuple[int, int]) -> bool:
+    """True when ``centers_l + template_offsets(window)`` are all integers (static check)."""
+    pts = centers_l.astype(np.float64)[:, None, :] + template_offsets(window)[None]
+    return bool(np.all(np.abs(pts - np.round(pts)) < 1e-4))
 
 
 def _children_init(
@@ -238,7 +253,7 @@ def _hierarchical_flow_pyr(
     n_levels = config.n_levels
     if len(pyr0) < n_levels or len(pyr1) < n_levels:
         raise ValueError(f"pyramids need {n_levels} levels, got {len(pyr0)} and {len(pyr1)}")
-    hw = tuple(int(s) for s in pyr0[0].shape[1:])
+    hw = tuple(int(s) for s in pyr0[0].shape[:2])
     params0 = jnp.broadcast_to(jnp.asarray(init, jnp.float32), (1, 3))
     levels = []
     prev_centers = None
@@ -261,6 +276,8 @@ def _hierarchical_flow_pyr(
             config,
             config.iters_at(k),
             scale,
+            _on_pixels(centers0 / scale, config.window),
+            k == n_levels - 1,
         )
         params0 = res.params * jnp.array([scale, scale, 1.0], jnp.float32)
         levels.append(
@@ -295,7 +312,7 @@ def hierarchical_flow(
     """Coarse-to-fine window flow from frame 0 to frame 1 (one jit over the whole hierarchy).
 
     Args:
-        img0_rgb, img1_rgb: (H, W, 3) uint8 RGB, or (3, H, W) float32 planar in [0, 1].
+        img0_rgb, img1_rgb: (H, W, 3) RGB, uint8 or float32 in [0, 1].
         config: static settings (:class:`FlowConfig`).
         key: PRNG key for the random parts of the descent/particle strategies (default key 0).
         init: (3,) initial ``(tx, ty, alpha)`` of the whole image, level-0 px and rad
@@ -307,8 +324,8 @@ def hierarchical_flow(
     """
     key = jax.random.PRNGKey(0) if key is None else key
     init = jnp.zeros(3, jnp.float32) if init is None else jnp.asarray(init, jnp.float32)
-    pyr0 = build_pyramid(to_planar(img0_rgb), config.n_levels)
-    pyr1 = build_pyramid(to_planar(img1_rgb), config.n_levels)
+    pyr0 = build_pyramid(img0_rgb, config.n_levels)
+    pyr1 = build_pyramid(img1_rgb, config.n_levels)
     return _hierarchical_flow_pyr(pyr0, pyr1, config, key, init)
 
 
@@ -354,6 +371,8 @@ def flow_at_points(
             config,
             config.point_iters_at(i),
             scale,
+            False,
+            p == 0,
         )
         params0 = res.params / sv
     return _result(pts, res, q, 1.0, (), (n, 1))

@@ -217,11 +217,11 @@ def window_surface(
     import jax
     import jax.numpy as jnp
 
-    from ._pyramid import to_planar
+    from ._pyramid import to_float_image
     from ._search import descent_path, error_surface
     from ._template import rotation_2d
 
-    p0, p1 = to_planar(img0_rgb), to_planar(img1_rgb)
+    p0, p1 = to_float_image(img0_rgb), to_float_image(img1_rgb)
     c = jnp.asarray(result.centers[index])
     base = jnp.array([result.flow[index, 0], result.flow[index, 1], result.alpha[index]])
     rng = (-half_range, half_range)

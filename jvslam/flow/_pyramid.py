@@ -1,4 +1,8 @@
-"""Planar RGB images and Gaussian (binomial) pyramids.
+"""Float RGB images and Gaussian (binomial) pyramids.
+
+Images inside jvslam.flow are (H, W, 3) float32 in [0, 1], pixel-interleaved like the uint8
+frames they come from (no transpose; see :mod:`._sampling` for why this layout is the fast one
+for XLA:CPU gathers).
 
 Level ``l + 1`` is the binomial-blurred level ``l`` sampled at its even pixels, so pixel ``i`` of
 level ``l + 1`` sits exactly on pixel ``2 i`` of level ``l`` (pixel-centre convention): a point
@@ -18,23 +22,14 @@ Array = jax.Array
 BINOMIAL_KERNEL = np.array([1.0, 4.0, 6.0, 4.0, 1.0], dtype=np.float32) / 16.0
 
 
-def to_planar(rgb: Array) -> Array:
-    """(H, W, 3) RGB (uint8 0..255 or float 0..1) -> (3, H, W) float32 in [0, 1].
-
-    A (3, H, W) float input is returned as float32 unchanged.
-    """
+def to_float_image(rgb: Array) -> Array:
+    """(H, W, 3) RGB, uint8 0..255 or float 0..1 -> (H, W, 3) float32 in [0, 1]."""
     rgb = jnp.asarray(rgb)
-    if rgb.ndim != 3:
-        raise ValueError(f"expected an (H, W, 3) or (3, H, W) image, got shape {rgb.shape}")
-    if rgb.shape[0] == 3 and rgb.shape[-1] != 3 and rgb.dtype != jnp.uint8:
-        return rgb.astype(jnp.float32)
-    if rgb.shape[-1] != 3:
+    if rgb.ndim != 3 or rgb.shape[-1] != 3:
         raise ValueError(f"expected an (H, W, 3) RGB image, got shape {rgb.shape}")
     if rgb.dtype == jnp.uint8:
-        img = rgb.astype(jnp.float32) * np.float32(1.0 / 255.0)
-    else:
-        img = rgb.astype(jnp.float32)
-    return jnp.transpose(img, (2, 0, 1))
+        return rgb.astype(jnp.float32) * np.float32(1.0 / 255.0)
+    return rgb.astype(jnp.float32)
 
 
 def _blur_axis(img: Array, axis: int) -> Array:
@@ -51,8 +46,8 @@ def _blur_axis(img: Array, axis: int) -> Array:
 
 
 def binomial_blur(img: Array) -> Array:
-    """Separable 5x5 binomial blur of a (C, H, W) image (edge-replicated borders)."""
-    return _blur_axis(_blur_axis(img, 2), 1)
+    """Separable 5x5 binomial blur of an (H, W, C) image (edge-replicated borders)."""
+    return _blur_axis(_blur_axis(img, 1), 0)
 
 
 def down_matrix(n: int) -> np.ndarray:
@@ -83,29 +78,29 @@ def _down_axis(img: Array, axis: int) -> Array:
 
 
 def pyr_down(img: Array) -> Array:
-    """One pyramid halving of a (C, H, W) image: binomial blur, keep even rows/columns.
+    """One pyramid halving of an (H, W, C) image: binomial blur, keep even rows/columns.
 
     Computed as stride-2 five-tap stencils along x then y (blur only at the kept samples;
     equal to the banded-matrix form ``down_matrix(h).T @ img @ down_matrix(w)`` to float
     rounding). Measured 1.5 ms vs 8.4 ms for the matrix products for a 6-level 640x480
     pyramid on the 2-core machine, at the same compile time (~0.6 s).
     """
-    return _down_axis(_down_axis(img, 2), 1)
+    return _down_axis(_down_axis(img, 1), 0)
 
 
-def build_pyramid(img_planar: Array, n_levels: int) -> tuple[Array, ...]:
-    """Gaussian pyramid of a (3, H, W) float32 image; level 0 is the input itself.
+def build_pyramid(img: Array, n_levels: int) -> tuple[Array, ...]:
+    """Gaussian pyramid of an (H, W, 3) image; level 0 is the input as float32.
 
     Args:
-        img_planar: (3, H, W) float32 in [0, 1] (see :func:`to_planar`).
+        img: (H, W, 3) RGB, uint8 or float32 in [0, 1] (see :func:`to_float_image`).
         n_levels: number of levels (>= 1).
 
     Returns:
-        ``n_levels`` arrays, level ``l`` of shape (3, ceil(H / 2**l), ceil(W / 2**l)).
+        ``n_levels`` float32 arrays, level ``l`` of shape (ceil(H / 2**l), ceil(W / 2**l), 3).
     """
     if n_levels < 1:
         raise ValueError("n_levels must be >= 1")
-    levels = [jnp.asarray(img_planar, dtype=jnp.float32)]
+    levels = [to_float_image(img)]
     for _ in range(n_levels - 1):
         levels.append(pyr_down(levels[-1]))
     return tuple(levels)

@@ -81,7 +81,7 @@ def match_quality(
     ok_a = h_aa > 1e-12
     schur = h_tt - jnp.where(ok_a, jnp.outer(h_ta, h_ta) / jnp.where(ok_a, h_aa, 1.0), 0.0)
     lmin, _ = sym2_eigvals(schur)
-    p_count = tmpl.values.shape[1]
+    p_count = tmpl.values.shape[0]
     det = (n_valid >= min_valid_fraction * p_count) & (lmin > (min_grad**2) * n_res) & (lmin > 0)
     a, b, d = schur[0, 0], 0.5 * (schur[0, 1] + schur[1, 0]), schur[1, 1]
     dd = a * d - b * b

@@ -1,7 +1,11 @@
-"""Bilinear sub-pixel sampling of planar (3, H, W) images.
+"""Bilinear sub-pixel sampling of pixel-interleaved (H, W, C) images.
 
-Per ``shared/PERF-NOTES.md``, one 1-D ``jnp.take`` of flat indices into a (3, H*W) array is
-~10x faster on XLA:CPU than gathering rows of an (H*W, 3) array, so images stay planar.
+Layout matters more than arithmetic for XLA:CPU gathers. Under ``vmap`` over 1024 windows of
+300 px, gathering whole pixels (C contiguous floats) from the (H*W, C) view of an interleaved
+image was measured ~5x faster than ``jnp.take`` along axis 1 of a planar (C, H*W) image (that
+lowers to (C, 1)-slice gathers plus a transposing copy) and ~1.3x faster than one 1-D take per
+channel plane; and the (H, W, C) layout needs no transpose of the input frames at all
+(docs/flow_core.md). Samples come out channel-last, (..., C).
 
 The sampler has a custom JVP: the derivative w.r.t. the sample positions is the exact
 derivative of the bilinear interpolant (piecewise linear; one-sided at pixel centres), computed
@@ -17,12 +21,17 @@ from jax.custom_derivatives import SymbolicZero
 
 Array = jax.Array
 
-_BARRIER = False  # see _interp()
+
+def _inside(shape: tuple[int, ...], xy: Array) -> Array:
+    h, w = shape[0], shape[1]
+    x = xy[..., 0]
+    y = xy[..., 1]
+    return (x >= 0.0) & (x <= w - 1.0) & (y >= 0.0) & (y <= h - 1.0)
 
 
 def _corners(shape: tuple[int, int, int], xy: Array) -> tuple[Array, Array, Array]:
-    """Flat indices (4, ...) of the 2x2 neighbours and the fractional offsets fx, fy."""
-    _, h, w = shape
+    """Flat pixel indices (4, ...) of the 2x2 neighbours and the fractional offsets fx, fy."""
+    h, w = shape[0], shape[1]
     x = xy[..., 0]
     y = xy[..., 1]
     x0f = jnp.clip(jnp.floor(x), 0.0, max(w - 2, 0))
@@ -37,26 +46,22 @@ def _corners(shape: tuple[int, int, int], xy: Array) -> tuple[Array, Array, Arra
 
 
 def _gather(img: Array, idx: Array) -> Array:
-    c, h, w = img.shape
-    flat = img.reshape(c, h * w)
-    return jnp.take(flat, idx.reshape(-1), axis=1, mode="fill").reshape((c,) + idx.shape)
+    """Pixels (idx.shape + (C,)) of an (H, W, C) image at in-range flat indices ``idx``."""
+    h, w, c = img.shape
+    rows = img.reshape(h * w, c)
+    return jnp.take(rows, idx.reshape(-1), axis=0, mode="clip").reshape(idx.shape + (c,))
 
 
 def _interp(vals: Array, fx: Array, fy: Array) -> tuple[Array, Array, Array]:
-    """Value and its x, y derivatives from the 2x2 neighbours (C, 4, ...).
-
-    With ``_BARRIER`` the outputs pass an ``optimization_barrier`` (forces one materialised
-    gather instead of XLA fusing it into each consumer); measured slower overall on the
-    full hierarchy (~190 vs ~290 ms on the loaded 2-core machine), so it is off.
-    """
-    v00, v01, v10, v11 = vals[:, 0], vals[:, 1], vals[:, 2], vals[:, 3]
+    """Value and its x, y derivatives (each (..., C)) from the 2x2 neighbours (4, ..., C)."""
+    fx = fx[..., None]
+    fy = fy[..., None]
+    v00, v01, v10, v11 = vals[0], vals[1], vals[2], vals[3]
     top = v00 + fx * (v01 - v00)
     bot = v10 + fx * (v11 - v10)
     val = top + fy * (bot - top)
     gx = (v01 - v00) + fy * ((v11 - v10) - (v01 - v00))
     gy = bot - top
-    if _BARRIER:
-        return jax.lax.optimization_barrier((val, gx, gy))
     return val, gx, gy
 
 
@@ -73,7 +78,7 @@ def _sample_jvp(primals, tangents):
     val, gx, gy = _interp(_gather(img, idx), fx, fy)
     out = jnp.zeros_like(val)
     if not isinstance(t_xy, SymbolicZero):
-        out = out + gx * t_xy[..., 0] + gy * t_xy[..., 1]
+        out = out + gx * t_xy[..., 0:1] + gy * t_xy[..., 1:2]
     if not isinstance(t_img, SymbolicZero):
         out = out + _interp(_gather(t_img, idx), fx, fy)[0]
     return val, out
@@ -83,33 +88,39 @@ _sample.defjvp(_sample_jvp, symbolic_zeros=True)
 
 
 def bilinear_sample(img: Array, xy: Array) -> tuple[Array, Array]:
-    """Sample a (C, H, W) image at sub-pixel points.
+    """Sample an (H, W, C) image at sub-pixel points.
 
     Args:
-        img: (C, H, W) float32 image.
+        img: (H, W, C) float32 image (e.g. a level of :func:`~jvslam.flow.build_pyramid`).
         xy: (..., 2) points (x right, y down) in pixels of ``img``, pixel centres at integers.
 
     Returns:
-        values: (C, ...) bilinear interpolation (finite everywhere; clamped at the border).
+        values: (..., C) bilinear interpolation (finite everywhere; clamped at the border).
         valid: (...) bool, True where the point lies inside ``[0, W-1] x [0, H-1]`` so that all
             four neighbours exist.
 
     Differentiable in ``img`` and ``xy`` (custom JVP, see module docstring).
     """
-    _, h, w = img.shape
-    x = xy[..., 0]
-    y = xy[..., 1]
-    valid = (x >= 0.0) & (x <= w - 1.0) & (y >= 0.0) & (y <= h - 1.0)
-    return _sample(img, xy), valid
+    return _sample(img, xy), _inside(img.shape, xy)
 
 
 def bilinear_sample_grad(img: Array, xy: Array) -> tuple[Array, Array, Array, Array]:
-    """Like :func:`bilinear_sample`, also returning the x and y derivatives (C, ...) of the
+    """Like :func:`bilinear_sample`, also returning the x and y derivatives (..., C) of the
     interpolant (the same numbers the custom JVP uses), from one gather."""
-    _, h, w = img.shape
-    x = xy[..., 0]
-    y = xy[..., 1]
-    valid = (x >= 0.0) & (x <= w - 1.0) & (y >= 0.0) & (y <= h - 1.0)
     idx, fx, fy = _corners(img.shape, jax.lax.stop_gradient(xy))
     val, gx, gy = _interp(_gather(img, idx), fx, fy)
-    return val, gx, gy, valid
+    return val, gx, gy, _inside(img.shape, xy)
+
+
+def pixel_sample(img: Array, xy: Array) -> tuple[Array, Array]:
+    """Values (..., C) of an (H, W, C) image at (..., 2) points that lie on pixel centres.
+
+    Like :func:`bilinear_sample` for integer coordinates (rounded to the nearest pixel, so
+    float error in ``xy`` does not matter), from one gather; ``valid`` as there. Not
+    differentiable in ``xy`` (zero derivative).
+    """
+    h, w, _ = img.shape
+    xi = jnp.round(jax.lax.stop_gradient(xy))
+    xc = jnp.clip(xi[..., 0], 0, w - 1).astype(jnp.int32)
+    yc = jnp.clip(xi[..., 1], 0, h - 1).astype(jnp.int32)
+    return _gather(img, yc * w + xc), _inside(img.shape, xi)

@@ -45,7 +45,7 @@ class SearchResult(NamedTuple):
 
 
 def linearize(img1: Array, tmpl: Template, params: Array) -> tuple[Array, Array, Array]:
-    """Residuals (3, P), their Jacobian (3P, 3) w.r.t. ``params`` (``jax.jacfwd``) and validity."""
+    """Residuals (P, 3), their Jacobian (3P, 3) w.r.t. ``params`` (``jax.jacfwd``) and validity."""
 
     def fun(p: Array) -> tuple[Array, tuple[Array, Array]]:
         r, valid = residuals(img1, tmpl, p)
@@ -365,7 +365,7 @@ def descent_path(
     """The hypotheses visited by :func:`descent` for one window (for plots).
 
     Args:
-        img0, img1: (3, H, W) one pyramid level of both frames.
+        img0, img1: (H, W, 3) one pyramid level of both frames.
         center_xy: (2,) window centre (px of that level). init: (3,) start ``(tx, ty, alpha)``.
 
     Returns:
@@ -439,7 +439,7 @@ def error_surface(
     optimum, and for plots).
 
     Args:
-        img0_level, img1_level: (3, H, W) one pyramid level of both frames.
+        img0_level, img1_level: (H, W, 3) one pyramid level of both frames.
         center: (2,) window centre, px of that level. window: template (width, height) px.
         base_params: (3,) ``(tx, ty, alpha)``; the grid spans ``base + range`` in tx and ty.
         alpha: rotation used on the whole grid (default ``base_params[2]``), rad.

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import safe_sqrt
-from ._sampling import bilinear_sample, bilinear_sample_grad
+from ._sampling import bilinear_sample, bilinear_sample_grad, pixel_sample
 
 Array = jax.Array
 
@@ -31,7 +31,7 @@ class Template(NamedTuple):
 
     Attributes:
         center: (2,) window centre, pixels of the matched level.
-        values: (3, P) RGB values of the P template pixels.
+        values: (P, 3) RGB values of the P template pixels.
         valid0: (P,) bool, template pixel lies inside frame 0.
         penalty: () per-pixel SSD charged for a warped pixel outside frame 1.
         offsets: (P, 2) template pixel offsets from the centre (see :func:`template_offsets`).
@@ -78,19 +78,27 @@ def make_template(
     window: tuple[int, int],
     penalty_factor: float = 1.0,
     penalty_floor: float = 1e-4,
+    on_pixels: bool = False,
 ) -> Template:
     """Sample the window of frame 0 centred at ``center`` (pixels of ``img0``).
 
     The out-of-image penalty is ``max(penalty_factor * 2 * sum_c var_c, penalty_floor)``: the
     mean squared RGB difference between two unrelated pixels of this template.
+    ``on_pixels=True`` promises that every template pixel ``center + offset`` lies on a pixel
+    centre (integer coordinates, as for the hierarchy's windows on 640x480): the values are
+    then read directly (one gather instead of four plus interpolation; the same numbers).
     """
     offsets = jnp.asarray(template_offsets(window))
     center = jnp.asarray(center, dtype=jnp.float32)
-    values, valid0 = bilinear_sample(img0, center + offsets)
+    if on_pixels:
+        values, valid0 = pixel_sample(img0, center + offsets)
+    else:
+        values, valid0 = bilinear_sample(img0, center + offsets)
     w = valid0.astype(jnp.float32)
     n = jnp.maximum(jnp.sum(w), 1.0)
-    mean = jnp.sum(values * w, axis=1, keepdims=True) / n
-    var = jnp.sum(jnp.square(values - mean) * w, axis=1) / n
+    w = w[:, None]
+    mean = jnp.sum(values * w, axis=0, keepdims=True) / n
+    var = jnp.sum(jnp.square(values - mean) * w, axis=0) / n
     penalty = jnp.maximum(penalty_factor * 2.0 * jnp.sum(var), penalty_floor)
     return Template(center, values, valid0, penalty.astype(jnp.float32), offsets)
 
@@ -99,12 +107,12 @@ def residuals(img1: Array, tmpl: Template, params: Array) -> tuple[Array, Array]
     """Masked residuals of one hypothesis.
 
     Args:
-        img1: (3, H, W) frame 1 at the matched level.
+        img1: (H, W, 3) frame 1 at the matched level.
         tmpl: the window of frame 0.
         params: (3,) ``(tx, ty, alpha)``: px of this level, rad.
 
     Returns:
-        r: (3, P) ``img1(warp) - template`` where both are valid, ``sqrt(penalty / 3)`` in every
+        r: (P, 3) ``img1(warp) - template`` where both are valid, ``sqrt(penalty / 3)`` in every
             channel where the warp leaves frame 1, 0 where the template pixel is outside frame 0.
             ``sum(r**2)`` is the SSD.
         valid: (P,) bool, pixel compared (inside both frames).
@@ -113,7 +121,7 @@ def residuals(img1: Array, tmpl: Template, params: Array) -> tuple[Array, Array]
     vals, valid1 = bilinear_sample(img1, pts)
     valid = tmpl.valid0 & valid1
     pen = safe_sqrt(tmpl.penalty / 3.0)
-    r = jnp.where(valid, vals - tmpl.values, jnp.where(tmpl.valid0, pen, 0.0))
+    r = jnp.where(valid[:, None], vals - tmpl.values, jnp.where(tmpl.valid0[:, None], pen, 0.0))
     return r, valid
 
 
@@ -135,7 +143,7 @@ def patch_ssd(
     """SSD of the window of ``img0`` centred at ``center_xy`` against ``img1`` warped by ``params``.
 
     Args:
-        img0, img1: (3, H, W) float32, the same pyramid level of both frames.
+        img0, img1: (H, W, 3) float32, the same pyramid level of both frames.
         center_xy: (2,) window centre in pixels of that level.
         window: (width, height) of the template in pixels (static).
         params: (3,) ``(tx, ty, alpha)`` (px of this level, rad), or (..., 3) for a batch of
@@ -175,12 +183,13 @@ class Evaluation(NamedTuple):
 
 
 def _zncc_from(a: Array, b: Array, w: Array) -> Array:
-    """ZNCC of (C, P) ``a`` and ``b`` over pixels with weight ``w`` (P,), per-channel means,
+    """ZNCC of (P, C) ``a`` and ``b`` over pixels with weight ``w`` (P,), per-channel means,
     from raw moments (one pass; fine in float32 for [0, 1] values and a few hundred pixels)."""
     n = jnp.maximum(jnp.sum(w), 1.0)
+    w = w[:, None]
     aw = a * w
     bw = b * w
-    sa, sb = jnp.sum(aw, axis=1), jnp.sum(bw, axis=1)
+    sa, sb = jnp.sum(aw, axis=0), jnp.sum(bw, axis=0)
     saa = jnp.sum(aw * a) - jnp.sum(sa * sa) / n
     sbb = jnp.sum(bw * b) - jnp.sum(sb * sb) / n
     sab = jnp.sum(aw * b) - jnp.sum(sa * sb) / n
@@ -220,11 +229,11 @@ def evaluate(
         vals, gx, gy, valid1 = bilinear_sample_grad(img1, pts)
         valid = tmpl.valid0 & valid1
         pen = safe_sqrt(tmpl.penalty / 3.0)
-        r = jnp.where(valid, vals - tmpl.values, jnp.where(tmpl.valid0, pen, 0.0))
+        r = jnp.where(valid[:, None], vals - tmpl.values, jnp.where(tmpl.valid0[:, None], pen, 0.0))
         if with_jacobian:
-            vf = valid.astype(f32)
+            vf = valid.astype(f32)[:, None]
             c, s = jnp.cos(params[2]), jnp.sin(params[2])
-            dx, dy = tmpl.offsets[:, 0], tmpl.offsets[:, 1]
+            dx, dy = tmpl.offsets[:, 0:1], tmpl.offsets[:, 1:2]
             j0 = gx * vf
             j1 = gy * vf
             j2 = j0 * (-s * dx - c * dy) + j1 * (c * dx - s * dy)
@@ -239,7 +248,7 @@ def evaluate(
     r2 = jnp.square(r)
     return Evaluation(
         ssd=jnp.sum(r2),
-        r2_valid=jnp.sum(r2 * w),
+        r2_valid=jnp.sum(r2 * w[:, None]),
         n_valid=jnp.sum(valid, dtype=jnp.int32),
         zncc=_zncc_from(tmpl.values, vals, w),
         hess=hess,
