@@ -93,7 +93,7 @@ class FlowConfig(eqx.Module):
     min_valid_fraction: float = 0.25
     min_grad: float = 1e-3
     point_levels: int = 2
-    point_gn_iters: tuple[int, ...] = (3, 2)
+    point_gn_iters: tuple[int, ...] = (3, 1)
 
     def __check_init__(self) -> None:
         if self.strategy not in STRATEGIES:

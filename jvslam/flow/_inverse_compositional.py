@@ -104,8 +104,8 @@ def _zncc_moments(a: Array, b: Array, w: Array, r2: Array, n_w: Array) -> Array:
     """ZNCC of (P, 3) ``a``, ``b`` over pixel weights ``w`` (P,) from raw moments, with
     ``r2 = sum((b - a)^2 w)`` already known (saves the ``sum(a b w)`` pass)."""
     n = jnp.maximum(n_w, 1.0)
+    sa, sb = w @ a, w @ b  # per-channel sums as products (faster than axis-0 reductions)
     w = w[:, None]
-    sa, sb = jnp.sum(a * w, axis=0), jnp.sum(b * w, axis=0)
     saa_raw, sbb_raw = jnp.sum(a * a * w), jnp.sum(b * b * w)
     saa = saa_raw - jnp.sum(sa * sa) / n
     sbb = sbb_raw - jnp.sum(sb * sb) / n

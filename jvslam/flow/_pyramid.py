@@ -80,12 +80,12 @@ def _down_axis(img: Array, axis: int) -> Array:
 def pyr_down(img: Array) -> Array:
     """One pyramid halving of an (H, W, C) image: binomial blur, keep even rows/columns.
 
-    Computed as stride-2 five-tap stencils along x then y (blur only at the kept samples;
+    Computed as stride-2 five-tap stencils along y then x (blur only at the kept samples;
     equal to the banded-matrix form ``down_matrix(h).T @ img @ down_matrix(w)`` to float
     rounding). Measured 1.5 ms vs 8.4 ms for the matrix products for a 6-level 640x480
     pyramid on the 2-core machine, at the same compile time (~0.6 s).
     """
-    return _down_axis(_down_axis(img, 1), 0)
+    return _down_axis(_down_axis(img, 0), 1)
 
 
 def build_pyramid(img: Array, n_levels: int) -> tuple[Array, ...]:

@@ -186,10 +186,10 @@ def _zncc_from(a: Array, b: Array, w: Array) -> Array:
     """ZNCC of (P, C) ``a`` and ``b`` over pixels with weight ``w`` (P,), per-channel means,
     from raw moments (one pass; fine in float32 for [0, 1] values and a few hundred pixels)."""
     n = jnp.maximum(jnp.sum(w), 1.0)
+    sa, sb = w @ a, w @ b
     w = w[:, None]
     aw = a * w
     bw = b * w
-    sa, sb = jnp.sum(aw, axis=0), jnp.sum(bw, axis=0)
     saa = jnp.sum(aw * a) - jnp.sum(sa * sa) / n
     sbb = jnp.sum(bw * b) - jnp.sum(sb * sb) / n
     sab = jnp.sum(aw * b) - jnp.sum(sa * sb) / n
