@@ -69,7 +69,7 @@ class FlowConfig(eqx.Module):
     window: tuple[int, int] = (20, 15)
     n_levels: int = 6
     strategy: str = "gauss_newton"
-    gn_iters: tuple[int, ...] = (6, 6, 5, 4, 2, 1)
+    gn_iters: tuple[int, ...] = (6, 6, 5, 4, 3, 1)
     gn_final_step: bool = True
     gn_variant: str = "inverse_compositional"
     jacobian: str = "analytic"
