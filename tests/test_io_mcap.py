@@ -756,3 +756,15 @@ def test_cut_off_chunk_is_salvaged(tmp_path: Path, compression: str) -> None:
     assert 100 < n < 2000
     np.testing.assert_array_equal(r.streams["imu"]["accel"], ds.streams["imu"]["accel"][:n])
     assert r.images["camera"][0].shape == (H, W, 3)  # payload kept in memory: no chunk to re-read
+
+
+def test_import_io_does_not_load_jax():
+    """`jvslam info` stays fast: the replay names (which need JAX) load on first use."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, jvslam.io as io; assert 'jax' not in sys.modules, 'jax imported'; "
+        "io.build_replay_steps; assert 'jax' in sys.modules"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
