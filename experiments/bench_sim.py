@@ -1,7 +1,7 @@
 """Simulator speed: ms per 640x480 frame split into render / JPEG encode / MCAP write.
 
     /work/venv/bin/python experiments/bench_sim.py [--frames 120] [--duration 10]
-        [--baseline-rev HEAD]
+        [--baseline-rev HEAD [--repeats 3] [--e2e-baseline 15]]
 
 Prints a markdown table. Reference in the same run: one ``cv2.remap`` of a 640x480 RGB image
 and one 640x480x3 float32 multiply-add (numpy), so numbers from a loaded machine can be
@@ -9,7 +9,10 @@ compared by ratio. "end-to-end" runs ``write_simulated_flight`` (2 render thread
 ``--duration`` s flight and reports frames per second of wall time, and the projection for the
 default 60 s flight (~1100 frames). ``--baseline-rev REV`` also loads the renderer
 ``jvslam/sim/_scene.py`` as of git revision REV (``git show``, read-only) and times it against
-the working tree's on the same poses, interleaved, in the same run (before/after table).
+the working tree's on the same poses, interleaved, in the same run (before/after table; the
+per-frame minimum over ``--repeats`` renders is the number least disturbed by other jobs).
+``--e2e-baseline S`` instead times the ``jvslam simulate`` path end to end on an S-second flight
+with both renderers, alternating.
 """
 
 from __future__ import annotations
@@ -52,17 +55,34 @@ def main() -> None:
         help="only write sim_frame.png and sim_trajectory.png into DIR and exit",
     )
     ap.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="renders per frame and renderer in the baseline comparison (min CPU is reported)",
+    )
+    ap.add_argument(
         "--baseline-rev",
         metavar="REV",
         default=None,
         help="also time the renderer of git revision REV against the working tree's",
     )
+    ap.add_argument(
+        "--e2e-baseline",
+        type=float,
+        metavar="S",
+        default=None,
+        help="with --baseline-rev: also time the CLI path (Simulation, dataset, write_mcap) on "
+        "an S-second flight with both renderers, alternating twice, and exit",
+    )
     args = ap.parse_args()
     if args.figures:
         figures(Path(args.figures))
         return
+    if args.baseline_rev and args.e2e_baseline:
+        compare_e2e(args.baseline_rev, args.e2e_baseline)
+        return
     if args.baseline_rev:
-        compare_baseline(args.baseline_rev, args.frames)
+        compare_baseline(args.baseline_rev, args.frames, args.repeats)
 
     from jvslam.io._dataset import Dataset, ImageStream
     from jvslam.io._mcap import write_mcap
@@ -166,12 +186,8 @@ def main() -> None:
     sim.close()
 
 
-def compare_baseline(rev: str, n_frames: int) -> None:
-    """Print wall / CPU ms per ``render_frame`` of revision ``rev`` vs the working tree (same
-    poses, alternating rounds), and the largest pixel / depth differences between the two."""
-    import jvslam.sim._scene as new_mod
-    from jvslam.sim import SimConfig, Simulation
-
+def _load_rev(rev: str):
+    """jvslam/sim/_scene.py of git revision ``rev`` as module jvslam.sim._scene_baseline."""
     root = Path(__file__).resolve().parents[1]
     src = subprocess.run(
         ["git", "show", f"{rev}:jvslam/sim/_scene.py"],
@@ -185,9 +201,75 @@ def compare_baseline(rev: str, n_frames: int) -> None:
         path = Path(td) / "_scene_baseline.py"
         path.write_text(src)
         spec = importlib.util.spec_from_file_location(name, path)
-        old_mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = old_mod
-        spec.loader.exec_module(old_mod)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return mod
+
+
+def compare_e2e(rev: str, duration: float) -> None:
+    """Wall / CPU time of the ``jvslam simulate`` path (Simulation -> dataset -> write_mcap,
+    JPEG q85, zstd) with the working tree's renderer and with revision ``rev``'s patched into
+    jvslam.sim._flight, alternating twice (scenes built beforehand for both)."""
+    import jvslam.sim._flight as flight
+    import jvslam.sim._scene as new_mod
+    from jvslam.io._mcap import write_mcap
+    from jvslam.sim import SimConfig, Simulation
+
+    old_mod = _load_rev(rev)
+    cur = (flight.render_exposure, flight.make_scene, flight.prepare_renderer)
+    base = (old_mod.render_exposure, old_mod.make_scene, lambda s, c: old_mod.camera_rays(c))
+    res: dict[str, list[tuple[float, float, float]]] = {"working tree": [], f"`{rev}`": []}
+    cfg = SimConfig(duration_s=duration)
+    n = len(Simulation(cfg).t_frames)
+    with tempfile.TemporaryDirectory() as td:
+        for _ in range(2):
+            for key, mod, fns in (("working tree", new_mod, cur), (f"`{rev}`", old_mod, base)):
+                flight.render_exposure, flight.make_scene, flight.prepare_renderer = fns
+                mod.make_scene(cfg)
+                t0, c0 = time.perf_counter(), time.process_time()
+                sim = Simulation(cfg)
+                write_mcap(
+                    sim.dataset(),
+                    Path(td) / "e2e.mcap",
+                    compression="zstd",
+                    image_format="jpeg",
+                    jpeg_quality=85,
+                )
+                sim.close()
+                res[key].append(
+                    (time.perf_counter() - t0, time.process_time() - c0, os.getloadavg()[0])
+                )
+    flight.render_exposure, flight.make_scene, flight.prepare_renderer = cur
+    print(
+        f"| CLI path, {duration:g} s flight ({n} frames) | wall s (2 runs) | CPU ms per frame "
+        "| load average |"
+    )
+    print("|---|---|---|---|")
+    for key, v in res.items():
+        walls = ", ".join(f"{w:.1f}" for w, _, _ in v)
+        cpu = 1e3 * np.mean([c for _, c, _ in v]) / n
+        loads = ", ".join(f"{ld:.1f}" for _, _, ld in v)
+        print(f"| {key} | {walls} | {cpu:.1f} | {loads} |")
+    w = {k: np.mean([x[0] for x in v]) for k, v in res.items()}
+    c = {k: np.mean([x[1] for x in v]) for k, v in res.items()}
+    print(
+        f"| speed-up | {w[f'`{rev}`'] / w['working tree']:.2f} x | "
+        f"{c[f'`{rev}`'] / c['working tree']:.2f} x | |"
+    )
+    del sys.modules["jvslam.sim._scene_baseline"]
+
+
+def compare_baseline(rev: str, n_frames: int, repeats: int = 3) -> None:
+    """Print wall / CPU ms per ``render_frame`` of revision ``rev`` vs the working tree (same
+    poses, alternating, ``repeats`` renders of each frame by each: the mean over frames of the
+    per-frame minimum CPU time is robust on a shared machine), and the pixel / depth
+    differences between the two (hit/miss flips, relative depth change of common hits)."""
+    import jvslam.sim._scene as new_mod
+    from jvslam.sim import SimConfig, Simulation
+
+    old_mod = _load_rev(rev)
+    name = "jvslam.sim._scene_baseline"
     sim = Simulation(SimConfig())
     scenes = {"baseline": old_mod.make_scene(sim.cfg), "working tree": sim.scene}
     mods = {"baseline": old_mod, "working tree": new_mod}
@@ -196,35 +278,55 @@ def compare_baseline(rev: str, n_frames: int) -> None:
     out: dict[str, list] = {k: [] for k in mods}
     wall: dict[str, list[float]] = {k: [] for k in mods}
     cpu: dict[str, float] = {k: 0.0 for k in mods}
+    cpu_min: dict[str, float] = {k: 0.0 for k in mods}
     for k in mods:  # warm-up (ray grid, caches)
         mods[k].render_frame(scenes[k], sim.camera, *poses[0])
     for j, (q, p) in enumerate(poses):
+        best = {k: np.inf for k in mods}
+        last: dict[str, tuple] = {}
+        for _ in range(max(1, repeats)):
+            for k in mods:
+                c0, t0 = time.process_time(), time.perf_counter()
+                last[k] = mods[k].render_frame(scenes[k], sim.camera, q, p)
+                wall[k].append(time.perf_counter() - t0)
+                dc = time.process_time() - c0
+                cpu[k] += dc
+                best[k] = min(best[k], dc)
         for k in mods:
-            c0, t0 = time.process_time(), time.perf_counter()
-            r = mods[k].render_frame(scenes[k], sim.camera, q, p)
-            wall[k].append(time.perf_counter() - t0)
-            cpu[k] += time.process_time() - c0
+            cpu_min[k] += best[k]
             if j < 12:
-                out[k].append(r)
+                out[k].append(last[k])
+    nr = len(poses) * max(1, repeats)
     print(f"machine load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
     print(
-        f"| renderer (`render_frame`, {n_frames} frames) | wall ms per frame (median) "
-        "| CPU ms per frame |"
+        f"| renderer (`render_frame`, {n_frames} frames x {repeats}) | wall ms per frame "
+        "(median) | CPU ms per frame (mean) | CPU ms per frame (min of repeats) |"
     )
-    print("|---|---|---|")
+    print("|---|---|---|---|")
     for k in mods:
         label = f"baseline `{rev}`" if k == "baseline" else k
-        print(f"| {label} | {1e3 * np.median(wall[k]):.1f} | {1e3 * cpu[k] / len(poses):.1f} |")
+        print(
+            f"| {label} | {1e3 * np.median(wall[k]):.1f} | {1e3 * cpu[k] / nr:.1f} "
+            f"| {1e3 * cpu_min[k] / len(poses):.1f} |"
+        )
     ratio = np.median(wall["baseline"]) / np.median(wall["working tree"])
-    print(f"| speed-up | {ratio:.2f} x | {cpu['baseline'] / cpu['working tree']:.2f} x |")
+    print(
+        f"| speed-up | {ratio:.2f} x | {cpu['baseline'] / cpu['working tree']:.2f} x "
+        f"| {cpu_min['baseline'] / cpu_min['working tree']:.2f} x |"
+    )
     pairs = list(zip(out["baseline"], out["working tree"], strict=True))
-    d_rgb = [np.abs(a[0].astype(int) - b[0]) for a, b in pairs]
-    d_rgb = np.stack(d_rgb)
+    d_rgb = np.stack([np.abs(a[0].astype(int) - b[0]) for a, b in pairs])
     fin = [np.isfinite(a[1]) != np.isfinite(b[1]) for a, b in pairs]
+    both = [np.isfinite(a[1]) & np.isfinite(b[1]) for a, b in pairs]
+    rel = np.concatenate(
+        [np.abs(a[1][m] - b[1][m]) / a[1][m] for (a, b), m in zip(pairs, both, strict=True)]
+    )
     print(
         f"\nDifferences over {len(d_rgb)} frames: max {d_rgb.max()} DN, values > 1 DN "
-        f"{int((d_rgb > 1).sum())} of {d_rgb.size}, mean {d_rgb.mean():.2e} DN; depth "
-        f"hit/miss flips {int(np.sum(fin))} pixels\n"
+        f"{int((d_rgb > 1).sum())} of {d_rgb.size}, values != {int((d_rgb > 0).sum())}, mean "
+        f"{d_rgb.mean():.2e} DN; depth hit/miss flips {int(np.sum(fin))} pixels; relative depth "
+        f"change of common hits: median {np.median(rel):.1e}, 99.99 % "
+        f"{np.quantile(rel, 0.9999):.1e}, max {rel.max():.1e}\n"
     )
     del sys.modules[name]
 

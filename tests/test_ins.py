@@ -48,9 +48,17 @@ def test_ins_beats_raw_sensors_and_is_consistent(flight):
     # GPS error is correlated over ~100 s, so without vision the filter can only smooth its
     # white part: it must not be worse than GPS (10 % margin).
     assert rmse_ins < 1.1 * rmse_gps, (rmse_ins, rmse_gps)
-    ang = np.degrees(np.asarray(quat_angle_between(jnp.asarray(out.mean[s, 3:7]), jnp.asarray(q_gt[s]))))
-    ang_fc = np.degrees(np.asarray(quat_angle_between(
-        jnp.asarray(meas.q_attitude[meas.attitude_valid]), jnp.asarray(q_gt[meas.attitude_valid]))))
+    ang = np.degrees(
+        np.asarray(quat_angle_between(jnp.asarray(out.mean[s, 3:7]), jnp.asarray(q_gt[s])))
+    )
+    ang_fc = np.degrees(
+        np.asarray(
+            quat_angle_between(
+                jnp.asarray(meas.q_attitude[meas.attitude_valid]),
+                jnp.asarray(q_gt[meas.attitude_valid]),
+            )
+        )
+    )
     # the FC attitude error is a slow Gauss-Markov process too: same argument, 15 % margin
     assert np.sqrt(np.mean(ang**2)) < 1.15 * np.sqrt(np.mean(ang_fc**2))
     # 3-sigma bounds hold for most of the flight (position per axis)
@@ -78,12 +86,15 @@ def test_likelihood_gradient_matches_finite_differences(flight):
         msub = type(meas)(*(np.asarray(a)[:n] for a in meas))
         inputs = _scan_inputs(sub, msub, jnp.float64)
         b0 = initial_ins_belief(msub)
-        noise = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if eqx.is_inexact_array(a) else a,
-                             InsNoise())
+        noise = jax.tree.map(
+            lambda a: jnp.asarray(a, jnp.float64) if eqx.is_inexact_array(a) else a, InsNoise()
+        )
 
         @jax.jit
         def f(ls_gps_h, ls_att):
-            nz = eqx.tree_at(lambda z: (z.log_sigma_gps_h, z.log_sigma_attitude), noise, (ls_gps_h, ls_att))
+            nz = eqx.tree_at(
+                lambda z: (z.log_sigma_gps_h, z.log_sigma_attitude), noise, (ls_gps_h, ls_att)
+            )
             return ins_negative_log_likelihood(nz, b0, inputs)
 
         x = (noise.log_sigma_gps_h, noise.log_sigma_attitude)
@@ -92,4 +103,6 @@ def test_likelihood_gradient_matches_finite_differences(flight):
         fd0 = (f(x[0] + eps, x[1]) - f(x[0] - eps, x[1])) / (2 * eps)
         fd1 = (f(x[0], x[1] + eps) - f(x[0], x[1] - eps)) / (2 * eps)
         assert np.isfinite(float(g[0])) and np.isfinite(float(g[1]))
-        np.testing.assert_allclose([float(g[0]), float(g[1])], [float(fd0), float(fd1)], rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(
+            [float(g[0]), float(g[1])], [float(fd0), float(fd1)], rtol=1e-4, atol=1e-6
+        )

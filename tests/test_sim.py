@@ -333,6 +333,63 @@ def test_ground_truth_flow_warps_frame1_onto_frame0(sim_small):
     assert err_flow < 0.5 * err_none
 
 
+@pytest.mark.parametrize("t_s", [2.5, 20.0])  # ground roll (camera 0.21 m up), climbing turn
+def test_ground_truth_flow_matches_opencv_reprojection(sim_small, t_s):
+    """Independent flow: unproject each frame-0 pixel with its rendered depth (OpenCV's
+    undistortPoints, iterated to 1e-12), move it into frame 1 with the two frame poses
+    (rotation matrices from the quaternions) and project with cv2.projectPoints. Validity vs
+    a ray cast from camera 1 towards each 3-D point (visible = first terrain hit at the point)."""
+    from jvslam.sim._scene import _intersect
+
+    sim = sim_small
+    i = int(np.searchsorted(sim.t_frames, t_s))
+    if t_s > 10.0:  # really in a turn: banked by more than 10 deg
+        R_b = quat_to_rotmat_np(sim.trajectory.state_at(sim.t_frames[i])[2])
+        assert abs(math.degrees(math.atan2(R_b[2, 1], R_b[2, 2]))) > 10.0
+    else:  # really on the ground
+        assert -sim.frame_pose(i)[1][2] < 0.3
+    K, dist = (np.asarray(a, np.float64) for a in sim.camera.to_opencv())
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    for j in (i + 1, i + 3):
+        pose0, pose1 = sim.frame_pose(i), sim.frame_pose(j)
+        _, depth0 = render_frame(sim.scene, sim.camera, *pose0)
+        flow, valid = ground_truth_flow(sim.scene, sim.camera, pose0, pose1, depth0)
+        v, u = np.nonzero(np.isfinite(depth0))
+        uv0 = np.stack([u, v], -1).astype(np.float64)
+        xy = cv2.undistortPoints(uv0[:, None], K, dist, None, None, None, crit)[:, 0]
+        z = depth0[v, u].astype(np.float64)
+        p_cam0 = np.concatenate([xy, np.ones((len(z), 1))], 1) * z[:, None]
+        R0, R1 = quat_to_rotmat_np(pose0[0]), quat_to_rotmat_np(pose1[0])
+        X = p_cam0 @ R0.T + pose0[1]
+        p_cam1 = (X - pose1[1]) @ R1
+        uv1, _ = cv2.projectPoints(p_cam1, np.zeros(3), np.zeros(3), K, dist)
+        ref = uv1[:, 0] - uv0
+        ok = valid[v, u]
+        assert ok.sum() > 0.1 * valid.size
+        err = np.linalg.norm(flow[v, u][ok] - ref[ok], axis=1)
+        assert np.median(np.linalg.norm(ref[ok], axis=1)) > 0.3  # the camera moved
+        assert np.median(err) < 1e-3 and err.max() < 0.02, (np.median(err), err.max())
+        # visibility reference: in front, inside frame 1 and the first hit along the ray
+        d = X - pose1[1]
+        rng_ = np.linalg.norm(d, axis=1)
+        inside = (
+            (p_cam1[:, 2] > 0.05)
+            & (uv1[:, 0, 0] >= 0)
+            & (uv1[:, 0, 0] <= sim.cfg.width - 1)
+            & (uv1[:, 0, 1] >= 0)
+            & (uv1[:, 0, 1] <= sim.cfg.height - 1)
+        )
+        dn = (d / rng_[:, None]).astype(np.float32)
+        t_hit, found, _ = _intersect(
+            sim.scene, dn[:, 0], dn[:, 1], dn[:, 2], np.asarray(pose1[1], np.float32)
+        )
+        seen = inside & found & (t_hit > 0.97 * rng_ - 0.05)
+        hidden = inside & found & (t_hit < 0.9 * rng_ - 0.2)
+        assert np.sum(ok & hidden) <= 1e-3 * ok.sum()
+        # conservative only where frame 1 is ambiguous (far hill crests, < 10 %)
+        assert np.sum(seen & ~ok) < 0.1 * seen.sum(), (np.sum(seen & ~ok), seen.sum())
+
+
 def test_mcap_roundtrip(tmp_path):
     from jvslam.io._mcap import read_mcap
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..io._dataset import CameraInfo, Dataset, ImageStream, Stream
 from ._config import SimConfig
-from ._scene import Scene, camera_rays, make_scene, render_exposure
+from ._scene import Scene, camera_rays, make_scene, prepare_renderer, render_exposure
 from ._sensors import (
     baro_samples,
     fc_samples,
@@ -55,6 +55,7 @@ R_BODY_FROM_CAM_FORWARD = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0,
 """Camera looking straight forward: z_cam = x_body, x_cam = y_body, y_cam = z_body."""
 
 TRUTH_KEY = "jvslam.sim.truth"
+_PREFETCH = 4  # frames rendered ahead of a sequential reader
 CONFIG_KEY = "jvslam.sim.config"
 
 
@@ -134,6 +135,8 @@ class Simulation:
         self.gains = 1.0 + cfg.gain_drift * drift
         self.noise_offsets = rng.integers(0, 65536, size=nf)
         self._lock = threading.Lock()
+        self._prep_lock = threading.Lock()
+        self._prepared = False
         self._pool: ThreadPoolExecutor | None = None
         self._cv2_threads: int | None = None
         self._futures: dict[int, Future] = {}
@@ -158,10 +161,21 @@ class Simulation:
         """Camera pose at mid-exposure of frame i."""
         return self.camera_pose(self.t_frames[i])
 
+    def _prepare(self) -> None:
+        """Build the scene, the ray grid and the texture pyramids once, before the render
+        threads need them (else each thread would compile the ray grid itself)."""
+        if self._prepared:
+            return
+        with self._prep_lock:
+            if not self._prepared:
+                prepare_renderer(self.scene, self.camera)
+                self._prepared = True
+
     def render(self, i: int, with_noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Frame i as logged before JPEG: (rgb (H, W, 3) uint8, depth (H, W) float32 m, inf =
         sky) with motion blur, exposure gain and pixel noise (``with_noise=False``: the clean
         render, gain 1)."""
+        self._prepare()
         cfg = self.cfg
         s = cfg.motion_blur_subframes
         off = (np.arange(s) / (s - 1) - 0.5) * cfg.exposure_s if s > 1 else np.zeros(1)
@@ -181,7 +195,8 @@ class Simulation:
 
     def _load(self, i: int) -> np.ndarray:
         """ImageStream loader: renders frame i; sequential access (i = previous + 1, as in
-        write_mcap) prefetches the next two frames on a 2-thread pool."""
+        write_mcap) prefetches the next ``_PREFETCH`` frames on a 2-thread pool (more than 2,
+        so a render thread finds the next frame queued while the caller is still encoding)."""
         with self._lock:
             sequential = i == self._last + 1
             self._last = i
@@ -195,10 +210,10 @@ class Simulation:
                     cv2.setNumThreads(1)
                     self._pool = ThreadPoolExecutor(max_workers=2)
                 n = self.t_frames.shape[0]
-                for j in range(i + 1, min(i + 3, n)):
+                for j in range(i + 1, min(i + 1 + _PREFETCH, n)):
                     if j not in self._futures:
                         self._futures[j] = self._pool.submit(lambda j=j: self.render(j)[0])
-            for j in [k for k in self._futures if k < i or k > i + 2]:
+            for j in [k for k in self._futures if k < i or k > i + _PREFETCH]:
                 self._futures.pop(j).cancel()
         if fut is not None:
             return fut.result()

@@ -20,7 +20,8 @@ range with a fallback to the full search at depth edges (``_intersect_image``). 
 sampled trilinearly from the mip level of the pixel's ground footprint (range * pixel angle /
 sqrt(|cos incidence|)), which keeps the far field free of aliasing. Depth is z along the
 optical axis (m), ``+inf`` where no converged ground hit (sky). numpy + OpenCV ``remap``
-(float32); ~50-65 ms CPU per 640x480 frame (docs/simulator.md).
+(float32, 4-channel wrap-padded mip levels, per-pixel stages in L2-sized chunks); ~35-50 ms CPU
+per 640x480 frame (docs/simulator.md).
 """
 
 from __future__ import annotations
@@ -59,6 +60,8 @@ _MARCH = 5
 _REFINE = 5
 _COARSE = 4  # 1 = full search at every pixel
 _SECANT = 2
+_CHUNK = 32768  # pixels per chunk of the per-pixel stages (L2-sized temporaries)
+_CHUNK_GROUND = 32768  # per chunk: LOD sort + texture lookups + colour
 _D1_TEXEL = 0.125  # detail texel sizes are power-of-two multiples of _LOD_UNIT
 _D2_TEXEL = 1.0
 _CLOUD_TEXEL = 40.0
@@ -404,71 +407,166 @@ def terrain_height(scene: Scene, north_m, east_m) -> np.ndarray:
     )
 
 
+def _reduce_period(x: np.ndarray, period: float) -> np.ndarray:
+    """x mod period (new float32 array in [0, period)); exact for a power-of-two period."""
+    k = x * np.float32(1.0 / period)
+    np.floor(k, out=k)
+    k *= np.float32(period)
+    np.subtract(x, k, out=k)
+    return k
+
+
+@functools.lru_cache(maxsize=8)
+def _padded_pyramids(scene: Scene) -> dict:
+    """4-channel texture pyramids for ``_Lod.sample`` (cached per scene): every level with a
+    1-texel periodic border (wrap), so each bilinear lookup at texel coordinates in
+    [0.5, n + 0.5) takes cv2.remap's in-range path and no coordinate is reduced per level;
+    4 channels because cv2.remap's 4-channel paths are 2-3x faster than its 2- and 3-channel
+    ones (uint8: the same values; float32: exact bilinear weights, where the 2-channel path
+    rounds them to 1/32 texel: <= 1 DN changes in ~2 % of the values).
+
+    "macro": RGB + 0 (uint8); "detail1" / "detail2": (luma, chroma, 0, 0); "detail12": for
+    lookups at detail2's texel size or coarser, (detail1 luma, chroma, detail2 luma, chroma),
+    level k = detail1 level k + s (its 1x1 top level repeating; s = log2 of the texel ratio)
+    tiled to detail2's period, with detail2 level k.
+    """
+
+    def pad(levels):
+        return [
+            np.ascontiguousarray(np.pad(lv, ((1, 1), (1, 1), (0, 0)), mode="wrap")) for lv in levels
+        ]
+
+    def four(levels):
+        return [
+            np.concatenate([lv, np.zeros(lv.shape[:2] + (4 - lv.shape[2],), lv.dtype)], axis=2)
+            for lv in levels
+        ]
+
+    d1, d2 = scene.detail1, scene.detail2
+    s = int(round(math.log2(scene.detail2_texel_m / scene.detail1_texel_m)))
+    joint = []
+    for k, lv2 in enumerate(d2):
+        lv1 = d1[min(k + s, len(d1) - 1)]
+        reps = lv2.shape[0] // lv1.shape[0]
+        joint.append(np.concatenate([np.tile(lv1, (reps, reps, 1)), lv2], axis=2))
+    return {
+        "macro": pad(four(scene.macro)),
+        "detail1": pad(four(d1)),
+        "detail2": pad(four(d2)),
+        "detail12": pad(joint),
+    }
+
+
 class _Lod:
     """Pixels sorted by integer level of detail (log2 footprint / 0.125 m), shared by textures.
 
-    ``sample`` returns values in the sorted order (``order``); the per-bucket lookup maps of
-    each level scale are built once and shared by every texture sampled at that scale."""
+    ``sample`` returns values in the sorted order (``order``). Ground coordinates are reduced
+    once per texture period (every level of a pyramid tiles with the same period in metres),
+    and each level is looked up in its wrap-padded copy (``_padded_pyramids``): the same texels
+    and weights as a periodic lookup of the unpadded level."""
 
     def __init__(self, x: np.ndarray, y: np.ndarray, footprint: np.ndarray, nmax: int = 24):
-        lod = np.log2(np.maximum(footprint, 1e-6) / _LOD_UNIT)
-        lod = np.clip(lod, 0.0, nmax - 1e-3)
-        b = lod.astype(np.int16)
+        lod = np.maximum(footprint, np.float32(1e-6))
+        lod *= np.float32(1.0 / _LOD_UNIT)
+        np.log2(lod, out=lod)
+        np.clip(lod, np.float32(0.0), np.float32(nmax - 1e-3), out=lod)
+        b = lod.astype(np.uint8)  # nmax < 256: one radix pass in the stable argsort
         self.order = np.argsort(b, kind="stable")
         bs = b[self.order]
-        self.frac = (lod - b)[self.order].astype(np.float32)
+        frac = lod[self.order]
+        frac -= bs
+        self.frac = frac
         self.x = x[self.order]
         self.y = y[self.order]
-        counts = np.bincount(bs, minlength=nmax)
-        self.starts = np.concatenate([[0], np.cumsum(counts)])
+        self.starts = np.searchsorted(bs, np.arange(nmax + 1, dtype=np.uint8))
         self.n = x.shape[0]
-        self._maps: dict[tuple[int, float, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._red: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        cols = 1024
+        m = max(1, -(-self.n // cols)) * cols
+        self._uu = (np.zeros(m, np.float32), np.zeros(m, np.float32))
+        self._vv = (np.zeros(m, np.float32), np.zeros(m, np.float32))
 
-    def _map(self, a: int, e: int, sc: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """cv2.remap maps (rows, 1024) of the pixels [a, e) at texel size ``sc`` (m), reduced
-        modulo n texels (the texture's period; n is a power of two)."""
-        key = (int(a), float(sc), int(n))
-        hit = self._maps.get(key)
-        if hit is None:
-            m = e - a
-            cols = 1024
-            rows = -(-m // cols)
-            uu = np.zeros(rows * cols, np.float32)
-            vv = np.zeros(rows * cols, np.float32)
-            np.subtract(self.x[a:e] / sc, 0.5, out=uu[:m])
-            np.subtract(self.y[a:e] / sc, 0.5, out=vv[:m])
-            _reduce(uu[:m], n)
-            _reduce(vv[:m], n)
-            hit = self._maps[key] = (uu.reshape(rows, cols), vv.reshape(rows, cols))
-        return hit
+    def _map(
+        self, period: float, a: int, e: int, sc: float, slot: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """cv2.remap maps (rows, 1024) of the sorted pixels [a, e) into a padded level of
+        texel size ``sc`` (m) of a texture with period ``period`` (m); valid until the next
+        call with the same ``slot`` (0 or 1: shared buffers)."""
+        red = self._red.get(period)
+        if red is None:
+            red = self._red[period] = (
+                _reduce_period(self.x, period),
+                _reduce_period(self.y, period),
+            )
+        m = e - a
+        cols = 1024
+        rows = -(-m // cols)
+        uu, vv = self._uu[slot][: rows * cols], self._vv[slot][: rows * cols]
+        inv = np.float32(1.0 / sc)
+        np.multiply(red[0][a:e], inv, out=uu[:m])
+        np.multiply(red[1][a:e], inv, out=vv[:m])
+        uu[:m] += np.float32(0.5)  # texel centres at integers, +1 for the border
+        vv[:m] += np.float32(0.5)
+        uu[m:] = 0.0
+        vv[m:] = 0.0
+        return uu.reshape(rows, cols), vv.reshape(rows, cols)
 
-    def sample(self, levels: list[np.ndarray], texel: float) -> np.ndarray:
-        """Trilinear sample of a pyramid whose level 0 has ``texel`` m -> (N, C) float32 in
-        the sorted order."""
+    def sample(
+        self,
+        levels: list[np.ndarray],
+        texel: float,
+        out: np.ndarray | None = None,
+        buckets: tuple[int, int] = (0, 255),
+    ) -> np.ndarray:
+        """Trilinear sample of a padded 4-channel pyramid (``_padded_pyramids``) whose level 0
+        has ``texel`` m -> (N, 4) float32 in the sorted order (uint8 levels scaled to [0, 1]);
+        into ``out`` (N, C <= 4: the first C channels) if given, and only for the pixels of
+        the LOD buckets in [buckets[0], buckets[1])."""
         shift = int(round(math.log2(texel / _LOD_UNIT)))
         nlev = len(levels)
-        c = levels[0].shape[2] if levels[0].ndim == 3 else 1
-        out = np.empty((self.n, c), np.float32)
-        for bkt in range(len(self.starts) - 1):
-            a, e = self.starts[bkt], self.starts[bkt + 1]
+        period = texel * (levels[0].shape[0] - 2)
+        if out is None:
+            out = np.empty((self.n, 4), np.float32)
+        c = out.shape[1]
+        u8 = levels[0].dtype == np.uint8
+        rep = cv2.BORDER_REPLICATE  # never reached: coordinates stay inside the padding
+        for bkt in range(buckets[0], min(buckets[1], len(self.starts) - 1)):
+            a, e = int(self.starts[bkt]), int(self.starts[bkt + 1])
             if a == e:
                 continue
+            m = e - a
             l0 = min(max(bkt - shift, 0), nlev - 1)
             l1 = min(max(bkt - shift + 1, 0), nlev - 1)
-            u0, v0 = self._map(a, e, texel * (1 << l0), levels[l0].shape[0])
-            s0 = cv2.remap(levels[l0], u0, v0, cv2.INTER_LINEAR, borderMode=_WRAP)
-            s0 = s0.reshape(-1, c)[: e - a]
+            u0, v0 = self._map(period, a, e, texel * (1 << l0), 0)
+            s0 = cv2.remap(levels[l0], u0, v0, cv2.INTER_LINEAR, borderMode=rep)
+            s0 = s0.reshape(-1, 4)[:m]
             if l1 != l0:
-                u1, v1 = self._map(a, e, texel * (1 << l1), levels[l1].shape[0])
-                s1 = cv2.remap(levels[l1], u1, v1, cv2.INTER_LINEAR, borderMode=_WRAP)
-                s1 = s1.reshape(-1, c)[: e - a].astype(np.float32)
-                s0 = s0.astype(np.float32)
+                u1, v1 = self._map(period, a, e, texel * (1 << l1), 1)
+                s1 = cv2.remap(levels[l1], u1, v1, cv2.INTER_LINEAR, borderMode=rep)
+                s1 = s1.reshape(-1, 4)[:m]
+                if u8:
+                    s1 = s1.astype(np.float32)
+                    s0 = s0.astype(np.float32)
                 s1 -= s0
                 s1 *= self.frac[a:e, None]
-                s0 += s1
-            out[a:e] = s0
-        if levels[0].dtype == np.uint8:
-            out *= np.float32(1.0 / 255.0)
+                s1 += s0
+                s0 = s1
+            s0 = s0 if c == 4 else s0[:, :c]
+            if u8:
+                np.multiply(s0, np.float32(1.0 / 255.0), out=out[a:e], dtype=np.float32)
+            else:
+                out[a:e] = s0
+        return out
+
+    def sample_detail(self, pyr: dict, texel1: float, texel2: float) -> np.ndarray:
+        """Both detail textures -> (N, 4) float32 (detail1 luma, chroma, detail2 luma,
+        chroma) in the sorted order: separately while detail2 is magnified (its finest level),
+        one joint lookup (``pyr["detail12"]``) beyond."""
+        out = np.empty((self.n, 4), np.float32)
+        b2 = int(round(math.log2(texel2 / _LOD_UNIT)))  # first bucket at detail2's texel size
+        self.sample(pyr["detail1"], texel1, out[:, :2], (0, b2))
+        self.sample(pyr["detail2"], texel2, out[:, 2:], (0, b2))
+        self.sample(pyr["detail12"], texel2, out, (b2, 255))
         return out
 
 
@@ -536,6 +634,25 @@ def camera_rays(camera) -> CameraRays:
 
 # ----------------------------------------------------------------------------- renderer
 def _intersect(scene: Scene, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, p: np.ndarray):
+    """``_intersect_rays`` for the rays that enter the terrain slab within ``max_range_m``;
+    the others (near-horizontal rays from high up) are misses without a search (at the
+    range limit they are still >= 0.5 m above the highest terrain: the search finds no
+    sign change either)."""
+    z_top = np.float32(-scene.h_max - 0.5)
+    reach = (z_top - np.float32(p[2])) / np.maximum(dz, np.float32(1e-4))
+    sel = np.flatnonzero(reach < np.float32(scene.max_range_m))
+    n = dx.shape[0]
+    if sel.size == n:
+        return _intersect_rays(scene, dx, dy, dz, p)
+    t = np.full(n, np.float32(scene.max_range_m))
+    found = np.zeros(n, bool)
+    conv = np.zeros(n, bool)
+    if sel.size:
+        t[sel], found[sel], conv[sel] = _intersect_rays(scene, dx[sel], dy[sel], dz[sel], p)
+    return t, found, conv
+
+
+def _intersect_rays(scene: Scene, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, p: np.ndarray):
     """Range t (N,) along downward unit NED rays (dx, dy, dz) (N,) each from p (3,) to the
     terrain.
 
@@ -585,54 +702,114 @@ def _intersect(scene: Scene, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, p: 
     fa = np.minimum(np.take_along_axis(F, first - 1, 0)[0], 0.0)
     b = np.take_along_axis(T, first, 0)[0]
     fb = np.maximum(np.take_along_axis(F, first, 0)[0], np.float32(1e-6))
-    side = np.zeros(m, np.int8)
+    # Illinois false position on [a, b], fa <= 0 < fb. The updates are arithmetic blends with
+    # 0 / 1 weights (exact for finite values): masked numpy updates with data-dependent masks
+    # are ~30x slower here (branch mispredictions)
+    prev_pos = np.zeros(m, bool)
+    prev_neg = np.zeros(m, bool)
+    one, half = np.float32(1.0), np.float32(0.5)
     c, fc = b, fb
-    for _ in range(_REFINE):  # Illinois false position on [a, b], fa <= 0 < fb
+    for _ in range(_REFINE):
         c = b - fb * (b - a) / (fb - fa)
         fc = f(c[None])[0]
         pos = fc > 0.0
         neg = ~pos
-        np.multiply(fa, np.float32(0.5), out=fa, where=pos & (side > 0))
-        np.multiply(fb, np.float32(0.5), out=fb, where=neg & (side < 0))
-        np.copyto(b, c, where=pos)
-        np.copyto(fb, fc, where=pos)
-        np.copyto(a, c, where=neg)
-        np.copyto(fa, fc, where=neg)
-        side = np.where(pos, 1, -1).astype(np.int8)
+        fa *= one - half * (pos & prev_pos)  # the same end kept twice: halve its value
+        fb *= one - half * (neg & prev_neg)
+        w = pos.astype(np.float32)
+        nw = neg.astype(np.float32)
+        b = c * w + b * nw  # pos: b <- c
+        fb = fc * w + fb * nw
+        a = a * w + c * nw  # neg: a <- c
+        fa = fa * w + fc * nw
+        prev_pos, prev_neg = pos, neg
     converged = np.abs(fc) < 0.03 + 2e-4 * c
     return c[:n], found[:n], converged[:n]
 
 
-def _f_along(scene: Scene, p: np.ndarray, dx, dy, dz, t, scaled: bool = False):
-    """z(t) + height(x(t), y(t)) along rays (> 0 below the ground); all arrays (M,).
+class _Along:
+    """Height residual f(t) = z(t) + height(x(t), y(t)) (> 0 below the ground) along fixed rays
+    (M,) near a base range t_base: the texel coordinates at t_base are reduced into the height
+    grid once, later evaluations add (t - t_base) * direction (a few texels), so cv2.remap's
+    in-range path is taken without reducing per call (BORDER_WRAP covers the rest exactly)."""
 
-    ``scaled``: dx, dy and p[:2] are already divided by the height spacing (the same floats
-    when the spacing is a power of two), saving two passes per call."""
-    H = scene.height
-    m = t.shape[0]
-    cols = 1024
-    rows = -(-m // cols)
-    uu = np.empty(rows * cols, np.float32)
-    vv = np.empty(rows * cols, np.float32)
-    uu[m:] = 0.0
-    vv[m:] = 0.0
-    u, v = uu[:m], vv[:m]
-    np.multiply(t, dx, out=u)
-    np.multiply(t, dy, out=v)
-    u += p[0]
-    v += p[1]
-    if not scaled:
-        sp = np.float32(scene.height_spacing_m)
-        u /= sp
-        v /= sp
-    _reduce(u, H.shape[1])
-    _reduce(v, H.shape[0])
-    h = cv2.remap(
-        H, uu.reshape(rows, cols), vv.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=_WRAP
-    ).reshape(-1)[:m]
-    h += p[2]
-    h += t * dz
-    return h
+    def __init__(self, scene: Scene, p: np.ndarray, fx, fy, fz, t_base: np.ndarray):
+        self.H = scene.height
+        m = t_base.shape[0]
+        self.m = m
+        cols = 1024
+        self.rows = max(1, -(-m // cols))
+        self.uu = np.zeros(self.rows * cols, np.float32)
+        self.vv = np.zeros(self.rows * cols, np.float32)
+        inv_sp = np.float32(1.0 / scene.height_spacing_m)
+        ub = t_base * fx
+        ub += np.float32(p[0] * inv_sp)
+        vb = t_base * fy
+        vb += np.float32(p[1] * inv_sp)
+        self.ub = _reduce(ub, self.H.shape[1])
+        self.vb = _reduce(vb, self.H.shape[0])
+        self.fx, self.fy, self.fz = fx, fy, fz
+        self.pz = np.float32(p[2])
+        self.t_base = t_base
+        self.d = np.empty(m, np.float32)
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        m, d = self.m, self.d
+        u, v = self.uu[:m], self.vv[:m]
+        np.subtract(t, self.t_base, out=d)
+        np.multiply(d, self.fx, out=u)
+        u += self.ub
+        np.multiply(d, self.fy, out=v)
+        v += self.vb
+        cols = self.uu.shape[0] // self.rows
+        h = cv2.remap(
+            self.H,
+            self.uu.reshape(self.rows, cols),
+            self.vv.reshape(self.rows, cols),
+            cv2.INTER_LINEAR,
+            borderMode=_WRAP,
+        ).reshape(-1)[:m]
+        h += self.pz
+        np.multiply(t, self.fz, out=d)
+        h += d
+        return h
+
+
+def _secant_refine(scene: Scene, p, fx, fy, fz, t1, cf, tmin, tmax):
+    """Secant steps from the interpolated coarse range t1 (M,) along rays (fx, fy, fz) (M,)
+    (new arrays, modified) whose coarse cells cf (M,) span [tmin, tmax]: (t (M,), accepted
+    (M,) bool: converged inside the cell's range +-3 % and no occluder in front)."""
+    lo = tmin[cf]
+    lo *= np.float32(0.97)
+    lo -= np.float32(0.5)
+    hi = tmax[cf]
+    hi *= np.float32(1.03)
+    hi += np.float32(0.5)
+    inv_sp = np.float32(1.0 / scene.height_spacing_m)
+    fx *= inv_sp  # scaled to height texels (exact for a power-of-two spacing)
+    fy *= inv_sp
+    along = _Along(scene, p, fx, fy, fz, t1)
+    f1 = along(t1)
+    t2 = t1 * np.float32(1.003) + np.float32(0.1)
+    f2 = along(t2)
+    for _ in range(_SECANT):
+        den = f2 - f1
+        den[np.abs(den) < 1e-6] = np.float32(1e-6)
+        t3 = t2 - t1
+        t3 *= f2
+        t3 /= den
+        np.subtract(t2, t3, out=t3)
+        np.clip(t3, lo, hi, out=t3)
+        t1, f1 = t2, f2
+        t2 = t3
+        f2 = along(t2)
+    good = np.abs(f2) < 0.03 + 2e-4 * t2
+    good &= t2 > lo
+    good &= t2 < hi
+    # no occluder in front: still above the ground at 85 % of the range (evaluated for every
+    # pixel: cheaper than gathering the accepted ones first)
+    good &= along(t2 * np.float32(0.85)) < 0.0
+    return t2, good
 
 
 def _intersect_image(scene: Scene, cr: CameraRays, dx, dy, dz, p: np.ndarray):
@@ -673,38 +850,27 @@ def _intersect_image(scene: Scene, cr: CameraRays, dx, dy, dz, p: np.ndarray):
     tmax = np.maximum(np.maximum(quad[0], quad[1]), np.maximum(quad[2], quad[3])).reshape(-1)
     okcell = (okp[:-1, :-1] & okp[1:, :-1] & okp[:-1, 1:] & okp[1:, 1:]).reshape(-1)
     cell = _coarse_cells(H, W, s, Hc, Wc)
-    fine = np.flatnonzero(down & ~done & okcell[cell])
+    if H % s == 0 and W % s == 0:  # nearest-neighbour upsampling = okcell[cell]
+        okimg = cv2.resize(
+            okcell.reshape(Hc, Wc).view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST
+        )
+        fine = np.flatnonzero(down & ~done & okimg.reshape(-1).view(bool))
+    else:
+        fine = np.flatnonzero(down & ~done & okcell[cell])
     if fine.size:
         mx, my = _coarse_maps(H, W, s)
         t0 = cv2.remap(tc2, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        cf = cell[fine]
-        lo = tmin[cf] * np.float32(0.97) - np.float32(0.5)
-        hi = tmax[cf] * np.float32(1.03) + np.float32(0.5)
-        sp = np.float32(scene.height_spacing_m)
-        fx, fy, fz = dx[fine] / sp, dy[fine] / sp, dz[fine]  # scaled to height texels
-        ps = np.array([p[0] / sp, p[1] / sp, p[2]], np.float32)
-        t1 = t0.reshape(-1)[fine]
-        f1 = _f_along(scene, ps, fx, fy, fz, t1, scaled=True)
-        t2 = t1 * np.float32(1.003) + np.float32(0.1)
-        f2 = _f_along(scene, ps, fx, fy, fz, t2, scaled=True)
-        for _ in range(_SECANT):
-            den = f2 - f1
-            den = np.where(np.abs(den) < 1e-6, np.float32(1e-6), den)
-            t3 = np.clip(t2 - f2 * (t2 - t1) / den, lo, hi)
-            t1, f1 = t2, f2
-            t2 = t3
-            f2 = _f_along(scene, ps, fx, fy, fz, t2, scaled=True)
-        good = (np.abs(f2) < 0.03 + 2e-4 * t2) & (t2 > lo) & (t2 < hi)
-        gidx = np.flatnonzero(good)
-        if gidx.size:
-            t_pre = t2[gidx] * np.float32(0.85)
-            above = _f_along(scene, ps, fx[gidx], fy[gidx], fz[gidx], t_pre, scaled=True) < 0.0
-            gidx = gidx[above]
-        acc = fine[gidx]
-        t[acc] = t2[gidx]
-        hit[acc] = True
-        conv[acc] = True
-        done[acc] = True
+        t0 = t0.reshape(-1)
+        accm = np.zeros(n, bool)
+        for k in range(0, fine.size, _CHUNK):  # chunks: temporaries stay in the L2 cache
+            fk = fine[k : k + _CHUNK]
+            tk, ok = _secant_refine(scene, p, dx[fk], dy[fk], dz[fk], t0[fk], cell[fk], tmin, tmax)
+            acc = fk[ok]
+            t[acc] = tk[ok]
+            accm[acc] = True
+        hit |= accm
+        conv |= accm
+        done |= accm
     rest = np.flatnonzero(down & ~done)
     if rest.size:
         t_r, h_r, c_r = _intersect(scene, dx[rest], dy[rest], dz[rest], p)
@@ -726,6 +892,87 @@ def _coarse_maps(H: int, W: int, s: int) -> tuple[np.ndarray, np.ndarray]:
     return mx, my
 
 
+def _ground_colour(scene: Scene, cr: CameraRays, dx, dy, dz, p_rel, hit_idx, t, colour):
+    """Terrain colour of the pixels hit_idx (K,) at ranges t (K,) into colour (3, N)."""
+    hdz = dz[hit_idx]
+    X = dx[hit_idx]
+    X *= t
+    X += p_rel[0]
+    Y = dy[hit_idx]
+    Y *= t
+    Y += p_rel[1]
+    np.maximum(hdz, np.float32(0.02), out=hdz)
+    np.sqrt(hdz, out=hdz)
+    fp = cr.pix_angle[hit_idx]
+    fp *= t
+    fp /= hdz
+    lod = _Lod(X, Y, fp)
+    pyr = _padded_pyramids(scene)
+    macro = lod.sample(pyr["macro"], scene.macro_texel_m)  # (M, 4) RGB0, LOD-sorted order
+    det = lod.sample_detail(pyr, scene.detail1_texel_m, scene.detail2_texel_m)  # (M, 4)
+    lum = np.float32(0.075) * det[:, 0]
+    lum += np.float32(1.0)
+    tmp = np.float32(0.05) * det[:, 2]
+    lum += tmp
+    chroma = np.float32(0.012) * det[:, 1]
+    np.multiply(det[:, 3], np.float32(0.016), out=tmp)
+    chroma += tmp
+    e = t[lod.order]
+    e /= np.float32(-scene.visibility_m)
+    np.exp(e, out=e)
+    one_e = np.float32(1.0) - e
+    dst = hit_idx[lod.order]
+    for c in range(3):
+        col = macro[:, c] * lum
+        if _CHROMA[c] != 0.0:
+            np.multiply(chroma, np.float32(_CHROMA[c]), out=tmp)
+            col += tmp
+        col *= e
+        np.multiply(one_e, np.float32(_HAZE[c]), out=tmp)
+        col += tmp
+        colour[c, dst] = col
+
+
+def _sky_colour(scene: Scene, dx, dy, dz, p_rel, sky_idx, colour):
+    """Sky (clouds, gradient) or haze colour of the pixels sky_idx (K,) into colour (3, N)."""
+    dzs = dz[sky_idx]
+    g = np.clip(-dzs, np.float32(0.0), np.float32(1.0))
+    np.sqrt(g, out=g)
+    upward = dzs < -1e-3
+    dzu = np.where(upward, -dzs, np.float32(1.0))
+    tc = np.float32(_CLOUD_ALT_M + p_rel[2]) / dzu
+    np.clip(tc, np.float32(0.0), np.float32(5e4), out=tc)
+    tc[~upward] = np.float32(0.0)
+    sc = np.float32(scene.clouds_texel_m)
+    cu = dx[sky_idx]
+    cu *= tc
+    cu += p_rel[0]
+    cu /= sc
+    cv = dy[sky_idx]
+    cv *= tc
+    cv += p_rel[1]
+    cv /= sc
+    cl = _remap(scene.clouds, cu, cv)
+    fade = tc / np.float32(-4.0 * scene.visibility_m)
+    np.exp(fade, out=fade)
+    fade[~upward] = np.float32(0.0)
+    cl *= np.float32(0.045)
+    cl *= fade
+    mod = cl
+    mod += np.float32(1.0)
+    below = dzs > 1e-4
+    one_g = np.float32(1.0) - g
+    sky = np.empty_like(g)
+    tmp = np.empty_like(g)
+    for c in range(3):
+        np.multiply(one_g, np.float32(_SKY_HORIZON[c]), out=sky)
+        np.multiply(g, np.float32(_SKY_ZENITH[c]), out=tmp)
+        sky += tmp
+        sky *= mod
+        sky[below] = np.float32(_HAZE[c])
+        colour[c, sky_idx] = sky
+
+
 def _render_linear(scene: Scene, cr: CameraRays, R_ned_from_cam: np.ndarray, p_cam_in_ned):
     """Colour (3, N) planar float32 in [0, 1] (before gain/noise) and depth (N,) (inf = no
     surface)."""
@@ -741,80 +988,63 @@ def _render_linear(scene: Scene, cr: CameraRays, R_ned_from_cam: np.ndarray, p_c
     dy = R[1, 0] * rx + R[1, 1] * ry + R[1, 2] * rz
     dz = R[2, 0] * rx + R[2, 1] * ry + R[2, 2] * rz
     n = dx.shape[0]
-    depth = np.full(n, np.inf, np.float32)
 
     if _COARSE > 1:
-        t, hit, conv = _intersect_image(scene, cr, dx, dy, dz, p_rel)
+        t_all, hit, conv_all = _intersect_image(scene, cr, dx, dy, dz, p_rel)
         hit_idx = np.flatnonzero(hit)
-        t, conv = t[hit_idx], conv[hit_idx]
+        t = t_all[hit_idx]
+        # depth on the whole image (t_all is finite everywhere): no gather / scatter
+        depth = t_all * rz
+        depth[~(hit & conv_all)] = np.float32(np.inf)
     else:
+        depth = np.full(n, np.inf, np.float32)
         down_idx = np.flatnonzero((dz > 1e-4) & cr.valid)
         t, hit, conv = _intersect(scene, dx[down_idx], dy[down_idx], dz[down_idx], p_rel)
         hit_idx = down_idx[hit]
         t, conv = t[hit], conv[hit]
-    hdz = dz[hit_idx]
-    X = p_rel[0] + t * dx[hit_idx]
-    Y = p_rel[1] + t * dy[hit_idx]
-    fp = t * cr.pix_angle[hit_idx] / np.sqrt(np.maximum(hdz, np.float32(0.02)))
-    lod = _Lod(X, Y, fp)
-    macro = lod.sample(scene.macro, scene.macro_texel_m)  # (M, 3), LOD-sorted order
-    d1 = lod.sample(scene.detail1, scene.detail1_texel_m)  # (M, 2)
-    d2 = lod.sample(scene.detail2, scene.detail2_texel_m)
-    lum = 1.0 + np.float32(0.075) * d1[:, 0] + np.float32(0.05) * d2[:, 0]
-    chroma = np.float32(0.012) * d1[:, 1] + np.float32(0.016) * d2[:, 1]
-    e = np.exp(-t[lod.order] / np.float32(scene.visibility_m))
-    one_e = 1.0 - e
-    dst = hit_idx[lod.order]
+        depth[hit_idx] = np.where(conv, t * rz[hit_idx], np.float32(np.inf))
     colour = np.empty((3, n), np.float32)
-    for c in range(3):
-        col = macro[:, c] * lum
-        if _CHROMA[c] != 0.0:
-            col += np.float32(_CHROMA[c]) * chroma
-        col *= e
-        col += np.float32(_HAZE[c]) * one_e
-        colour[c, dst] = col
-    depth[hit_idx] = np.where(conv, t * rz[hit_idx], np.float32(np.inf))
-
-    miss = np.ones(n, bool)
-    miss[hit_idx] = False
-    sky_idx = np.flatnonzero(miss)
-    dzs = dz[sky_idx]
-    g = np.sqrt(np.clip(-dzs, 0.0, 1.0))
-    upward = dzs < -1e-3
-    dzu = np.where(upward, -dzs, np.float32(1.0))
-    tc = np.where(upward, np.clip((_CLOUD_ALT_M + p_rel[2]) / dzu, 0.0, 5e4), 0.0)
-    sc = np.float32(scene.clouds_texel_m)
-    cl = _remap(
-        scene.clouds, (p_rel[0] + tc * dx[sky_idx]) / sc, (p_rel[1] + tc * dy[sky_idx]) / sc
-    )
-    fade = np.where(upward, np.exp(-tc / np.float32(4.0 * scene.visibility_m)), 0.0)
-    mod = 1.0 + np.float32(0.045) * cl * fade
-    below = dzs > 1e-4
-    for c in range(3):
-        sky = (np.float32(_SKY_HORIZON[c]) * (1 - g) + np.float32(_SKY_ZENITH[c]) * g) * mod
-        colour[c, sky_idx] = np.where(below, np.float32(_HAZE[c]), sky)
+    for k in range(0, hit_idx.size, _CHUNK_GROUND):
+        sl = slice(k, k + _CHUNK_GROUND)
+        _ground_colour(scene, cr, dx, dy, dz, p_rel, hit_idx[sl], t[sl], colour)
+    sky_idx = np.flatnonzero(~hit)
+    for k in range(0, sky_idx.size, _CHUNK):
+        _sky_colour(scene, dx, dy, dz, p_rel, sky_idx[k : k + _CHUNK], colour)
     return colour, depth
 
 
 def _finish(scene: Scene, colour, gain: float, noise_sigma: float, noise_offset: int, H, W):
-    """Gain, pixel noise, quantisation of planar colour (3, H*W) -> (H, W, 3) uint8."""
-    x = colour.reshape(-1) * np.float32(255.0 * gain)
+    """Gain, pixel noise, quantisation of planar colour (3, H*W) (overwritten) -> (H, W, 3)
+    uint8; plane by plane, in place (L2-sized)."""
+    n = colour.shape[1]
+    bank = scene.noise_bank
     if noise_sigma > 0.0:
-        n = x.shape[0]
-        bank = scene.noise_bank
-        if n + 65536 > bank.shape[0]:  # larger than 640x480: tile the bank
-            bank = np.resize(bank, n + 65536)
-        off = int(noise_offset) % (bank.shape[0] - n)
-        x += np.float32(noise_sigma) * bank[off : off + n]
-    x += 0.5
-    planes = np.clip(x, 0.0, 255.0).astype(np.uint8).reshape(3, H, W)
-    return cv2.merge([planes[0], planes[1], planes[2]])
+        if 3 * n + 65536 > bank.shape[0]:  # larger than 640x480: tile the bank
+            bank = np.resize(bank, 3 * n + 65536)
+        off = int(noise_offset) % (bank.shape[0] - 3 * n)
+    planes = []
+    for c in range(3):
+        x = colour[c]
+        x *= np.float32(255.0 * gain)
+        if noise_sigma > 0.0:
+            x += np.float32(noise_sigma) * bank[off + c * n : off + (c + 1) * n]
+        x += np.float32(0.5)
+        np.clip(x, np.float32(0.0), np.float32(255.0), out=x)
+        planes.append(x.astype(np.uint8).reshape(H, W))
+    return cv2.merge(planes)
+
+
+def prepare_renderer(scene: Scene, camera) -> None:
+    """Build the per-process caches a render needs (ray grid of ``camera``, padded texture
+    pyramids of ``scene``) now; renders do it on first use otherwise."""
+    camera_rays(camera)
+    _padded_pyramids(scene)
 
 
 def render_frame(
     scene: Scene, camera, q_ned_from_cam, p_cam_in_ned
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Render one noise-free frame (numpy + cv2, ~50-65 ms CPU at 640x480).
+    """Render one noise-free frame (numpy + cv2, ~35-50 ms CPU at 640x480).
 
     Args:
         scene: from ``make_scene``.
@@ -868,7 +1098,7 @@ def render_frames(scene: Scene, camera, q_ned_from_cam, p_cam_in_ned, workers: i
 
     q = np.asarray(q_ned_from_cam, np.float64).reshape(-1, 4)
     p = np.asarray(p_cam_in_ned, np.float64).reshape(-1, 3)
-    camera_rays(camera)
+    prepare_renderer(scene, camera)  # once, not in every thread
     with ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
         res = list(ex.map(lambda i: render_frame(scene, camera, q[i], p[i]), range(q.shape[0])))
     return np.stack([r[0] for r in res]), np.stack([r[1] for r in res])
@@ -905,8 +1135,9 @@ def ground_truth_flow(
     Returns:
         flow (H, W, 2) float32 px with ``uv1 = uv0 + flow`` and valid (H, W) bool: the frame-0
         pixel hits terrain, its 3-D point (depth0 + the camera model) projects into frame 1 in
-        front of the camera, and is visible there (frame 1's depth at the nearest pixel agrees
-        within ``occlusion_tol``).
+        front of the camera, and is visible there: frame 1's inverse depth, bilinear at uv1,
+        agrees within ``occlusion_tol`` (relative); next to sky, frame 1's depth at the
+        nearest pixel within ``occlusion_tol`` relative + 0.3 m.
     """
     H, W = camera.height, camera.width
     cr = camera_rays(camera)
@@ -928,10 +1159,25 @@ def ground_truth_flow(
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     uv0 = np.stack([u.reshape(-1), v.reshape(-1)], -1)
     valid = finite & cr.valid & v1
+    # visibility: frame 1's inverse depth interpolated bilinearly at uv1 (affine in the image
+    # for a plane, so grazing ground stays accurate) against the point's; where a neighbour
+    # is sky (or off the image), the nearest pixel's depth with an absolute margin
+    z1 = p1[:, 2]
+    x0 = np.clip(np.floor(uv1[:, 0]), 0, W - 2).astype(np.int64)
+    y0 = np.clip(np.floor(uv1[:, 1]), 0, H - 2).astype(np.int64)
+    ax = np.clip(uv1[:, 0] - x0, 0.0, 1.0)
+    ay = np.clip(uv1[:, 1] - y0, 0.0, 1.0)
+    inv1 = np.where(np.isfinite(depth1), 1.0 / np.maximum(depth1, 1e-9), 0.0)
+    fin1 = np.isfinite(depth1)
+    quad_ok = fin1[y0, x0] & fin1[y0, x0 + 1] & fin1[y0 + 1, x0] & fin1[y0 + 1, x0 + 1]
+    inv_i = (inv1[y0, x0] * (1 - ax) + inv1[y0, x0 + 1] * ax) * (1 - ay) + (
+        inv1[y0 + 1, x0] * (1 - ax) + inv1[y0 + 1, x0 + 1] * ax
+    ) * ay
+    vis_bilinear = quad_ok & (np.abs(inv_i * np.abs(z1) - 1.0) < occlusion_tol)
     iu = np.clip(np.round(uv1[:, 0]).astype(np.int64), 0, W - 1)
     iv = np.clip(np.round(uv1[:, 1]).astype(np.int64), 0, H - 1)
     d1 = depth1[iv, iu]
-    visible = np.isfinite(d1) & (np.abs(d1 - p1[:, 2]) < occlusion_tol * np.abs(p1[:, 2]) + 0.3)
-    valid &= visible
+    vis_nearest = np.isfinite(d1) & (np.abs(d1 - z1) < occlusion_tol * np.abs(z1) + 0.3)
+    valid &= np.where(quad_ok, vis_bilinear, vis_nearest)
     flow = np.where(valid[:, None], uv1 - uv0, 0.0).astype(np.float32)
     return flow.reshape(H, W, 2), valid.reshape(H, W)
