@@ -62,8 +62,10 @@ class FlowConfig(eqx.Module):
             template radius).
         point_levels: :func:`flow_at_points` runs a short coarse-to-fine on the same centre
             over pyramid levels ``point_levels - 1 ... 0`` (templates of ``window`` px at each
-            level, so coarser levels see more context and a larger capture range).
-        point_gn_iters: LM iterations per level in :func:`flow_at_points`.
+            level, so coarser levels see more context and a larger capture range). Default 3:
+            recovers ~10 px prediction errors (zero-initialised 640x480 simulator pairs:
+            EPE 0.35 px vs 5 px with 2 levels), ~0.5 ms more for 64 points than 2 levels.
+        point_gn_iters: LM iterations per level in :func:`flow_at_points`, coarsest first.
     """
 
     window: tuple[int, int] = (20, 15)
@@ -92,8 +94,8 @@ class FlowConfig(eqx.Module):
     quality_scale: float = 0.25
     min_valid_fraction: float = 0.25
     min_grad: float = 1e-3
-    point_levels: int = 2
-    point_gn_iters: tuple[int, ...] = (3, 1)
+    point_levels: int = 3
+    point_gn_iters: tuple[int, ...] = (3, 2, 1)
 
     def __check_init__(self) -> None:
         if self.strategy not in STRATEGIES:
