@@ -360,3 +360,18 @@ def test_middlebury_vs_lk_and_ground_truth(middlebury):
     epe_lk = np.linalg.norm(lk - g, axis=1)
     m = conf & known
     assert np.median(epe[m]) < 0.3 and np.median(epe[m]) < 1.5 * np.median(epe_lk[m]) + 0.05
+
+
+def test_lm_failed_flag_means_not_converged():
+    """``failed`` is set when the last proposed LM step exceeds ``fail_step`` (default
+    ``FlowConfig.gn_fail_step``): one iteration from 0.7 px away is not converged, eight are."""
+    img0, img1 = textured_pair(params=TRUTHS[0])
+    tmpl = F.make_template(img0, CENTER, WIN)
+    fs = F.FlowConfig().gn_fail_step
+    run = jax.jit(
+        lambda n: inverse_compositional(img1, tmpl, jnp.zeros(3), n, WIN, fail_step=fs),
+        static_argnums=0,
+    )
+    one, eight = run(1), run(8)
+    assert bool(one.failed) and not bool(eight.failed)
+    np.testing.assert_allclose(np.asarray(eight.params[:2]), TRUTHS[0][:2], atol=0.05)

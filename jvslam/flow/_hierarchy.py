@@ -116,7 +116,7 @@ def _search(
             config.gn_lambda0,
             config.gn_tol,
             config.rot_radius,
-            config.stop_step,
+            config.gn_fail_step,
             config.gn_final_step,
             with_zncc,
         )
@@ -129,7 +129,7 @@ def _search(
             config.gn_lambda0,
             config.gn_tol,
             config.rot_radius,
-            config.stop_step,
+            config.gn_fail_step,
             config.jacobian,
             config.gn_final_step,
         )

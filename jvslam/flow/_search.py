@@ -31,7 +31,8 @@ class SearchResult(NamedTuple):
         params: (3,) best ``(tx, ty, alpha)``.
         ssd: () SSD at ``params`` (incl. out-of-image penalties).
         n_steps: () int32 iterations / steps / rounds used.
-        failed: () bool: descent hit ``max_steps``; LM still moving more than ``stop_step``.
+        failed: () bool: descent hit ``max_steps``; LM's last proposed step longer than
+            ``fail_step`` (``FlowConfig.gn_fail_step``).
         q2: () the original quality heuristic along the path (0 where no path exists).
         ev: :class:`~jvslam.flow._template.Evaluation` at ``params`` (``J^T J``, ZNCC, ...).
     """
