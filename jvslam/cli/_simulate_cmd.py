@@ -41,6 +41,13 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default="fixed-wing",
         help="trajectory profile (default fixed-wing)",
     )
+    p.add_argument(
+        "--workers",
+        choices=("auto", "threads", "processes"),
+        default=None,
+        help="render on 2 worker processes or 2 threads (default: $JVSLAM_SIM_WORKERS, else "
+        "auto = processes for flights of at least 10 s; same output either way)",
+    )
     _common.add_common_flags(p)
     p.set_defaults(func=run)
     return p
@@ -49,7 +56,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from jvslam.sim import SimConfig, Simulation
+    from jvslam.sim import SimConfig
+    from jvslam.sim._flight import _write_flight, frame_count
+    from jvslam.sim._parallel import choose_mode
 
     if args.duration <= 0 or args.duration > 1800:
         # the 1 kHz truth and IMU arrays take ~0.4 GB per 1000 s of flight
@@ -58,31 +67,22 @@ def run(args: argparse.Namespace) -> int:
     if out.parent and not out.parent.exists():
         raise _common.CliError(f"output folder {str(out.parent)!r} does not exist")
     cfg = SimConfig(duration_s=float(args.duration), seed=int(args.seed), profile=args.profile)
+    try:
+        choose_mode(cfg.duration_s, args.workers)
+    except ValueError as e:  # bad $JVSLAM_SIM_WORKERS
+        raise _common.CliError(str(e)) from None
     t0 = time.perf_counter()
-    sim = Simulation(cfg)
-    ds = sim.dataset()
-    n_frames = len(ds.images["camera"])
+    n_frames = frame_count(cfg)
     if not args.json:
         _common.info(
             f"simulating {cfg.profile} flight: {cfg.duration_s:g} s, seed {cfg.seed}, "
             f"{n_frames} frames -> {out}",
         )
-    from jvslam.io._mcap import write_mcap
-
     show = not (args.quiet or args.json)
     try:
-        write_mcap(
-            ds,
-            out,
-            compression="zstd",
-            image_format="jpeg",
-            jpeg_quality=cfg.jpeg_quality,
-            progress=show,
-        )
+        _, ds = _write_flight(cfg, out, progress=show, workers=args.workers)
     except OSError as e:
         raise _common.CliError(f"cannot write {out}: {e}") from None
-    finally:
-        sim.close()
     dt = time.perf_counter() - t0
     summary = {
         "out": str(out),

@@ -1268,9 +1268,10 @@ def _plan(
             if image_format == "raw":
                 return R.build_raw_image(t[i], fr, im[i])
             loader = im.loader
-            if isinstance(loader, _FrameLoader) and (
-                (c := loader.compressed(i)) is not None and c[0] == image_format
-            ):
+            # pre-encoded frames (read from a compressed file, or a loader with the same
+            # ``compressed(i) -> (format, bytes) | None`` method) are copied, not re-encoded
+            compressed = getattr(loader, "compressed", None)
+            if callable(compressed) and ((c := compressed(i)) is not None and c[0] == image_format):
                 return R.build_compressed_image(t[i], fr, image_format, c[1])
             return R.build_compressed_image(
                 t[i], fr, image_format, R.encode_image(im[i], image_format, jpeg_quality)
@@ -1334,7 +1335,9 @@ def write_mcap(
         path: output ``.mcap`` file, or the directory to create when ``rosbag2_dir``.
         compression: chunk compression "zstd", "lz4" or "none" (rosbag2_dir: zstd or none).
         image_format: "jpeg" / "png" (sensor_msgs/CompressedImage) or "raw" (Image, rgb8).
-            Frames read from a compressed file in the same format are copied, not re-encoded.
+            Frames read from a compressed file in the same format are copied, not re-encoded
+            (so are those of an image loader with a ``compressed(i) -> (format, bytes) |
+            None`` method: pre-encoded frames).
         jpeg_quality: OpenCV JPEG quality 0-100.
         progress: tqdm bar on stderr.
         topic_map: canonical name -> topic overrides (defaults: ``DEFAULT_TOPICS``).

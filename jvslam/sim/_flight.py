@@ -2,8 +2,9 @@
 
 ``Simulation(cfg)`` holds everything (truth, scene, cameras, frame times) and renders frames on
 demand; ``simulate_flight(cfg)`` returns its Dataset (cheap: images render lazily when
-accessed); ``write_simulated_flight(cfg, path)`` renders every frame (2 threads) and writes one
-MCAP with the same ROS 2 schemas as real data.
+accessed); ``write_simulated_flight(cfg, path)`` renders every frame (2 worker processes, or
+2 threads for short flights: ``_parallel``) and writes one MCAP with the same ROS 2 schemas as
+real data.
 
 Clocks: telemetry stamps are ``telemetry_start_s + t``; a frame exposed (mid-exposure) at
 telemetry time ``t_exp`` is stamped ``t_cam = t_exp - t_offset_cam_to_imu`` on the camera clock
@@ -13,6 +14,7 @@ telemetry time ``t_exp`` is stamped ``t_cam = t_exp - t_offset_cam_to_imu`` on t
 from __future__ import annotations
 
 import json
+import logging
 import math
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -53,6 +55,8 @@ __all__ = [
 
 R_BODY_FROM_CAM_FORWARD = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 """Camera looking straight forward: z_cam = x_body, x_cam = y_body, y_cam = z_body."""
+
+log = logging.getLogger(__name__)
 
 TRUTH_KEY = "jvslam.sim.truth"
 _PREFETCH = 4  # frames rendered ahead of a sequential reader
@@ -171,15 +175,26 @@ class Simulation:
                 prepare_renderer(self.scene, self.camera)
                 self._prepared = True
 
+    def _exposure_poses(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Sub-frame camera poses (q (S, 4), p (S, 3)) of frame i's exposure (motion blur)."""
+        cfg = self.cfg
+        s = cfg.motion_blur_subframes
+        off = (np.arange(s) / (s - 1) - 0.5) * cfg.exposure_s if s > 1 else np.zeros(1)
+        return self.camera_pose(self.t_frames[i] + off)
+
+    def _job(self, i: int) -> tuple[np.ndarray, np.ndarray, float, int]:
+        """Frame i's exposure for a render worker (``_parallel``): the arguments of the
+        ``render_exposure`` call in ``render(i)``."""
+        q, p = self._exposure_poses(i)
+        return q, p, float(self.gains[i]), int(self.noise_offsets[i])
+
     def render(self, i: int, with_noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Frame i as logged before JPEG: (rgb (H, W, 3) uint8, depth (H, W) float32 m, inf =
         sky) with motion blur, exposure gain and pixel noise (``with_noise=False``: the clean
         render, gain 1)."""
         self._prepare()
         cfg = self.cfg
-        s = cfg.motion_blur_subframes
-        off = (np.arange(s) / (s - 1) - 0.5) * cfg.exposure_s if s > 1 else np.zeros(1)
-        q, p = self.camera_pose(self.t_frames[i] + off)
+        q, p = self._exposure_poses(i)
         if with_noise:
             return render_exposure(
                 self.scene,
@@ -408,23 +423,109 @@ def simulate_flight(config: SimConfig | None = None) -> Dataset:
     return Simulation(config).dataset()
 
 
-def write_simulated_flight(
-    config: SimConfig | None = None, path: str | Path = "flight.mcap", progress: bool = False
-) -> Path:
-    """Render every frame and write the flight to one MCAP (JPEG frames, zstd chunks)."""
-    from ..io._mcap import write_mcap
+def frame_count(config: SimConfig | None = None) -> int:
+    """Number of camera frames of the flight (cheap: no trajectory or rendering)."""
+    cfg = config or SimConfig()
+    return int(_frame_times(cfg, np.random.default_rng([cfg.seed, 101])).shape[0])
 
-    sim = Simulation(config)
-    camera_rays(sim.camera)
-    ds = sim.dataset()
+
+class _PooledFrames:
+    """ImageStream loader of ``write_simulated_flight``'s process path: ``compressed(i)``
+    gives the workers' JPEG bytes (``write_mcap`` copies them); ``__call__(i)`` the exact RGB
+    render. A failed worker pool falls back to the thread path (same pixels)."""
+
+    def __init__(self, sim: Simulation, pool) -> None:
+        self.sim = sim
+        self.pool = pool
+
+    def compressed(self, i: int) -> tuple[str, bytes] | None:
+        if self.pool is not None:
+            from ._parallel import WorkerError
+
+            try:
+                return "jpeg", self.pool.jpeg(i)
+            except WorkerError as e:
+                log.warning("render processes failed, continuing with threads: %s", e)
+                self.pool.close()
+                self.pool = None
+        return None  # write_mcap encodes __call__(i)
+
+    def __call__(self, i: int) -> np.ndarray:
+        return self.sim._load(i)
+
+
+def _write_flight(
+    config: SimConfig | None,
+    path: str | Path,
+    progress: bool = False,
+    workers: str | None = None,
+) -> tuple[Path, Dataset]:
+    """``write_simulated_flight``, also returning the Dataset (its frames render lazily)."""
+    from ..io._mcap import write_mcap
+    from ._parallel import ProcessRenderer, choose_mode
+
+    cfg = config or SimConfig()
+    mode, why = choose_mode(cfg.duration_s, workers)
+    pool = None
+    if mode == "processes":
+        try:  # first, so that the workers start up while the trajectory and scene are built
+            pool = ProcessRenderer(cfg.to_json(), cfg.jpeg_quality)
+        except Exception as e:  # noqa: BLE001  (restricted environments: no processes)
+            why = f"cannot start render processes ({type(e).__name__}: {e})"
+            mode = "threads"
+    log.debug("write_simulated_flight: rendering on 2 %s (%s)", mode, why)
+    sim: Simulation | None = None
+    orig: ImageStream | None = None
     try:
-        return write_mcap(
+        sim = Simulation(cfg)
+        if pool is not None:
+            pool.start(sim.scene, sim.t_frames.shape[0], sim._job)
+        else:
+            camera_rays(sim.camera)
+        ds = sim.dataset()
+        if pool is not None:
+            orig = ds.images["camera"]
+            ds.images["camera"] = ImageStream(
+                orig.t_ns,
+                _PooledFrames(sim, pool),
+                orig.width,
+                orig.height,
+                orig.encoding,
+                orig.topic,
+                orig.frame_id,
+            )
+        out = write_mcap(
             ds,
             path,
             compression="zstd",
             image_format="jpeg",
-            jpeg_quality=sim.cfg.jpeg_quality,
+            jpeg_quality=cfg.jpeg_quality,
             progress=progress,
         )
+        if pool is not None:
+            pool.close()
+        return out, ds
+    except BaseException:
+        if pool is not None:
+            pool.close(terminate=True)  # errors, Ctrl-C: do not render the queued jobs
+        raise
     finally:
-        sim.close()
+        if orig is not None:
+            ds.images["camera"] = orig
+        if sim is not None:
+            sim.close()
+
+
+def write_simulated_flight(
+    config: SimConfig | None = None,
+    path: str | Path = "flight.mcap",
+    progress: bool = False,
+    workers: str | None = None,
+) -> Path:
+    """Render every frame and write the flight to one MCAP (JPEG frames, zstd chunks).
+
+    ``workers``: "processes" (2 spawned render processes), "threads" (2 render threads) or
+    "auto" (processes for flights >= 10 s on >= 2 cores); default ``$JVSLAM_SIM_WORKERS`` or
+    "auto". Both give the same file; processes are ~1.4 x faster on 2 cores (docs/simulator.md).
+    """
+    return _write_flight(config, path, progress, workers)[0]
