@@ -1,4 +1,4 @@
-"""Shared test helpers: finite-difference Jacobians in float64."""
+"""Shared test helpers: finite-difference Jacobians in float64, a small simulator config."""
 
 from __future__ import annotations
 
@@ -34,3 +34,21 @@ def assert_jacobian_matches_fd(
     assert np.all(np.isfinite(J_fwd)) and np.all(np.isfinite(J_rev)), "non-finite Jacobian"
     np.testing.assert_allclose(J_fwd, J_fd, rtol=rtol, atol=atol)
     np.testing.assert_allclose(J_rev, J_fwd, rtol=1e-9, atol=1e-12)
+
+
+def small_sim_config(**kw):
+    """Simulator config with a low-resolution camera (160x120, the default field of view) and a
+    1 km terrain tile: quick renders for tests. ``kw`` overrides any ``SimConfig`` field."""
+    from jvslam.sim import SimConfig
+
+    base = dict(
+        terrain_size_m=1024.0,
+        width=160,
+        height=120,
+        fx=522.4 / 4,
+        fy=521.7 / 4,
+        cx=(323.8 + 0.5) / 4 - 0.5,
+        cy=(236.1 + 0.5) / 4 - 0.5,
+    )
+    base.update(kw)
+    return SimConfig(**base)

@@ -10,6 +10,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+from helpers import small_sim_config
 
 from jvslam.sim import (
     R_BODY_FROM_CAM_FORWARD,
@@ -32,19 +33,7 @@ from jvslam.sim._trajectory import (
 G_NED = np.array([0.0, 0.0, 9.80665])
 
 
-def small(**kw) -> SimConfig:
-    """Low-resolution camera (160x120, same field of view) and a 1 km terrain tile."""
-    base = dict(
-        terrain_size_m=1024.0,
-        width=160,
-        height=120,
-        fx=522.4 / 4,
-        fy=521.7 / 4,
-        cx=(323.8 + 0.5) / 4 - 0.5,
-        cy=(236.1 + 0.5) / 4 - 0.5,
-    )
-    base.update(kw)
-    return SimConfig(**base)
+small = small_sim_config
 
 
 @pytest.fixture(scope="module")

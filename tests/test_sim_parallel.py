@@ -6,11 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import small_sim_config
 
 from jvslam.io._dataset import CameraInfo, Dataset, ImageStream
 from jvslam.io._mcap import read_mcap, write_mcap
 from jvslam.io._ros2 import encode_image
-from jvslam.sim import SimConfig, Simulation, write_simulated_flight
+from jvslam.sim import Simulation, write_simulated_flight
 from jvslam.sim._flight import frame_count
 from jvslam.sim._parallel import (
     ENV_VAR,
@@ -20,20 +21,7 @@ from jvslam.sim._parallel import (
     choose_mode,
 )
 
-
-def small(**kw) -> SimConfig:
-    """Low-resolution camera (160x120, same field of view) and a 1 km terrain tile."""
-    base = dict(
-        terrain_size_m=1024.0,
-        width=160,
-        height=120,
-        fx=522.4 / 4,
-        fy=521.7 / 4,
-        cx=(323.8 + 0.5) / 4 - 0.5,
-        cy=(236.1 + 0.5) / 4 - 0.5,
-    )
-    base.update(kw)
-    return SimConfig(**base)
+small = small_sim_config
 
 
 def test_choose_mode(monkeypatch):

@@ -6,24 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import small_sim_config
 
 import jvslam.sim._scene as sc
-from jvslam.sim import SimConfig, Simulation, render_frame, render_frames, terrain_height
+from jvslam.sim import Simulation, render_frame, render_frames, terrain_height
 
-
-def small(**kw) -> SimConfig:
-    """160x120 camera with the default field of view, 1 km terrain tile (as tests/test_sim.py)."""
-    base = dict(
-        terrain_size_m=1024.0,
-        width=160,
-        height=120,
-        fx=522.4 / 4,
-        fy=521.7 / 4,
-        cx=(323.8 + 0.5) / 4 - 0.5,
-        cy=(236.1 + 0.5) / 4 - 0.5,
-    )
-    base.update(kw)
-    return SimConfig(**base)
+small = small_sim_config
 
 
 @pytest.fixture(scope="module")
