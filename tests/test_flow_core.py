@@ -375,3 +375,77 @@ def test_lm_failed_flag_means_not_converged():
     one, eight = run(1), run(8)
     assert bool(one.failed) and not bool(eight.failed)
     np.testing.assert_allclose(np.asarray(eight.params[:2]), TRUTHS[0][:2], atol=0.05)
+
+
+def test_children_predictions_exact_for_rigid_motion():
+    """For a rigid image motion (rotation about a point + translation) every parent predicts
+    every child exactly, so the four candidates agree with each other and with the truth."""
+    from jvslam.flow._hierarchy import _children_init, window_centers
+
+    hw, a, pivot, shift = (480, 640), math.radians(2.0), np.array([250.0, 300.0]), (3.0, -1.5)
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+    def truth(c: np.ndarray) -> np.ndarray:
+        t = (c - pivot) @ rot.T + pivot + shift - c
+        return np.concatenate([t, np.full((len(c), 1), a)], axis=1)
+
+    cp, cc = window_centers(hw, 4), window_centers(hw, 8)
+    par = jnp.asarray(truth(cp.astype(np.float64)), jnp.float32)
+    cand = np.asarray(_children_init(par, cp, 4, cc, neighbours=True))
+    own = np.asarray(_children_init(par, cp, 4, cc))
+    assert cand.shape == (64, 4, 3) and own.shape == (64, 3)
+    np.testing.assert_allclose(cand[:, 0], own, atol=1e-5)
+    np.testing.assert_allclose(
+        cand, np.repeat(truth(cc.astype(np.float64))[:, None], 4, 1), atol=1e-3
+    )
+
+
+def test_neighbour_candidates_replace_a_wrong_parent_only():
+    """The start is another parent's prediction only when it matches clearly better: a 3 px
+    wrong own prediction is replaced by the right neighbour; a right own prediction is kept
+    against neighbours 3 px off, and against one 0.05 px better (within the noise: margin)."""
+    from jvslam.flow._hierarchy import _pick_start
+
+    truth = np.array([0.6, -0.3, 0.02], np.float32)
+    img0, img1 = textured_pair(params=tuple(truth))
+    img1 = img1 + 0.01 * jax.random.normal(jax.random.PRNGKey(1), img1.shape)
+    tmpl = F.make_template(img0, CENTER, WIN)
+    cfg = F.FlowConfig()
+    bad = truth + np.array([3.0, -2.0, 0.0], np.float32)
+    near = truth + np.array([0.05, 0.0, 0.0], np.float32)
+    pick = jax.jit(lambda c: _pick_start(img1, tmpl, c, cfg))
+    np.testing.assert_allclose(pick(jnp.asarray([bad, bad, truth, bad])), truth)
+    np.testing.assert_allclose(pick(jnp.asarray([truth, bad, bad, bad])), truth)
+    np.testing.assert_allclose(pick(jnp.asarray([near, truth, bad, bad])), near)
+
+
+def test_neighbour_candidates_fix_low_contrast_sky_edge():
+    """Procedural low-contrast pair (20 % contrast, noise sigma 2, a featureless sky band):
+    with the own parent only, coarse windows over the sky mislead whole blocks of children
+    (errors up to ~10 px); with neighbour candidates (default) no window is off by > 1 px.
+    Measured: mean EPE 0.185 -> 0.053 px."""
+    from jvslam.flow import _synthetic as syn
+    from jvslam.flow._flo import sample_dense, sample_valid
+
+    pair = syn.low_contrast(syn.procedural_pair(0), 0.2, 2.0, seed=2)
+    epe = {}
+    for n in (0, F.FlowConfig().neighbour_levels):
+        r = F.hierarchical_flow(pair.img0, pair.img1, F.FlowConfig(neighbour_levels=n))
+        c = np.asarray(r.centers)
+        e = np.linalg.norm(np.asarray(r.flow) - sample_dense(pair.flow, c), axis=1)
+        epe[n] = e[sample_valid(pair.valid, c)]
+    new, old = epe[F.FlowConfig().neighbour_levels], epe[0]
+    assert new.mean() < 0.1 and np.mean(new > 1.0) < 0.005, (new.mean(), np.mean(new > 1))
+    assert old.mean() > 2 * new.mean()
+
+
+def test_config_rejects_bad_neighbour_settings():
+    for kw in (
+        {"neighbour_margin": 0.0},
+        {"neighbour_margin": 1.5},
+        {"neighbour_stride": 0},
+        {"neighbour_levels": -1},
+        {"neighbour_stride": 16},
+    ):
+        with pytest.raises(ValueError, match="neighbour"):
+            F.FlowConfig(**kw)

@@ -70,6 +70,18 @@ class FlowConfig(eqx.Module):
             recovers ~10 px prediction errors (zero-initialised 640x480 simulator pairs:
             EPE 0.35 px vs 5 px with 2 levels), ~0.5 ms more for 64 points than 2 levels.
         point_gn_iters: LM iterations per level in :func:`flow_at_points`, coarsest first.
+        neighbour_levels: on the finest ``neighbour_levels`` window levels each window
+            starts from the best of four predictions, its own parent's and those of the three
+            other parents nearest to it, by the SSD on a subsampled template (a parent that
+            went wrong, e.g. over featureless sky, no longer drags all its children with it).
+            0 = own parent only (the original hierarchy). Default 2: on the benchmark pairs
+            Middlebury 0.473 -> 0.267 px mean EPE and the procedural low-contrast pair 0.185
+            -> 0.053 px, others within +-0.01 px, for ~2 ms more per 640x480 pair.
+        neighbour_stride: the candidates' SSD uses every ``neighbour_stride``-th template
+            pixel in x and y (3: 35 of the 300 px; 2 and 4 gave the same EPE).
+        neighbour_margin: another parent's prediction is taken only if its SSD is below
+            ``neighbour_margin`` times the own parent's (1.0 = plain minimum, which cost the
+            noisy simulator pair 0.148 -> 0.160 px).
     """
 
     window: tuple[int, int] = (20, 15)
@@ -101,6 +113,9 @@ class FlowConfig(eqx.Module):
     min_grad: float = 1e-3
     point_levels: int = 3
     point_gn_iters: tuple[int, ...] = (3, 2, 1)
+    neighbour_levels: int = 2
+    neighbour_stride: int = 3
+    neighbour_margin: float = 0.75
 
     def __check_init__(self) -> None:
         if self.strategy not in STRATEGIES:
@@ -115,6 +130,12 @@ class FlowConfig(eqx.Module):
             raise ValueError("window must be at least 2x2 px")
         if self.point_levels < 1:
             raise ValueError("point_levels must be >= 1")
+        if self.neighbour_levels < 0 or self.neighbour_stride < 1:
+            raise ValueError("neighbour_levels must be >= 0 and neighbour_stride >= 1")
+        if self.neighbour_stride > min(self.window):
+            raise ValueError(f"neighbour_stride must be <= min(window) = {min(self.window)}")
+        if not 0.0 < self.neighbour_margin <= 1.0:
+            raise ValueError(f"neighbour_margin must be in (0, 1], got {self.neighbour_margin}")
 
     @property
     def rot_radius(self) -> float:

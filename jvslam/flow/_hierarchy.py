@@ -30,7 +30,7 @@ from ._inverse_compositional import inverse_compositional
 from ._pyramid import build_pyramid
 from ._quality import MatchQuality, match_quality
 from ._search import SearchResult, descent, gauss_newton, particles
-from ._template import Template, make_template, rotation_2d, template_offsets
+from ._template import Template, make_template, rotation_2d, ssd_of, template_offsets
 
 Array = jax.Array
 
@@ -182,6 +182,8 @@ def _match_level(
         tmpl = make_template(
             img0, c, config.window, config.out_penalty_factor, config.out_penalty_floor, on_pixels
         )
+        if p0.ndim == 2:
+            p0 = _pick_start(img1, tmpl, p0, config)
         res = _search(config, img1, tmpl, p0, key, n_iters, with_zncc)
         q = match_quality(
             res,
@@ -197,24 +199,74 @@ def _match_level(
     return jax.vmap(one)(centers_l, init_l, keys)
 
 
+def _subsample_index(window: tuple[int, int], stride: int) -> np.ndarray:
+    """Indices into a ``window`` template (row-major) of every ``stride``-th pixel in x and y
+    (the grid centred in each stride cell)."""
+    tw, th = window
+    rows, cols = np.meshgrid(np.arange(th), np.arange(tw), indexing="ij")
+    keep = (rows % stride == stride // 2) & (cols % stride == stride // 2)
+    return np.flatnonzero(keep.ravel())
+
+
+def _pick_start(img1: Array, tmpl: Template, cands: Array, config: FlowConfig) -> Array:
+    """The (3,) start among (K, 3) candidate hypotheses (level px, own parent's first).
+
+    Each candidate's SSD is taken on every ``neighbour_stride``-th template pixel (~35 of
+    300 px for the default 3: enough to tell a wrong basin from a right one); another
+    parent's prediction replaces the own parent's only when its SSD is below
+    ``neighbour_margin`` times the own one (within the noise the own parent is the better
+    start: it saw this window's pixels).
+    """
+    sub = _subsample_index(config.window, config.neighbour_stride)
+    coarse = Template(
+        tmpl.center, tmpl.values[sub], tmpl.valid0[sub], tmpl.penalty, tmpl.offsets[sub]
+    )
+    ssd = jax.vmap(lambda p: ssd_of(img1, coarse, p)[0])(cands)
+    ssd = ssd.at[0].multiply(config.neighbour_margin)
+    return cands[jnp.argmin(ssd)]
+
+
 def _on_pixels(centers_l: np.ndarray, window: tuple[int, int]) -> bool:
     """True when ``centers_l + template_offsets(window)`` are all integers (static check)."""
     pts = centers_l.astype(np.float64)[:, None, :] + template_offsets(window)[None]
     return bool(np.all(np.abs(pts - np.round(pts)) < 1e-4))
 
 
+# Parents whose predictions a child compares: its own, then the nearest other parents beside
+# it (x), above/below it (y) and diagonally, as steps towards the child's quadrant.
+_PARENT_STEPS = ((0, 0), (1, 0), (0, 1), (1, 1))
+
+
 def _children_init(
-    params0: Array, centers_parent: np.ndarray, n_parent: int, centers_child: np.ndarray
+    params0: Array,
+    centers_parent: np.ndarray,
+    n_parent: int,
+    centers_child: np.ndarray,
+    neighbours: bool = False,
 ) -> Array:
-    """Children's (tx, ty, alpha) in level-0 px from parents' level-0 params."""
-    par = params0.reshape(n_parent, n_parent, 3)
-    par = jnp.repeat(jnp.repeat(par, 2, axis=0), 2, axis=1).reshape(-1, 3)
-    cp = centers_parent.reshape(n_parent, n_parent, 2)
-    cp = np.repeat(np.repeat(cp, 2, axis=0), 2, axis=1).reshape(-1, 2)
-    o = jnp.asarray(centers_child - cp)
-    rot = jax.vmap(rotation_2d)(par[:, 2])
-    t = par[:, :2] + jnp.einsum("nij,nj->ni", rot, o) - o
-    return jnp.concatenate([t, par[:, 2:3]], axis=1)
+    """Children's initial (tx, ty, alpha) in level-0 px from the parents' level-0 params.
+
+    A parent with motion ``(t, alpha)`` predicts ``t + R(alpha) o - o, alpha`` for a window at
+    offset ``o`` from its centre (exact for a rigid image motion). Returns (n_child, 3) from
+    each child's own parent, or with ``neighbours`` (n_child, 4, 3): the own parent's
+    prediction first, then those of the three other parents nearest to the child (clamped at
+    the border, where they repeat the own parent's).
+    """
+    n_child = 2 * n_parent
+    col, row = np.meshgrid(np.arange(n_child), np.arange(n_child))
+    col, row = col.ravel(), row.ravel()
+    step_c, step_r = 2 * (col % 2) - 1, 2 * (row % 2) - 1  # towards the child's quadrant
+    preds = []
+    for dc, dr in _PARENT_STEPS if neighbours else _PARENT_STEPS[:1]:
+        q_row = np.clip(row // 2 + dr * step_r, 0, n_parent - 1)
+        q_col = np.clip(col // 2 + dc * step_c, 0, n_parent - 1)
+        q = q_row * n_parent + q_col
+        par = params0[q]
+        o = jnp.asarray(centers_child - centers_parent[q])
+        rot = jax.vmap(rotation_2d)(par[:, 2])
+        t = par[:, :2] + jnp.einsum("nij,nj->ni", rot, o) - o
+        preds.append(jnp.concatenate([t, par[:, 2:3]], axis=1))
+    return jnp.stack(preds, axis=1) if neighbours else preds[0]
 
 
 def _result(
@@ -263,7 +315,13 @@ def _hierarchical_flow_pyr(
         scale = float(2**p)
         centers0 = window_centers(hw, n_side)
         if k > 0:
-            params0 = _children_init(params0, prev_centers, n_side // 2, centers0)
+            params0 = _children_init(
+                params0,
+                prev_centers,
+                n_side // 2,
+                centers0,
+                neighbours=k >= n_levels - config.neighbour_levels,
+            )
         init_l = params0 * jnp.array([1.0 / scale, 1.0 / scale, 1.0], jnp.float32)
         key, sub = jax.random.split(key)
         keys = jax.random.split(sub, n_side * n_side)
