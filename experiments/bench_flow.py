@@ -182,6 +182,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--strategies", default=None, help="comma-separated (default: all FlowConfig strategies)"
     )
+    ap.add_argument(
+        "--sim-seeds",
+        default="1,2,3",
+        help="simulator seeds for the held-out pooled comparison, 2 pairs each ('' = skip)",
+    )
     args = ap.parse_args(argv)
     runs = args.runs or (3 if args.quick else 10)
 
@@ -276,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(0)
     h, w = pair.img0.shape[:2]
     pts64 = rng.uniform([40, 40], [w - 40, h - 40], (64, 2)).astype(np.float32)
-    init = np.zeros((64, 3), np.float32)
+    gt64 = sample_dense(pair.flow, pts64)
+    ok64 = sample_valid(pair.valid, pts64)
     build = jax.jit(
         lambda a, b: (
             build_pyramid(a, cfg.n_levels),
@@ -284,26 +290,40 @@ def main(argv: list[str] | None = None) -> int:
         )
     )
     pyr0, pyr1 = jax.block_until_ready(build(pair.img0, pair.img1))
-    t0 = time.perf_counter()
-    jax.block_until_ready(flow_at_points(pyr0, pyr1, pts64, init, cfg).flow)
-    pts_compile = (time.perf_counter() - t0) * 1e3
-    ts_pts, rp = _time(
-        lambda: jax.block_until_ready(flow_at_points(pyr0, pyr1, pts64, init, cfg).flow),
-        max(runs, 10) * 3,
-    )
     ts_pyr, _ = _time(lambda: jax.block_until_ready(build(pair.img0, pair.img1)), runs)
-    gt64 = sample_dense(pair.flow, pts64)
-    ok64 = sample_valid(pair.valid, pts64)
-    epe64 = float(np.linalg.norm(np.asarray(rp, np.float64) - gt64, axis=1)[ok64].mean())
-    pts_row = {
-        "ms_min": float(np.min(ts_pts)),
-        "ms_med": float(np.median(ts_pts)),
-        "ms_max": float(np.max(ts_pts)),
-        "compile_ms": pts_compile - float(np.median(ts_pts)),
-        "pyramids_ms_med": float(np.median(ts_pyr)),
-        "epe": epe64,
-        "pair": pair.name,
+    pts_rows = []
+    inits = {
+        "zero (flow up to ~10 px)": np.zeros((64, 3), np.float32),
+        "prediction: truth + U(-2, 2) px": np.concatenate(
+            [gt64 + rng.uniform(-2.0, 2.0, gt64.shape), np.zeros((64, 1))], axis=1
+        ).astype(np.float32),
     }
+    for init_name, init in inits.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(flow_at_points(pyr0, pyr1, pts64, init, cfg).flow)
+        pts_compile = (time.perf_counter() - t0) * 1e3
+        ts_pts, rp = _time(
+            lambda init=init: jax.block_until_ready(
+                flow_at_points(pyr0, pyr1, pts64, init, cfg).flow
+            ),
+            max(runs, 10) * 3,
+        )
+        err64 = np.linalg.norm(np.asarray(rp, np.float64) - gt64, axis=1)[ok64]
+        pts_rows.append(
+            {
+                "init": init_name,
+                "ms_min": float(np.min(ts_pts)),
+                "ms_med": float(np.median(ts_pts)),
+                "ms_max": float(np.max(ts_pts)),
+                "compile_ms": max(pts_compile - float(np.median(ts_pts)), 0.0),
+                "pyramids_ms_med": float(np.median(ts_pyr)),
+                "epe": float(err64.mean()),
+                "pair": pair.name,
+            }
+        )
+    pts_row = pts_rows[-1]
+
+    held = held_out_simulator([int(x) for x in args.sim_seeds.split(",") if x.strip()], cvm, log)
 
     # Quality measures: ROC AUC of (1 - measure) for EPE > 1 px, pooled over pairs, per strategy.
     auc_rows = []
@@ -325,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
                 }
             )
 
-    targets = evaluate_targets(results, pts_row, strategies)
+    targets = evaluate_targets(results, pts_row, strategies, held)
     if args.json or args.json_out:
         doc = {
             "device": "cpu" if jax.default_backend() == "cpu" else jax.default_backend(),
@@ -349,7 +369,8 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 for r in results
             ],
-            "flow_at_points_64": pts_row,
+            "flow_at_points_64": pts_rows,
+            "held_out_simulator": held,
             "quality_auc": auc_rows,
             "targets": targets,
         }
@@ -360,8 +381,55 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(doc, sys.stdout, indent=2, allow_nan=False)
             print()
             return 0
-    print_tables(results, pts_row, auc_rows, targets, notes, runs)
+    print_tables(results, pts_rows, auc_rows, targets, notes, runs, held)
     return 0
+
+
+def held_out_simulator(seeds: list[int], cvm: dict, log: Callable) -> dict:
+    """``jvslam gauss_newton`` (defaults) and the OpenCV methods on simulator pairs other than
+    the benchmark's (2 consecutive pairs per seed, normal and low contrast), EPE pooled over
+    the pairs and per pair: one pair decides little (windows near the horizon dominate)."""
+    if not seeds:
+        return {}
+    import jax
+
+    from jvslam.flow import FlowConfig, hierarchical_flow
+    from jvslam.flow import _synthetic as syn
+    from jvslam.flow._flo import sample_dense, sample_valid
+
+    errs: dict[str, dict[str, list[np.ndarray]]] = {}
+    for seed in seeds:
+        pairs, why = syn.simulator_pairs(n_pairs=2, seed=seed)
+        if not pairs:
+            return {"skipped": why}
+        for pair in pairs:
+            res = hierarchical_flow(pair.img0, pair.img1, FlowConfig())
+            jax.block_until_ready(res.flow)
+            c = np.asarray(res.centers, np.float64)
+            gt = sample_dense(pair.flow, c)
+            ok = sample_valid(pair.valid, c)
+            flows = {"jvslam gauss_newton": np.asarray(res.flow, np.float64)}
+            for name, fn in cvm.items():
+                flows[name] = np.asarray(fn(pair.img0, pair.img1, c.astype(np.float32)))
+            for name, f in flows.items():
+                e = np.linalg.norm(f - gt, axis=1)[ok]
+                errs.setdefault(pair.name, {}).setdefault(name, []).append(e)
+            log(
+                f"  held-out simulator seed {seed} {pair.name}: jvslam EPE "
+                f"{errs[pair.name]['jvslam gauss_newton'][-1].mean():.3f}"
+            )
+    pooled = {
+        kind: {
+            name: {
+                "epe_mean": float(np.concatenate(es).mean()),
+                "frac_epe_gt1": float((np.concatenate(es) > 1).mean()),
+                "per_pair": [float(e.mean()) for e in es],
+            }
+            for name, es in by.items()
+        }
+        for kind, by in errs.items()
+    }
+    return {"seeds": seeds, "pairs_per_kind": 2 * len(seeds), "pooled": pooled}
 
 
 def _finite(x: object) -> object:
@@ -378,7 +446,7 @@ def _finite(x: object) -> object:
 
 
 def evaluate_targets(
-    results: list[MethodResult], pts_row: dict, strategies: list[str]
+    results: list[MethodResult], pts_row: dict, strategies: list[str], held: dict | None = None
 ) -> list[dict]:
     """The stated targets, each met / missed with the numbers behind it."""
     out = []
@@ -425,11 +493,26 @@ def evaluate_targets(
                     "detail": f"{m:.1f} ms: {C_ORIGINAL_MS[0] / m:.1f}-{C_ORIGINAL_MS[1] / m:.1f}x",
                 }
             )
+    for kind, rows in (held or {}).get("pooled", {}).items():
+        if "lowc" not in kind:
+            continue
+        j = rows["jvslam gauss_newton"]["epe_mean"]
+        cvs = {k: v["epe_mean"] for k, v in rows.items() if k.startswith("cv2")}
+        worst = max(j / v for v in cvs.values())
+        out.append(
+            {
+                "target": f"jvslam gauss_newton on held-out {kind} (pooled): EPE <= 0.5 px "
+                "and <= 0.75x every OpenCV EPE",
+                "met": bool(j <= 0.5 and worst <= 0.75),
+                "detail": f"EPE {j:.3f}; highest ratio to an OpenCV method {worst:.2f}",
+            }
+        )
     out.append(
         {
             "target": "64 points flow_at_points < 2 ms",
             "met": bool(pts_row["ms_med"] < 2.0),
-            "detail": f"median {pts_row['ms_med']:.2f} ms (min {pts_row['ms_min']:.2f})",
+            "detail": f"init {pts_row['init']}: median {pts_row['ms_med']:.2f} ms "
+            f"(min {pts_row['ms_min']:.2f})",
         }
     )
     return out
@@ -437,11 +520,12 @@ def evaluate_targets(
 
 def print_tables(
     results: list[MethodResult],
-    pts_row: dict,
+    pts_rows: list[dict],
     auc_rows: list[dict],
     targets: list[dict],
     notes: list[str],
     runs: int,
+    held: dict | None = None,
 ) -> None:
     import platform
 
@@ -471,13 +555,30 @@ def print_tables(
             )
         print()
     print("### flow_at_points, 64 points (pyramids prebuilt)\n")
-    print("| ms min | ms median | ms max | compile ms | 2 pyramids ms | EPE | pair |")
-    print("|---|---|---|---|---|---|---|")
     print(
-        f"| {pts_row['ms_min']:.2f} | {pts_row['ms_med']:.2f} | {pts_row['ms_max']:.2f} | "
-        f"{pts_row['compile_ms']:.0f} | {pts_row['pyramids_ms_med']:.2f} | {pts_row['epe']:.3f} | "
-        f"{pts_row['pair']} |\n"
+        "| initial hypotheses | ms min | ms median | ms max | compile ms | 2 pyramids ms | EPE | pair |"
     )
+    print("|---|---|---|---|---|---|---|---|")
+    for r in pts_rows:
+        print(
+            f"| {r['init']} | {r['ms_min']:.2f} | {r['ms_med']:.2f} | {r['ms_max']:.2f} | "
+            f"{r['compile_ms']:.0f} | {r['pyramids_ms_med']:.2f} | {r['epe']:.3f} | {r['pair']} |"
+        )
+    print()
+    if held and "pooled" in held:
+        n = held["pairs_per_kind"]
+        print(f"### Held-out simulator pairs (seeds {held['seeds']}, {n} pairs per kind)\n")
+        print("| pairs | method | mean EPE pooled (px) | EPE > 1 px | mean EPE per pair |")
+        print("|---|---|---|---|---|")
+        for kind, rows in held["pooled"].items():
+            for name, r in rows.items():
+                per = " ".join(f"{x:.3f}" for x in r["per_pair"])
+                print(
+                    f"| {kind} | {name} | {r['epe_mean']:.3f} | {r['frac_epe_gt1']:.3f} | {per} |"
+                )
+        print()
+    elif held:
+        print(f"Held-out simulator pairs skipped: {held.get('skipped')}\n")
     if auc_rows:
         print("### Quality measures: ROC AUC for predicting large errors (pooled over pairs)\n")
         print(

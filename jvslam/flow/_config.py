@@ -26,7 +26,11 @@ class FlowConfig(eqx.Module):
             the most accurate), ``"descent"`` (the original finite-difference gradient descent)
             or ``"particles"`` (random hypotheses with shrinking spread).
         gn_iters: Levenberg-Marquardt iterations per window at each window level, coarsest
-            first (length ``n_levels``; the last value is reused if shorter).
+            first (length ``n_levels``; the last value is reused if shorter). Default
+            ``(6, 6, 5, 4, 2, 1)``: with the neighbour candidates, 2 instead of 3 at the
+            second-finest level gives the same EPE on the benchmark and 6 held-out simulator
+            pairs (within 0.006 px) for ~1-3 ms less per 640x480 pair; 1 there is better on
+            the simulator (pooled 0.118 vs 0.122 px) but worse on Middlebury (0.34 vs 0.28).
         gn_variant: ``"inverse_compositional"`` (default: the Jacobian comes from the template
             once per window, each iteration only samples frame 1; ~2-3x cheaper) or
             ``"forward_additive"`` (Jacobian of frame 1 at the current warp each iteration).
@@ -87,7 +91,7 @@ class FlowConfig(eqx.Module):
     window: tuple[int, int] = (20, 15)
     n_levels: int = 6
     strategy: str = "gauss_newton"
-    gn_iters: tuple[int, ...] = (6, 6, 5, 4, 3, 1)
+    gn_iters: tuple[int, ...] = (6, 6, 5, 4, 2, 1)
     gn_final_step: bool = True
     gn_variant: str = "inverse_compositional"
     jacobian: str = "analytic"
