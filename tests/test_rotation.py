@@ -274,3 +274,27 @@ def test_float32_follows_dtype_and_vmap_jit():
     e = jax.vmap(quat_to_euler)(qs)
     assert e.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(e), np.asarray(quat_to_euler(qs)), atol=1e-6)
+
+
+def test_numpy_quaternion_helpers_match_the_models():
+    """The numpy helpers of the imperative edges (simulator, ROS 2 conversions) agree with the
+    jit-compiled models (float64, conftest), including rotations near 180 deg and ~0."""
+    from jvslam import _quaternion_np as Q
+
+    rng = np.random.default_rng(3)
+    q1 = rng.normal(size=(200, 4))
+    q1 /= np.linalg.norm(q1, axis=1, keepdims=True)
+    q2 = Q.quat_canonical_np(rng.normal(size=(200, 4)))
+    axis = rng.normal(size=(200, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    angle = np.concatenate([rng.uniform(0, 3.1, 150), np.full(25, 3.14159), np.full(25, 1e-9)])
+    phi = axis * angle[:, None]
+    np.testing.assert_allclose(Q.quat_multiply_np(q1, q2), M.quat_multiply(q1, q2), atol=1e-12)
+    np.testing.assert_allclose(Q.quat_to_rotmat_np(q1), M.quat_to_rotmat(q1), atol=1e-12)
+    r = Q.quat_to_rotmat_np(q1)
+    back = Q.quat_from_rotmat_np(r)
+    np.testing.assert_allclose(Q.quat_to_rotmat_np(back), r, atol=1e-12)
+    assert np.all(back[:, 0] >= 0) and np.allclose(np.linalg.norm(back, axis=1), 1.0)
+    np.testing.assert_allclose(Q.quat_exp_np(phi), M.quat_exp(jnp.asarray(phi)), atol=1e-12)
+    np.testing.assert_allclose(Q.quat_log_np(Q.quat_exp_np(phi)), phi, atol=1e-9)
+    assert np.all(Q.quat_canonical_np(-q1)[:, 0] >= 0)

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from .._quaternion_np import quat_canonical_np, quat_multiply_np
 from ._dataset import CameraInfo, DatasetError
 
 __all__ = [
@@ -75,32 +76,11 @@ def cov_enu_to_ned(c: np.ndarray) -> np.ndarray:
 cov_ned_to_enu = cov_enu_to_ned
 
 
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (..., 4) w-first quaternions."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
-
-
-def _canon(q: np.ndarray) -> np.ndarray:
-    """Normalise and pick the sign with w >= 0 (q and -q are the same rotation)."""
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    q = q / np.where(n > 0, n, 1.0)
-    return np.where(q[..., :1] < 0, -q, q)
-
-
 def q_ned_frd_from_enu_flu(q_enu_from_flu_wxyz: np.ndarray) -> np.ndarray:
     """(..., 4) q_enu_from_flu (w, x, y, z) -> q_ned_from_frd (w, x, y, z), normalised, w >= 0."""
     q = np.asarray(q_enu_from_flu_wxyz, dtype=np.float64)
-    return _canon(_qmul(_qmul(np.broadcast_to(_QM, q.shape), q), np.broadcast_to(_QB, q.shape)))
+    qm, qb = np.broadcast_to(_QM, q.shape), np.broadcast_to(_QB, q.shape)
+    return quat_canonical_np(quat_multiply_np(quat_multiply_np(qm, q), qb))
 
 
 q_enu_flu_from_ned_frd = q_ned_frd_from_enu_flu  # qM and qB are their own inverses (up to sign)

@@ -25,6 +25,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._quaternion_np import (  # noqa: F401 - re-exported for the simulator modules
+    quat_exp_np,
+    quat_from_rotmat_np,
+    quat_log_np,
+    quat_multiply_np,
+    quat_to_rotmat_np,
+)
 from ._config import SimConfig
 
 __all__ = ["Trajectory", "make_trajectory", "GRAVITY"]
@@ -237,111 +244,6 @@ def _fd4(fn, t, h):
     return (fn(t - 2 * h) - 8.0 * fn(t - h) + 8.0 * fn(t + h) - fn(t + 2 * h)) / (12.0 * h)
 
 
-def _quat_from_rotmat_np(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 4) w >= 0, Shepperd's method (numpy float64)."""
-    R = np.asarray(R, dtype=np.float64)
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    tr = m00 + m11 + m22
-    k = np.argmax(np.stack([tr, m00, m11, m22], -1), -1)
-    q = np.empty(R.shape[:-2] + (4,))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = 2.0 * np.sqrt(np.maximum(1.0 + tr, 1e-300))
-        c0 = np.stack(
-            [
-                0.25 * s,
-                (R[..., 2, 1] - R[..., 1, 2]) / s,
-                (R[..., 0, 2] - R[..., 2, 0]) / s,
-                (R[..., 1, 0] - R[..., 0, 1]) / s,
-            ],
-            -1,
-        )
-        s = 2.0 * np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-300))
-        c1 = np.stack(
-            [
-                (R[..., 2, 1] - R[..., 1, 2]) / s,
-                0.25 * s,
-                (R[..., 0, 1] + R[..., 1, 0]) / s,
-                (R[..., 0, 2] + R[..., 2, 0]) / s,
-            ],
-            -1,
-        )
-        s = 2.0 * np.sqrt(np.maximum(1.0 - m00 + m11 - m22, 1e-300))
-        c2 = np.stack(
-            [
-                (R[..., 0, 2] - R[..., 2, 0]) / s,
-                (R[..., 0, 1] + R[..., 1, 0]) / s,
-                0.25 * s,
-                (R[..., 1, 2] + R[..., 2, 1]) / s,
-            ],
-            -1,
-        )
-        s = 2.0 * np.sqrt(np.maximum(1.0 - m00 - m11 + m22, 1e-300))
-        c3 = np.stack(
-            [
-                (R[..., 1, 0] - R[..., 0, 1]) / s,
-                (R[..., 0, 2] + R[..., 2, 0]) / s,
-                (R[..., 1, 2] + R[..., 2, 1]) / s,
-                0.25 * s,
-            ],
-            -1,
-        )
-    for i, c in enumerate((c0, c1, c2, c3)):
-        q[k == i] = c[k == i]
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., :1] < 0.0, -q, q)
-
-
-def quat_to_rotmat_np(q: np.ndarray) -> np.ndarray:
-    """(..., 4) Hamilton [w, x, y, z] -> (..., 3, 3) (numpy)."""
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        axis=-2,
-    )
-
-
-def quat_from_rotmat_np(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 4), w >= 0 (numpy float64)."""
-    return _quat_from_rotmat_np(R)
-
-
-def quat_multiply_np(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
-    w1, x1, y1, z1 = np.moveaxis(q1, -1, 0)
-    w2, x2, y2, z2 = np.moveaxis(q2, -1, 0)
-    return np.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ],
-        -1,
-    )
-
-
-def quat_exp_np(phi: np.ndarray) -> np.ndarray:
-    """Rotation vector (..., 3) -> unit quaternion (..., 4)."""
-    th = np.linalg.norm(phi, axis=-1, keepdims=True)
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    k = np.where(small, 0.5 - th**2 / 48.0, np.sin(0.5 * ths) / ths)
-    return np.concatenate([np.cos(0.5 * th), k * phi], -1)
-
-
-def quat_log_np(q: np.ndarray) -> np.ndarray:
-    q = np.where(q[..., :1] < 0.0, -q, q)
-    v = q[..., 1:]
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    small = n < 1e-12
-    ns = np.where(small, 1.0, n)
-    scale = np.where(small, 2.0 / q[..., :1], 2.0 * np.arctan2(ns, q[..., :1]) / ns)
-    return scale * v
-
-
 def euler_zyx_to_rotmat_np(rpy: np.ndarray) -> np.ndarray:
     """[roll, pitch, yaw] (rad) -> Rz(yaw) Ry(pitch) Rx(roll) (numpy)."""
     r, p, y = rpy
@@ -447,6 +349,6 @@ def make_trajectory(cfg: SimConfig) -> Trajectory:
     p[1:] = np.cumsum(steps[:-1], axis=0)
     p[:, 2] -= _BODY_HEIGHT_ON_GROUND_M
     # re-orthonormalise (R is orthonormal to rounding already) and convert
-    q = _quat_from_rotmat_np(R)
+    q = quat_from_rotmat_np(R)
     f = np.einsum("nji,nj->ni", quat_to_rotmat_np(q), a - np.array([0.0, 0.0, GRAVITY]))
     return Trajectory(t, p, v, a, q, omega, f)
