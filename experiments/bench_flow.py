@@ -193,7 +193,13 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
     import jax
 
-    from jvslam.flow import FlowConfig, build_pyramid, flow_at_points, hierarchical_flow
+    from jvslam.flow import (
+        FlowConfig,
+        build_pyramid,
+        combined_quality,
+        flow_at_points,
+        hierarchical_flow,
+    )
     from jvslam.flow._flo import sample_dense, sample_valid
 
     log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
@@ -243,17 +249,25 @@ def main(argv: list[str] | None = None) -> int:
                 },
             )
             results.append(mr)
-            for name, attr in (("quality (Hessian)", "quality"), ("Q2", "q2"), ("ZNCC", "zncc")):
-                if hasattr(res, attr):
-                    quality_rows.append(
-                        {
-                            "strategy": strat,
-                            "pair": pair.name,
-                            "measure": name,
-                            "score": np.asarray(getattr(res, attr))[ok],
-                            "err": err[ok],
-                        }
-                    )
+            measures = {
+                "quality (Hessian)": res.quality,
+                "Q2": res.q2,
+                "ZNCC": res.zncc,
+                "median test (neighbours)": -res.median_residual,
+                "combined (Hessian, median test)": combined_quality(
+                    res.quality, res.median_residual
+                ),
+            }
+            for name, score in measures.items():
+                quality_rows.append(
+                    {
+                        "strategy": strat,
+                        "pair": pair.name,
+                        "measure": name,
+                        "score": np.asarray(score)[ok],
+                        "err": err[ok],
+                    }
+                )
             log(
                 f"  {mr.name:28s} EPE {mr.epe_mean:6.3f}  >1px {mr.frac_gt1:6.3f}  "
                 f"{mr.t_med:7.2f} ms  (compile {mr.compile_ms or 0:.0f} ms)"
@@ -328,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     # Quality measures: ROC AUC of (1 - measure) for EPE > 1 px, pooled over pairs, per strategy.
     auc_rows = []
     for strat in strategies:
-        for meas in ("quality (Hessian)", "Q2", "ZNCC"):
+        for meas in dict.fromkeys(r["measure"] for r in quality_rows):
             rows = [r for r in quality_rows if r["strategy"] == strat and r["measure"] == meas]
             if not rows:
                 continue

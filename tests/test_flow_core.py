@@ -449,3 +449,29 @@ def test_config_rejects_bad_neighbour_settings():
     ):
         with pytest.raises(ValueError, match="neighbour"):
             F.FlowConfig(**kw)
+
+
+def test_median_test_flags_an_outlier_only():
+    """Normalised median test on a 16x16 grid: an affine flow field is consistent everywhere,
+    border and corners included (r ~ 0); one window moved by 2 px is an outlier (r > 2) and its neighbours are not;
+    unusable windows are ignored as neighbours; no NaN, even with no usable neighbour."""
+    from jvslam.flow._hierarchy import window_centers
+
+    c = window_centers((480, 640), 16).astype(np.float64)
+    flow = np.stack([0.01 * c[:, 0] + 0.003 * c[:, 1] + 2.0, -0.004 * c[:, 0] + 1.0], 1)
+    r = np.asarray(F.median_test(jnp.asarray(flow), (16, 16)))
+    assert r.shape == (256,) and np.all(np.isfinite(r)) and r.max() < 0.1
+    bad = flow.copy()
+    k = 5 * 16 + 7
+    bad[k] += (1.2, -1.6)
+    r = np.asarray(F.median_test(jnp.asarray(bad), (16, 16)))
+    nbrs = [k + d for d in (-17, -16, -15, -1, 1, 15, 16, 17)]
+    assert r[k] > 2.0 and np.all(r[nbrs] < 2.0), (r[k], r[nbrs])
+    usable = np.ones(256, bool)
+    usable[k] = False  # the outlier no longer disturbs its neighbours at all
+    r2 = np.asarray(F.median_test(jnp.asarray(bad), (16, 16), jnp.asarray(usable)))
+    assert r2[k] > 2.0 and r2[nbrs].max() < 1.0
+    r0 = np.asarray(F.median_test(jnp.asarray(bad), (16, 16), jnp.zeros(256, bool)))
+    assert np.all(r0 == 0.0)
+    q = F.combined_quality(jnp.full(256, 0.8), jnp.asarray(r))
+    np.testing.assert_allclose(np.asarray(q)[k], 0.8 / (1 + (r[k] / 2) ** 2), rtol=1e-6)

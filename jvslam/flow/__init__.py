@@ -39,7 +39,9 @@ from ._pyramid import pyr_down as pyr_down
 from ._pyramid import pyramid_shapes as pyramid_shapes
 from ._pyramid import to_float_image as to_float_image
 from ._quality import MatchQuality as MatchQuality
+from ._quality import combined_quality as combined_quality
 from ._quality import match_quality as match_quality
+from ._quality import median_test as median_test
 from ._sampling import bilinear_sample as bilinear_sample
 from ._search import SearchResult as SearchResult
 from ._search import descent as descent

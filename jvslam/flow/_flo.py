@@ -195,6 +195,7 @@ _NPZ_FIELDS = (
     "quality",
     "q2",
     "zncc",
+    "median_residual",
     "cov",
     "failed",
     "determinable",

@@ -28,7 +28,7 @@ import numpy as np
 from ._config import FlowConfig
 from ._inverse_compositional import inverse_compositional
 from ._pyramid import build_pyramid
-from ._quality import MatchQuality, match_quality
+from ._quality import MatchQuality, match_quality, median_test
 from ._search import SearchResult, descent, gauss_newton, particles
 from ._template import Template, make_template, rotation_2d, ssd_of, template_offsets
 
@@ -62,6 +62,8 @@ class FlowResult(eqx.Module):
         quality: (N,) in [0, 1] from the flow covariance (see :mod:`._quality`).
         q2: (N,) the original heuristic Q2 (0 where the strategy has no path).
         zncc: (N,) ZNCC at the optimum.
+        median_residual: (N,) normalised median test of the window against its 8 neighbours
+            (:func:`~._quality.median_test`; > 2 = outlier; 0 for :func:`flow_at_points`).
         cov: (N, 2, 2) flow covariance, level-0 px^2.
         n_steps: (N,) int32 iterations used at the last level.
         failed: (N,) bool, the search did not converge.
@@ -79,6 +81,7 @@ class FlowResult(eqx.Module):
     quality: Array
     q2: Array
     zncc: Array
+    median_residual: Array
     cov: Array
     n_steps: Array
     failed: Array
@@ -276,7 +279,10 @@ def _result(
     scale: float,
     levels: tuple,
     grid_shape: tuple[int, int],
+    median_residual: Array | None = None,
 ) -> FlowResult:
+    if median_residual is None:
+        median_residual = jnp.zeros_like(q.quality)
     return FlowResult(
         centers=centers0,
         flow=res.params[:, :2] * scale,
@@ -286,6 +292,7 @@ def _result(
         quality=q.quality,
         q2=res.q2,
         zncc=q.zncc,
+        median_residual=median_residual,
         cov=q.cov,
         n_steps=res.n_steps,
         failed=res.failed,
@@ -342,7 +349,9 @@ def _hierarchical_flow_pyr(
             LevelResult(jnp.asarray(centers0), params0[:, :2], params0[:, 2], res.ssd, q.quality)
         )
         prev_centers = centers0
-    return _result(jnp.asarray(centers0), res, q, 1.0, tuple(levels), (n_side, n_side))
+    flow = res.params[:, :2]
+    r = median_test(flow, (n_side, n_side), q.determinable)
+    return _result(jnp.asarray(centers0), res, q, 1.0, tuple(levels), (n_side, n_side), r)
 
 
 @eqx.filter_jit

@@ -14,6 +14,13 @@ direction of ``S`` has an RMS image gradient of at least ``min_grad`` per pixel;
 
 The original heuristic Q2 (change of gradient length over the summed change of normalised
 gradient direction along the path) is computed by the searches (:mod:`._search`).
+
+Consistency with the neighbours (:func:`median_test`): the normalised median test of particle
+image velocimetry (Westerweel & Scarano, Exp. Fluids 39, 2005), ``r = |u - u_med| / (r_med +
+eps)`` with ``u_med`` the median flow of the (up to) 8 neighbouring windows and ``r_med`` the
+median of their own distances to it; ``r > 2`` is the usual outlier threshold. It sees what
+the Hessian cannot: a window that is confidently matched to the wrong place.
+``combined_quality = quality / (1 + (r / 2)^2)`` uses both.
 """
 
 from __future__ import annotations
@@ -92,3 +99,49 @@ def match_quality(
     _, cmax = sym2_eigvals(cov)
     quality = jnp.where(det, 1.0 / (1.0 + safe_sqrt(cmax) / quality_scale), 0.0)
     return MatchQuality(quality.astype(jnp.float32), cov.astype(jnp.float32), ev.zncc, det, n_valid)
+
+
+def median_test(
+    flow: Array, grid_shape: tuple[int, int], usable: Array | None = None, eps: float = 0.1
+) -> Array:
+    """Normalised median residual of every window of a grid (Westerweel & Scarano 2005).
+
+    Args:
+        flow: (N, 2) flow of a row-major ``grid_shape`` window grid, level-0 px.
+        grid_shape: (rows, cols), static.
+        usable: (N,) bool, windows whose flow may serve as a neighbour (e.g. ``determinable``);
+            default all.
+        eps: px, the noise floor of the residuals (0.1 px: the sub-pixel accuracy of a good
+            match; keeps ``r`` finite in a uniform field).
+
+    Returns:
+        (N,) ``r >= 0``: ``|u - median(neighbours)| / (median_k |u_k - median| + eps)`` with the
+        component-wise median over the usable ones of the 8 surrounding windows (continued
+        across the grid border by point reflection); 0 where no neighbour is usable.
+    """
+    n_r, n_c = grid_shape
+    f = jnp.asarray(flow).reshape(n_r, n_c, 2)
+    ok = jnp.ones((n_r, n_c), bool) if usable is None else jnp.asarray(usable).reshape(n_r, n_c)
+    fn = jnp.where(ok[..., None], f, jnp.nan)
+    # Beyond the border the field is continued by point reflection (2 f_edge - f_inner), exact
+    # for an affine field: with only the real neighbours, border windows of a rotating image
+    # read as outliers (r ~ 2.3 at the corners; pooled AUC 0.91 instead of 0.925).
+    pad = jnp.pad(fn, ((1, 1), (1, 1), (0, 0)), mode="reflect", reflect_type="odd")
+    nb = jnp.stack(
+        [pad[i : i + n_r, j : j + n_c] for i in range(3) for j in range(3) if (i, j) != (1, 1)],
+        axis=2,
+    )  # (rows, cols, 8, 2)
+    has = jnp.any(jnp.isfinite(nb[..., 0]), axis=2)
+    med = jnp.nanmedian(nb, axis=2)
+    med = jnp.where(has[..., None], med, f)
+    spread = jnp.nanmedian(jnp.linalg.norm(nb - med[:, :, None], axis=-1), axis=2)
+    spread = jnp.where(has, spread, 0.0)
+    r = jnp.linalg.norm(f - med, axis=-1) / (spread + eps)
+    return jnp.where(has, r, 0.0).reshape(-1).astype(jnp.float32)
+
+
+def combined_quality(quality: Array, median_residual: Array) -> Array:
+    """``quality / (1 + (r / 2)^2)``: the Hessian quality, halved at the outlier threshold
+    ``r = 2`` of :func:`median_test` (pooled ROC AUC for EPE > 1 px on the benchmark pairs
+    0.945 vs 0.89 for ``quality`` alone, ``experiments/bench_flow.py``)."""
+    return quality / (1.0 + jnp.square(median_residual / 2.0))
