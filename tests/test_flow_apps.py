@@ -441,6 +441,7 @@ def test_cli_flow_json_out_and_plots(tmp_path, capsys):
     assert s["n_windows"] == 16 and s["size"] == [160, 120]
     assert s["run_ms"] > 0 and s["compile_ms"] >= 0
     assert 0.0 <= s["mean_quality"] <= 1.0
+    assert 0 <= s["n_median_test_outliers"] <= 2  # a rigid warp: consistent windows
     assert s["epe"]["mean"] < 0.5  # exact GT of a 1.5 deg + (3.2, -1.7) px warp
     dense, valid = read_flo(out)
     assert dense.shape == (120, 160, 2) and valid.all()
@@ -453,6 +454,7 @@ def test_cli_flow_json_out_and_plots(tmp_path, capsys):
     capsys.readouterr()
     z = load_flow_npz(tmp_path / "o.npz")
     assert z["flow"].shape == (16, 2) and z["centers"].shape == (16, 2)
+    assert z["median_residual"].shape == (16,) and np.all(np.isfinite(z["median_residual"]))
     assert np.all(sample_valid(np.ones((120, 160), bool), z["centers"]))
 
 

@@ -135,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
         "n_failed": int(failed.sum()),
         "n_determinable": int(np.asarray(res.determinable, bool).sum()),
         "mean_quality": float(quality.mean()),
+        "n_median_test_outliers": int((np.asarray(res.median_residual) > 2.0).sum()),
         "mean_flow_px": [float(v) for v in flow.mean(0)],
         "compile_ms": max(t_first - t_run, 0.0),
         "first_call_ms": t_first,
@@ -171,8 +172,9 @@ def run(args: argparse.Namespace) -> int:
         _common.emit_json(summary)
     else:
         print(
-            f"{summary['n_windows']} windows, {summary['n_failed']} failed, mean quality "
-            f"{summary['mean_quality']:.3f}, run {t_run:.1f} ms "
+            f"{summary['n_windows']} windows, {summary['n_failed']} failed, "
+            f"{summary['n_median_test_outliers']} inconsistent with their neighbours, mean "
+            f"quality {summary['mean_quality']:.3f}, run {t_run:.1f} ms "
             f"(compile {summary['compile_ms']:.0f} ms)"
         )
         if "epe" in summary and summary["epe"]["mean"] is not None:
