@@ -197,6 +197,7 @@ def _plots(out_dir: Path, img0, img1, res, cfg) -> list[Path]:  # noqa: ANN001
     from jvslam.flow._depth import relative_depth
     from jvslam.flow._flo import grid_shape
     from jvslam.flow._plots import plot_depth, plot_error_surface, plot_flow_field
+    from jvslam.flow._quality import combined_quality
 
     out_dir.mkdir(parents=True, exist_ok=True)
     centers = np.asarray(res.centers)
@@ -207,8 +208,9 @@ def _plots(out_dir: Path, img0, img1, res, cfg) -> list[Path]:  # noqa: ANN001
             img0,
             centers,
             np.asarray(res.flow),
-            np.asarray(res.quality),
+            np.asarray(combined_quality(res.quality, res.median_residual)),
             failed,
+            title="flow x3, colour: combined quality (Hessian and median test)",
         )
     ]
     rel, ok = relative_depth(jnp.asarray(res.flow), jnp.asarray(~failed))
