@@ -78,6 +78,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--budget", type=float, default=120.0, help="run-time budget, s (default 120)")
     ap.add_argument("--max-steps", type=int, default=50, help="descent max_steps (default 50)")
+    ap.add_argument(
+        "--neighbour-levels",
+        type=int,
+        default=None,
+        help="FlowConfig.neighbour_levels (default: FlowConfig's; 0 = own parent only)",
+    )
     ap.add_argument("--out-dir", type=Path, default=Path("out/flow_convergence"))
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -89,8 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     from jvslam.flow._plots import plot_histograms
 
     log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
+    extra = {} if args.neighbour_levels is None else {"neighbour_levels": args.neighbour_levels}
     cfgs = {
-        k: FlowConfig(strategy="descent", stop_step=v, max_steps=args.max_steps)
+        k: FlowConfig(strategy="descent", stop_step=v, max_steps=args.max_steps, **extra)
         for k, v in THRESHOLDS.items()
     }
     # Compile every configuration once on a throw-away pair (compile time is reported apart).

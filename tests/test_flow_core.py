@@ -281,11 +281,12 @@ def test_black_frames_no_nan_not_determinable():
     black = np.zeros((30, 40, 3), np.uint8)
     cfg = F.FlowConfig(n_levels=2)
     r = F.hierarchical_flow(black, black, cfg)
-    for name in ("flow", "alpha", "ssd", "quality", "q2", "zncc", "cov"):
+    for name in ("flow", "alpha", "ssd", "quality", "q2", "zncc", "cov", "median_residual"):
         assert np.all(np.isfinite(np.asarray(getattr(r, name)))), name
     assert r.flow.shape == (4, 2) and r.cov.shape == (4, 2, 2)
     assert not np.any(np.asarray(r.determinable))
     np.testing.assert_allclose(np.asarray(r.quality), 0.0)
+    np.testing.assert_allclose(np.asarray(r.median_residual), 0.0)  # no usable neighbour
     pyr = jax.jit(lambda x: F.build_pyramid(x, 2))(black)
     rp = F.flow_at_points(pyr, pyr, jnp.array([[20.0, 15.0]]), jnp.zeros((1, 3)), cfg)
     assert np.all(np.isfinite(np.asarray(rp.flow))) and not bool(rp.determinable[0])
