@@ -405,11 +405,27 @@ class SimulatorFootage:
     with frame k's depth, move into camera k+1, project (:func:`flow_from_depth`), and keep
     pixels visible in frame k+1 (frame k+1's depth agrees within 3 % + 0.3 m).
 
+    ``supersample`` (default 3): each frame is rendered at ``supersample`` x the resolution and
+    box-averaged down (a camera pixel integrates light over its area; the renderer casts one
+    ray per pixel). With one ray per pixel the far field near the horizon aliases: the
+    grazing-incidence ground's image content jumps between frames in a way the centre-ray
+    ground truth does not describe, and every flow method erred there by ~0.5 px (jvslam
+    0.53, DIS MEDIUM 0.55, PyrLK 1.1 px in the first 6 window rows of the benchmark pair); at
+    3x3 those rows are at 0.13 / 0.17 / 0.28 px. The ground truth still comes from the pixels'
+    centre rays (for odd ``supersample`` the middle sub-pixel's depth).
+
     Raises ImportError when the simulator is not available. Building the scene takes a while
-    (minutes on 2 cores, once per process); each frame ~2 s.
+    (minutes on 2 cores, once per process); each frame ~0.1 s at ``supersample=1`` (~9x that
+    at 3).
     """
 
-    def __init__(self, seed: int = 0, speed: float = 15.0, hw: tuple[int, int] = (480, 640)):
+    def __init__(
+        self,
+        seed: int = 0,
+        speed: float = 15.0,
+        hw: tuple[int, int] = (480, 640),
+        supersample: int = 3,
+    ):
         api = _sim_api()
         (
             sim_config,
@@ -423,7 +439,15 @@ class SimulatorFootage:
         ) = api
         self.scene = make_scene(sim_config(seed=seed))
         fx, fy, cx, cy = (float(v) for v in SIM_K)
+        if supersample < 1:
+            raise ValueError(f"supersample must be >= 1, got {supersample}")
+        self.supersample = int(supersample)
         self.camera = camera_cls(pinhole_cls(fx, fy, cx, cy, hw[1], hw[0]))
+        k = self.supersample
+        off = (k - 1) / 2.0  # pixel i of the frame covers pixels k i ... k i + k - 1
+        self._camera_ss = camera_cls(
+            pinhole_cls(k * fx, k * fy, k * cx + off, k * cy + off, k * hw[1], k * hw[0])
+        )
         self.K = SIM_K.copy()
         self.hw = hw
         self.speed = speed
@@ -472,9 +496,20 @@ class SimulatorFootage:
         return R_ned_from_cam, p_cam_in_ned
 
     def _render_at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        import cv2
+
         R, p = self._pose(t)
         q = np.asarray(self._r2q(R), np.float64)
-        img, depth = self._render(self.scene, self.camera, q, p)
+        k = self.supersample
+        if k == 1:
+            img, depth = self._render(self.scene, self.camera, q, p)
+        else:
+            big, depth_big = self._render(self.scene, self._camera_ss, q, p)
+            img = cv2.resize(np.asarray(big), self.hw[::-1], interpolation=cv2.INTER_AREA)
+            if k % 2 == 1:  # the middle sub-pixel's ray is the frame pixel's centre ray
+                depth = np.asarray(depth_big)[k // 2 :: k, k // 2 :: k]
+            else:
+                _, depth = self._render(self.scene, self.camera, q, p)
         return np.asarray(img), np.asarray(depth, np.float64), R, p
 
     def next_pair(self, name: str = "sim") -> FlowPair:
@@ -501,12 +536,12 @@ class SimulatorFootage:
 
 
 def simulator_pairs(
-    n_pairs: int = 1, seed: int = 0, low_contrast_too: bool = True
+    n_pairs: int = 1, seed: int = 0, low_contrast_too: bool = True, supersample: int = 3
 ) -> tuple[list[FlowPair], str]:
     """``n_pairs`` consecutive :class:`SimulatorFootage` pairs (plus their 20 %-contrast +
     noise versions when ``low_contrast_too``), or ``([], why)`` without the simulator."""
     try:
-        footage = SimulatorFootage(seed)
+        footage = SimulatorFootage(seed, supersample=supersample)
         out = []
         for i in range(n_pairs):
             pair = footage.next_pair("sim")
