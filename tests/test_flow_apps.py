@@ -473,3 +473,20 @@ def test_cli_flow_user_errors(tmp_path, capsys):
     assert "sizes differ" in capsys.readouterr().err
     assert main(["flow", str(a), str(b), "--out", str(tmp_path / "x.txt")]) == 2
     assert ".flo or .npz" in capsys.readouterr().err
+
+
+def test_simulator_footage_supersampled_frames_keep_the_ground_truth():
+    """3x3 supersampled frames (the flow benchmarks' default) come with the centre-ray ground
+    truth of the 1x render (the middle sub-pixel's depth) to within 0.05 px, and are the
+    box average of the fine render (close to, not equal to, the 1x frame)."""
+    from jvslam.flow import _synthetic as syn
+
+    ss = syn.SimulatorFootage(0).next_pair()
+    one = syn.SimulatorFootage(0, supersample=1).next_pair()
+    both = ss.valid & one.valid
+    assert both.mean() > 0.5 and (ss.valid == one.valid).mean() > 0.99
+    assert np.abs(ss.flow - one.flow)[both].max() < 0.05
+    d = np.abs(ss.img0.astype(float) - one.img0.astype(float))
+    assert 0.1 < d.mean() < 3.0  # DN: anti-aliased, same scene
+    with pytest.raises(ValueError, match="supersample"):
+        syn.SimulatorFootage(0, supersample=0)

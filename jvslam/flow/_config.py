@@ -80,13 +80,13 @@ class FlowConfig(eqx.Module):
             went wrong, e.g. over featureless sky, no longer drags all its children with it).
             0 = own parent only (the original hierarchy). Default 2: on the benchmark pairs
             Middlebury 0.513 -> 0.275 px mean EPE and the procedural low-contrast pair 0.245
-            -> 0.053 px, others within +-0.005 px, for 2-4 % more time
+            -> 0.053 px, others within +-0.003 px, for 2-4 % more time
             (``experiments/flow_neighbours.py``).
         neighbour_stride: the candidates' SSD uses every ``neighbour_stride``-th template
             pixel in x and y (3: 35 of the 300 px; 2 and 4 gave the same EPE).
         neighbour_margin: another parent's prediction is taken only if its SSD is below
             ``neighbour_margin`` times the own parent's (1.0 = plain minimum, which cost the
-            noisy simulator pair 0.146 -> 0.165 px).
+            noisy simulator pair 0.077 -> 0.092 px).
     """
 
     window: tuple[int, int] = (20, 15)

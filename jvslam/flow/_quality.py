@@ -143,5 +143,5 @@ def median_test(
 def combined_quality(quality: Array, median_residual: Array) -> Array:
     """``quality / (1 + (r / 2)^2)``: the Hessian quality, halved at the outlier threshold
     ``r = 2`` of :func:`median_test` (pooled ROC AUC for EPE > 1 px on the benchmark pairs
-    0.945 vs 0.89 for ``quality`` alone, ``experiments/bench_flow.py``)."""
+    0.94 vs 0.87 for ``quality`` alone, ``experiments/bench_flow.py``)."""
     return quality / (1.0 + jnp.square(median_residual / 2.0))

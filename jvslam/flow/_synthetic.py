@@ -426,6 +426,8 @@ class SimulatorFootage:
         hw: tuple[int, int] = (480, 640),
         supersample: int = 3,
     ):
+        if supersample < 1:
+            raise ValueError(f"supersample must be >= 1, got {supersample}")
         api = _sim_api()
         (
             sim_config,
@@ -439,8 +441,6 @@ class SimulatorFootage:
         ) = api
         self.scene = make_scene(sim_config(seed=seed))
         fx, fy, cx, cy = (float(v) for v in SIM_K)
-        if supersample < 1:
-            raise ValueError(f"supersample must be >= 1, got {supersample}")
         self.supersample = int(supersample)
         self.camera = camera_cls(pinhole_cls(fx, fy, cx, cy, hw[1], hw[0]))
         k = self.supersample
