@@ -7,6 +7,7 @@ exactly known warps, finite differences, jax.jacfwd, Middlebury ground truth.
 from __future__ import annotations
 
 import math
+import warnings
 
 import cv2
 import jax
@@ -476,3 +477,19 @@ def test_median_test_flags_an_outlier_only():
     assert np.all(r0 == 0.0)
     q = F.combined_quality(jnp.full(256, 0.8), jnp.asarray(r))
     np.testing.assert_allclose(np.asarray(q)[k], 0.8 / (1 + (r[k] / 2) ** 2), rtol=1e-6)
+
+
+def test_masked_median_network_matches_numpy():
+    """The sorting-network median over 8 values with a validity mask equals numpy's nanmedian
+    for every count of valid entries (0 -> 0)."""
+    from jvslam.flow._quality import _median_of_valid
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(500, 8))
+    valid = rng.uniform(size=(500, 8)) < rng.uniform(0, 1, (500, 1))
+    valid[:20] = False
+    got = np.asarray(_median_of_valid(jnp.asarray(x), jnp.asarray(valid), 1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows
+        want = np.nanmedian(np.where(valid, x, np.nan), axis=1)
+    np.testing.assert_allclose(got, np.where(np.isnan(want), 0.0, want), atol=1e-12)

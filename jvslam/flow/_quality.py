@@ -131,13 +131,38 @@ def median_test(
         [pad[i : i + n_r, j : j + n_c] for i in range(3) for j in range(3) if (i, j) != (1, 1)],
         axis=2,
     )  # (rows, cols, 8, 2)
-    has = jnp.any(jnp.isfinite(nb[..., 0]), axis=2)
-    med = jnp.nanmedian(nb, axis=2)
-    med = jnp.where(has[..., None], med, f)
-    spread = jnp.nanmedian(jnp.linalg.norm(nb - med[:, :, None], axis=-1), axis=2)
-    spread = jnp.where(has, spread, 0.0)
+    valid = jnp.isfinite(nb[..., 0])
+    has = jnp.any(valid, axis=2)
+    med = jnp.where(has[..., None], _median_of_valid(nb, valid[..., None], 2), f)
+    dist = jnp.linalg.norm(jnp.where(valid[..., None], nb - med[:, :, None], 0.0), axis=-1)
+    spread = jnp.where(has, _median_of_valid(dist, valid, 2), 0.0)
     r = jnp.linalg.norm(f - med, axis=-1) / (spread + eps)
     return jnp.where(has, r, 0.0).reshape(-1).astype(jnp.float32)
+
+
+# An optimal 19-comparator sorting network for 8 values (depth 6; checked on all 0/1 inputs).
+_SORT8 = (
+    (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7), (0, 1), (2, 3),
+    (4, 5), (6, 7), (2, 4), (3, 5), (1, 4), (3, 6), (1, 2), (3, 4), (5, 6),
+)  # fmt: skip
+
+
+def _median_of_valid(x: Array, valid: Array, axis: int) -> Array:
+    """Median along ``axis`` (of size 8) over the entries where ``valid`` (broadcast against
+    ``x``); 0 where none is. Invalid entries become +inf and a sorting network of elementwise
+    min/max orders the 8 values, so everything fuses into one loop (``jnp.nanmedian`` and
+    ``jnp.sort`` each took > 1 ms for the 32x32 grid on XLA:CPU)."""
+    valid = jnp.broadcast_to(valid, x.shape)
+    v = list(jnp.moveaxis(jnp.where(valid, x, jnp.inf), axis, 0))
+    if len(v) != 8:
+        raise ValueError(f"expected 8 values along axis {axis}, got {len(v)}")
+    for i, j in _SORT8:
+        v[i], v[j] = jnp.minimum(v[i], v[j]), jnp.maximum(v[i], v[j])
+    n = jnp.sum(valid, axis=axis)
+    lo_i, hi_i = jnp.maximum((n - 1) // 2, 0), jnp.maximum(n // 2, 0)
+    lo = sum(jnp.where(lo_i == k, v[k], 0.0) for k in range(8))
+    hi = sum(jnp.where(hi_i == k, v[k], 0.0) for k in range(8))
+    return jnp.where(n > 0, 0.5 * (lo + hi), 0.0)
 
 
 def combined_quality(quality: Array, median_residual: Array) -> Array:
