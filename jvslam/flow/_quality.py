@@ -134,7 +134,7 @@ def median_test(
     valid = jnp.isfinite(nb[..., 0])
     has = jnp.any(valid, axis=2)
     med = jnp.where(has[..., None], _median_of_valid(nb, valid[..., None], 2), f)
-    dist = jnp.linalg.norm(jnp.where(valid[..., None], nb - med[:, :, None], 0.0), axis=-1)
+    dist = jnp.linalg.norm(nb - med[:, :, None], axis=-1)  # NaN where invalid: masked below
     spread = jnp.where(has, _median_of_valid(dist, valid, 2), 0.0)
     r = jnp.linalg.norm(f - med, axis=-1) / (spread + eps)
     return jnp.where(has, r, 0.0).reshape(-1).astype(jnp.float32)
