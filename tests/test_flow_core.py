@@ -441,6 +441,29 @@ def test_neighbour_candidates_fix_low_contrast_sky_edge():
     assert old.mean() > 2 * new.mean()
 
 
+def test_fine_window_larger_templates_lower_low_contrast_error():
+    """Overlapping 26x19 templates on the finest level (``fine_window``) against the 20x15
+    default on the procedural low-contrast pair (noise-limited): measured 0.053 -> 0.045 px.
+    ``fine_window == window`` is the default itself."""
+    from jvslam.flow import _synthetic as syn
+    from jvslam.flow._flo import sample_dense, sample_valid
+
+    same = F.FlowConfig(fine_window=(20, 15))
+    assert same.finest() is same
+    assert F.FlowConfig(fine_window=(26, 19)).finest().window == (26, 19)
+    pair = syn.low_contrast(syn.procedural_pair(0), 0.2, 2.0, seed=2)
+    epe = []
+    for cfg in (F.FlowConfig(), F.FlowConfig(fine_window=(26, 19))):
+        r = F.hierarchical_flow(pair.img0, pair.img1, cfg)
+        c = np.asarray(r.centers)
+        e = np.linalg.norm(np.asarray(r.flow) - sample_dense(pair.flow, c), axis=1)
+        epe.append(e[sample_valid(pair.valid, c)].mean())
+        assert np.all(np.isfinite(np.asarray(r.flow)))
+    assert epe[1] < 0.93 * epe[0], epe
+    with pytest.raises(ValueError, match="fine_window"):
+        F.FlowConfig(fine_window=(1, 15))
+
+
 def test_config_rejects_bad_neighbour_settings():
     for kw in (
         {"neighbour_margin": 0.0},

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -87,6 +88,16 @@ class FlowConfig(eqx.Module):
         neighbour_margin: another parent's prediction is taken only if its SSD is below
             ``neighbour_margin`` times the own parent's (1.0 = plain minimum, which cost the
             noisy simulator pair 0.077 -> 0.092 px).
+        fine_window: template (width, height) on the finest window level (and the last
+            level of :func:`flow_at_points`); None = ``window``. Templates larger than the
+            window tile overlap their neighbours: more pixels per match lower the
+            noise-limited error on low-contrast footage, at the price of time and of
+            blurrier motion boundaries. Measured (``experiments/flow_template_size.py``,
+            bench + held-out pairs): ``(26, 19)`` takes the low-contrast kinds' mean EPE
+            10-15 % lower (sim-lowc 0.069 -> 0.062, gopro-warp-lowc 0.133 -> 0.119 px) for
+            ~1.8x the full-frame time, and Middlebury 0.275 -> 0.311 px. Keep ``width`` even and
+            ``height`` odd on 640x480 (templates then sit on pixel centres: read, not
+            interpolated).
     """
 
     window: tuple[int, int] = (20, 15)
@@ -121,6 +132,7 @@ class FlowConfig(eqx.Module):
     neighbour_levels: int = 2
     neighbour_stride: int = 3
     neighbour_margin: float = 0.75
+    fine_window: tuple[int, int] | None = None
 
     def __check_init__(self) -> None:
         if self.strategy not in STRATEGIES:
@@ -139,8 +151,19 @@ class FlowConfig(eqx.Module):
             raise ValueError("neighbour_levels must be >= 0 and neighbour_stride >= 1")
         if self.neighbour_stride > min(self.window):
             raise ValueError(f"neighbour_stride must be <= min(window) = {min(self.window)}")
+        if self.fine_window is not None:
+            if len(self.fine_window) != 2 or min(self.fine_window) < 2:
+                raise ValueError(f"fine_window must be (w, h) >= 2, got {self.fine_window}")
+            if self.neighbour_stride > min(self.fine_window):
+                raise ValueError("neighbour_stride must be <= min(fine_window)")
         if not 0.0 < self.neighbour_margin <= 1.0:
             raise ValueError(f"neighbour_margin must be in (0, 1], got {self.neighbour_margin}")
+
+    def finest(self) -> FlowConfig:
+        """The settings of the finest window level (``window`` = ``fine_window`` if set)."""
+        if self.fine_window is None or tuple(self.fine_window) == tuple(self.window):
+            return self
+        return dataclasses.replace(self, window=tuple(self.fine_window), fine_window=None)
 
     @property
     def rot_radius(self) -> float:

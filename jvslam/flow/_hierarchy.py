@@ -332,16 +332,17 @@ def _hierarchical_flow_pyr(
         init_l = params0 * jnp.array([1.0 / scale, 1.0 / scale, 1.0], jnp.float32)
         key, sub = jax.random.split(key)
         keys = jax.random.split(sub, n_side * n_side)
+        cfg = config.finest() if k == n_levels - 1 else config
         res, q = _match_level(
             pyr0[p],
             pyr1[p],
             jnp.asarray(centers0 / scale),
             init_l,
             keys,
-            config,
+            cfg,
             config.iters_at(k),
             scale,
-            _on_pixels(centers0 / scale, config.window),
+            _on_pixels(centers0 / scale, cfg.window),
             k == n_levels - 1,
         )
         params0 = res.params * jnp.array([scale, scale, 1.0], jnp.float32)
@@ -435,7 +436,7 @@ def flow_at_points(
             pts / scale,
             params0 * sv,
             jax.random.split(sub, n),
-            config,
+            config.finest() if p == 0 else config,
             config.point_iters_at(i),
             scale,
             False,
