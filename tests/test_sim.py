@@ -322,6 +322,47 @@ def test_ground_truth_flow_warps_frame1_onto_frame0(sim_small):
     assert err_flow < 0.5 * err_none
 
 
+def test_supersampled_render_same_geometry_less_far_field_aliasing(sim_small):
+    """``supersample=3``: the depth of each pixel's centre ray is the 1x render's (but where
+    the march's coarse-to-fine shortcut resolves a pixel differently: measured 3.4 % of the
+    pixels of this frame off by > 1e-4 relative); the near field lines up with the 1x image
+    better than a half-pixel-shifted copy does (no sub-pixel offset); the far field (the
+    farthest 20 % of ground pixels) carries less high-frequency energy (aliasing): measured
+    mean |Laplacian| 13.6 -> 10.5 DN."""
+    from jvslam.sim import render_exposure
+
+    sim = sim_small
+    pose = sim.frame_pose(300)
+    i1, d1 = render_exposure(sim.scene, sim.camera, *pose)
+    i3, d3 = render_exposure(sim.scene, sim.camera, *pose, supersample=3)
+    assert i3.shape == i1.shape and i3.dtype == np.uint8 and d3.shape == d1.shape
+    fin = np.isfinite(d1)
+    assert np.mean(fin != np.isfinite(d3)) < 0.01
+    both = fin & np.isfinite(d3)
+    assert np.mean(np.abs(d3[both] - d1[both]) <= 1e-4 * d1[both]) > 0.95
+    h, w = d1.shape
+    dist = np.where(fin, d1, np.nan)
+    near = np.zeros_like(fin)
+    near[2 * h // 3 : -2, 2:-2] = True
+    near &= fin & (d1 < np.nanpercentile(dist, 30))
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    shifted = cv2.remap(i3, u + 0.5, v, cv2.INTER_LINEAR)
+
+    def mad(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.abs(a.astype(float) - b.astype(float))[near].mean())
+
+    assert mad(i1, i3) < 0.9 * mad(i1, shifted)
+    far = fin & (d1 > np.nanpercentile(dist, 80))
+
+    def lap(im: np.ndarray) -> np.ndarray:
+        g = cv2.cvtColor(im, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        return np.abs(cv2.Laplacian(g, cv2.CV_32F))
+
+    assert lap(i3)[far].mean() < 0.9 * lap(i1)[far].mean()
+    with pytest.raises(ValueError, match="odd"):
+        render_exposure(sim.scene, sim.camera, *pose, supersample=2)
+
+
 @pytest.mark.parametrize("t_s", [2.5, 20.0])  # ground roll (camera 0.21 m up), climbing turn
 def test_ground_truth_flow_matches_opencv_reprojection(sim_small, t_s):
     """Independent flow: unproject each frame-0 pixel with its rendered depth (OpenCV's

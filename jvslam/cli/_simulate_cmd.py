@@ -42,6 +42,14 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="trajectory profile (default fixed-wing)",
     )
     p.add_argument(
+        "--supersample",
+        type=int,
+        default=1,
+        metavar="K",
+        help="rays per pixel side, odd (default 1): K x K rays per pixel remove the far-field "
+        "aliasing near the horizon (~0.5 px flow errors there with 1 ray), ~K^2 x render time",
+    )
+    p.add_argument(
         "--workers",
         choices=("auto", "threads", "processes"),
         default=None,
@@ -66,7 +74,15 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.parent and not out.parent.exists():
         raise _common.CliError(f"output folder {str(out.parent)!r} does not exist")
-    cfg = SimConfig(duration_s=float(args.duration), seed=int(args.seed), profile=args.profile)
+    try:
+        cfg = SimConfig(
+            duration_s=float(args.duration),
+            seed=int(args.seed),
+            profile=args.profile,
+            supersample=int(args.supersample),
+        )
+    except ValueError as e:
+        raise _common.CliError(str(e)) from None
     try:
         choose_mode(cfg.duration_s, args.workers)
     except ValueError as e:  # bad $JVSLAM_SIM_WORKERS

@@ -107,6 +107,10 @@ class SimConfig:
     exposure_s: float = 0.004
     motion_blur_subframes: int = 1
     """1 = no motion blur; n > 1 averages n renders over ``exposure_s``."""
+    supersample: int = 1
+    """Rays per pixel side (odd): each pixel averages ``supersample**2`` rays, which removes
+    the far-field aliasing near the horizon (every flow method erred there by ~0.5 px with
+    one ray per pixel, docs/simulator.md); ~``supersample**2`` x the render time."""
     gain_drift: float = 0.06
     """Amplitude of the slow exposure/gain drift (relative)."""
     pixel_noise: float = 1.2
@@ -197,6 +201,8 @@ class SimConfig:
             )
         if self.motion_blur_subframes < 1:
             raise ValueError("motion_blur_subframes must be >= 1")
+        if self.supersample < 1 or self.supersample % 2 == 0:
+            raise ValueError(f"supersample must be an odd number >= 1, got {self.supersample}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-compatible dict (tuples become lists)."""

@@ -172,7 +172,7 @@ class Simulation:
             return
         with self._prep_lock:
             if not self._prepared:
-                prepare_renderer(self.scene, self.camera)
+                prepare_renderer(self.scene, self.camera, self.cfg.supersample)
                 self._prepared = True
 
     def _exposure_poses(self, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -205,8 +205,9 @@ class Simulation:
                 float(self.gains[i]),
                 cfg.pixel_noise,
                 int(self.noise_offsets[i]),
+                cfg.supersample,
             )
-        return render_exposure(self.scene, self.camera, q, p)
+        return render_exposure(self.scene, self.camera, q, p, supersample=cfg.supersample)
 
     def _load(self, i: int) -> np.ndarray:
         """ImageStream loader: renders frame i; sequential access (i = previous + 1, as in

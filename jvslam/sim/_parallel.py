@@ -92,13 +92,13 @@ def _worker_main(
         from ..io._ros2 import encode_image
         from ._config import SimConfig
         from ._flight import make_camera
-        from ._scene import camera_rays, prepare_renderer, render_exposure
+        from ._scene import camera_rays, prepare_renderer, render_exposure, supersampled_camera
 
         cfg = SimConfig.from_dict(json.loads(cfg_json))
         camera = make_camera(cfg)
-        camera_rays(camera)  # while the parent still builds the scene
+        camera_rays(supersampled_camera(camera, cfg.supersample))  # while the parent builds
         scene = setup_q.get()
-        prepare_renderer(scene, camera)
+        prepare_renderer(scene, camera, cfg.supersample)
     except BaseException:  # noqa: BLE001
         results.put((-1, None, traceback.format_exc()))
         return
@@ -113,7 +113,9 @@ def _worker_main(
             return
         i, (q, p, gain, offset) = task
         try:
-            rgb, _ = render_exposure(scene, camera, q, p, None, gain, cfg.pixel_noise, offset)
+            rgb, _ = render_exposure(
+                scene, camera, q, p, None, gain, cfg.pixel_noise, offset, cfg.supersample
+            )
             out = rgb if jpeg_quality is None else encode_image(rgb, "jpeg", jpeg_quality)
             results.put((i, out, None))
         except Exception:  # noqa: BLE001

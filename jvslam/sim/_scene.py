@@ -46,6 +46,7 @@ __all__ = [
     "render_frame",
     "render_frames",
     "render_exposure",
+    "supersampled_camera",
     "ground_truth_flow",
     "terrain_height",
 ]
@@ -1034,11 +1035,29 @@ def _finish(scene: Scene, colour, gain: float, noise_sigma: float, noise_offset:
     return cv2.merge(planes)
 
 
-def prepare_renderer(scene: Scene, camera) -> None:
-    """Build the per-process caches a render needs (ray grid of ``camera``, padded texture
-    pyramids of ``scene``) now; renders do it on first use otherwise."""
-    camera_rays(camera)
+def prepare_renderer(scene: Scene, camera, supersample: int = 1) -> None:
+    """Build the per-process caches a render needs (ray grid of ``camera``, or of its
+    ``supersample`` x version, padded texture pyramids of ``scene``) now; renders do it on
+    first use otherwise."""
+    camera_rays(supersampled_camera(camera, supersample))
     _padded_pyramids(scene)
+
+
+def supersampled_camera(camera, k: int):
+    """``camera`` with ``k`` x ``k`` sub-pixels per pixel (``k`` odd): focal lengths and size
+    times ``k``, principal point ``k c + (k - 1) / 2``, same distortion. Sub-pixel ``k u + j``
+    (j = 0 .. k-1) lies inside pixel ``u``, the middle one (j = (k - 1) / 2) on its centre:
+    the same normalised ray, hence the same depth."""
+    if k == 1:
+        return camera
+    if k < 1 or k % 2 == 0:
+        raise ValueError(f"supersample must be an odd number >= 1, got {k}")
+    from ..models import Camera, Pinhole
+
+    i = camera.intrinsics
+    off = (k - 1) / 2.0
+    intr = Pinhole(k * i.fx, k * i.fy, k * i.cx + off, k * i.cy + off, k * i.width, k * i.height)
+    return Camera(intr, camera.distortion, camera.z_min_rel, camera.max_radius)
 
 
 def render_frame(
@@ -1072,11 +1091,18 @@ def render_exposure(
     gain: float = 1.0,
     noise_sigma: float = 0.0,
     noise_offset: int = 0,
+    supersample: int = 1,
 ):
     """A camera exposure: the weighted mean of sub-frame renders at poses q (S, 4), p (S, 3)
     (motion blur), times ``gain``, plus Gaussian pixel noise (DN) -> (rgb uint8, depth of the
-    middle sub-frame)."""
-    cr = camera_rays(camera)
+    middle sub-frame).
+
+    ``supersample`` (odd): each pixel integrates ``supersample`` x ``supersample`` rays (box
+    filter, before gain and noise), which removes the aliasing of the grazing-incidence far
+    field; the depth is that of the pixel's centre ray, as without supersampling. Costs
+    ~``supersample**2`` x the render time."""
+    k = int(supersample)
+    cr = camera_rays(supersampled_camera(camera, k))
     q = np.atleast_2d(np.asarray(q_ned_from_cam, np.float64))
     p = np.atleast_2d(np.asarray(p_cam_in_ned, np.float64))
     w = np.full(q.shape[0], 1.0 / q.shape[0]) if weights is None else np.asarray(weights)
@@ -1087,8 +1113,13 @@ def render_exposure(
         acc = c * np.float32(w[i]) if acc is None else acc + c * np.float32(w[i])
         if i == q.shape[0] // 2:
             depth = dpt
-    img = _finish(scene, acc, gain, noise_sigma, noise_offset, cr.height, cr.width)
-    return img, depth.reshape(cr.height, cr.width)
+    h, w = cr.height // k, cr.width // k
+    depth = depth.reshape(cr.height, cr.width)
+    if k > 1:
+        acc = np.ascontiguousarray(acc.reshape(3, h, k, w, k).mean(axis=(2, 4)).reshape(3, -1))
+        depth = np.ascontiguousarray(depth[k // 2 :: k, k // 2 :: k])
+    img = _finish(scene, acc, gain, noise_sigma, noise_offset, h, w)
+    return img, depth
 
 
 def render_frames(scene: Scene, camera, q_ned_from_cam, p_cam_in_ned, workers: int = 2):
