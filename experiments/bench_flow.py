@@ -21,6 +21,7 @@ timing, ROC AUC of the quality measures for predicting EPE > 1 px, and the targe
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -249,10 +250,12 @@ def main(argv: list[str] | None = None) -> int:
                 },
             )
             results.append(mr)
+            # The ZNCC is off by default (FlowConfig.zncc): an untimed run computes it.
+            res_z = hierarchical_flow(pair.img0, pair.img1, dataclasses.replace(cfg, zncc=True))
             measures = {
                 "quality (Hessian)": res.quality,
                 "Q2": res.q2,
-                "ZNCC": res.zncc,
+                "ZNCC": res_z.zncc,
                 "median test (neighbours)": -res.median_residual,
                 "combined (Hessian, median test)": combined_quality(
                     res.quality, res.median_residual

@@ -6,6 +6,7 @@ exactly known warps, finite differences, jax.jacfwd, Middlebury ground truth.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -462,6 +463,18 @@ def test_fine_window_larger_templates_lower_low_contrast_error():
     assert epe[1] < 0.93 * epe[0], epe
     with pytest.raises(ValueError, match="fine_window"):
         F.FlowConfig(fine_window=(1, 15))
+
+
+def test_zncc_optional_same_flow(warped_real):
+    """``FlowConfig.zncc`` only adds the ZNCC: same flow, ZNCC in [-1, 1] and high on a
+    textured real image; 0 when off (the default)."""
+    img0, img1, _, off = warped_real
+    assert not HIER_CFG.zncc
+    on = F.hierarchical_flow(img0, img1, dataclasses.replace(HIER_CFG, zncc=True))
+    np.testing.assert_array_equal(np.asarray(off.flow), np.asarray(on.flow))
+    assert np.all(np.asarray(off.zncc) == 0.0)
+    z = np.asarray(on.zncc)
+    assert np.all((z >= -1.0) & (z <= 1.0)) and np.median(z) > 0.9
 
 
 def test_config_rejects_bad_neighbour_settings():

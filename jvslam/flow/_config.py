@@ -88,6 +88,12 @@ class FlowConfig(eqx.Module):
         neighbour_margin: another parent's prediction is taken only if its SSD is below
             ``neighbour_margin`` times the own parent's (1.0 = plain minimum, which cost the
             noisy simulator pair 0.077 -> 0.092 px).
+        zncc: also compute the ZNCC at the optimum of the last level (``FlowResult.zncc``;
+            0 otherwise). Off by default: as a predictor of large errors it is no better than
+            chance (pooled ROC AUC for EPE > 1 px 0.54, against 0.87 for ``quality`` and 0.94
+            for ``combined_quality``, ``experiments/bench_flow.py``) and its four moment
+            passes over the finest templates cost 17-19 % of the full-frame time (same-process
+            A/B, 2026-12-15: 29.1 -> 23.7 and 33.9 -> 28.2 ms median; the flow is identical).
         fine_window: template (width, height) on the finest window level (and the last
             level of :func:`flow_at_points`); None = ``window``. Templates larger than the
             window tile overlap their neighbours: more pixels per match lower the
@@ -132,6 +138,7 @@ class FlowConfig(eqx.Module):
     neighbour_levels: int = 2
     neighbour_stride: int = 3
     neighbour_margin: float = 0.75
+    zncc: bool = False
     fine_window: tuple[int, int] | None = None
 
     def __check_init__(self) -> None:

@@ -61,7 +61,7 @@ class FlowResult(eqx.Module):
         n_valid: (N,) int32 template pixels compared inside both frames.
         quality: (N,) in [0, 1] from the flow covariance (see :mod:`._quality`).
         q2: (N,) the original heuristic Q2 (0 where the strategy has no path).
-        zncc: (N,) ZNCC at the optimum.
+        zncc: (N,) ZNCC at the optimum (0 unless ``FlowConfig.zncc``).
         median_residual: (N,) normalised median test of the window against its 8 neighbours
             (:func:`~._quality.median_test`; > 2 = outlier; 0 for :func:`flow_at_points`).
         cov: (N, 2, 2) flow covariance, level-0 px^2.
@@ -343,7 +343,7 @@ def _hierarchical_flow_pyr(
             config.iters_at(k),
             scale,
             _on_pixels(centers0 / scale, cfg.window),
-            k == n_levels - 1,
+            k == n_levels - 1 and config.zncc,
         )
         params0 = res.params * jnp.array([scale, scale, 1.0], jnp.float32)
         levels.append(
@@ -440,7 +440,7 @@ def flow_at_points(
             config.point_iters_at(i),
             scale,
             False,
-            p == 0,
+            p == 0 and config.zncc,
         )
         params0 = res.params / sv
     return _result(pts, res, q, 1.0, (), (n, 1))
