@@ -456,6 +456,13 @@ def test_cli_flow_json_out_and_plots(tmp_path, capsys):
     assert z["flow"].shape == (16, 2) and z["centers"].shape == (16, 2)
     assert z["median_residual"].shape == (16,) and np.all(np.isfinite(z["median_residual"]))
     assert np.all(sample_valid(np.ones((120, 160), bool), z["centers"]))
+    assert np.all(z["zncc"] == 0.0)  # off by default
+    args = ["flow", str(a), str(b), "--levels", "3", "--zncc", "--fine-window", "22x17"]
+    assert main([*args, "--out", str(tmp_path / "z.npz"), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["fine_window"] == [22, 17] and 0.5 < s["median_zncc"] <= 1.0
+    z = load_flow_npz(tmp_path / "z.npz")
+    assert np.all((z["zncc"] >= -1.0) & (z["zncc"] <= 1.0)) and np.median(z["zncc"]) > 0.5
 
 
 def test_cli_flow_user_errors(tmp_path, capsys):
@@ -473,6 +480,8 @@ def test_cli_flow_user_errors(tmp_path, capsys):
     assert "sizes differ" in capsys.readouterr().err
     assert main(["flow", str(a), str(b), "--out", str(tmp_path / "x.txt")]) == 2
     assert ".flo or .npz" in capsys.readouterr().err
+    assert main(["flow", str(a), str(b), "--fine-window", "26"]) == 2
+    assert "26x19" in capsys.readouterr().err
 
 
 def test_simulator_footage_supersampled_frames_keep_the_ground_truth():

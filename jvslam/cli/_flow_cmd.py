@@ -52,6 +52,18 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "use fewer for small images)",
     )
     p.add_argument(
+        "--fine-window",
+        default=None,
+        metavar="WxH",
+        help="template size on the finest level, e.g. 26x19 (default: the 20x15 window; "
+        "larger overlapping templates lower the error on low-contrast footage, ~1.8x time)",
+    )
+    p.add_argument(
+        "--zncc",
+        action="store_true",
+        help="also compute the ZNCC at the optimum (stored in the .npz; off by default)",
+    )
+    p.add_argument(
         "--gt",
         type=Path,
         default=None,
@@ -61,6 +73,15 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     _common.add_common_flags(p)
     p.set_defaults(func=run)
     return p
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    """'26x19' -> (26, 19)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise CliError(f"--fine-window must look like 26x19, got {text!r}") from None
+    return w, h
 
 
 def _read_rgb(path: Path):  # noqa: ANN202 - numpy array
@@ -109,8 +130,10 @@ def run(args: argparse.Namespace) -> int:
     from jvslam.flow import FlowConfig, hierarchical_flow
 
     try:
-        kw = {} if args.levels is None else {"n_levels": args.levels}
-        cfg = FlowConfig(strategy=args.strategy, **kw)
+        kw: dict = {} if args.levels is None else {"n_levels": args.levels}
+        if args.fine_window is not None:
+            kw["fine_window"] = _parse_size(args.fine_window)
+        cfg = FlowConfig(strategy=args.strategy, zncc=bool(args.zncc), **kw)
     except ValueError as e:
         raise CliError(str(e)) from None
     t0 = time.perf_counter()
@@ -131,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
         "image_b": str(args.image_b),
         "size": [int(img0.shape[1]), int(img0.shape[0])],
         "strategy": args.strategy,
+        "fine_window": list(cfg.finest().window),
         "n_windows": int(len(centers)),
         "n_failed": int(failed.sum()),
         "n_determinable": int(np.asarray(res.determinable, bool).sum()),
@@ -141,6 +165,8 @@ def run(args: argparse.Namespace) -> int:
         "first_call_ms": t_first,
         "run_ms": t_run,
     }
+    if cfg.zncc:
+        summary["median_zncc"] = float(np.median(np.asarray(res.zncc)))
     if gt is not None:
         from jvslam.flow._flo import sample_dense, sample_valid
 
