@@ -129,6 +129,27 @@ def opencv_methods() -> dict[str, Callable[[np.ndarray, np.ndarray, np.ndarray],
     }
 
 
+def run_config(pair, cfg, runs: int) -> tuple[object, np.ndarray, np.ndarray, list[float]]:  # noqa: ANN001
+    """``hierarchical_flow`` with ``cfg`` on ``pair``: (result, EPE per window, ground truth
+    there?, ms of ``runs`` timed calls after one warm-up/compile call)."""
+    import jax
+
+    from jvslam.flow import hierarchical_flow
+    from jvslam.flow._flo import sample_dense, sample_valid
+
+    res = hierarchical_flow(pair.img0, pair.img1, cfg)
+    jax.block_until_ready(res.flow)
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        jax.block_until_ready(hierarchical_flow(pair.img0, pair.img1, cfg).flow)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    c = np.asarray(res.centers, np.float64)
+    ok = sample_valid(pair.valid, c)
+    err = np.linalg.norm(np.asarray(res.flow, np.float64) - sample_dense(pair.flow, c), axis=1)
+    return res, err, ok, ts
+
+
 def load_pairs(quick: bool) -> tuple[list, list[str]]:
     """The benchmark pairs that are available, and notes on the ones that are not."""
     from jvslam.flow import _synthetic as syn

@@ -15,7 +15,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -40,11 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON document instead")
     args = ap.parse_args(argv)
 
-    import jax
-    from bench_flow import load_pairs
+    from bench_flow import load_pairs, run_config
 
-    from jvslam.flow import FlowConfig, hierarchical_flow
-    from jvslam.flow._flo import sample_dense, sample_valid
+    from jvslam.flow import FlowConfig
 
     log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
     pairs, notes = load_pairs(quick=True)
@@ -52,19 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     maps: dict[str, dict[str, np.ndarray]] = {}
     for pair in pairs:
         for name, kw in VARIANTS.items():
-            cfg = FlowConfig(**kw)
-            res = hierarchical_flow(pair.img0, pair.img1, cfg)
-            jax.block_until_ready(res.flow)
-            ts = []
-            for _ in range(args.runs):
-                t0 = time.perf_counter()
-                jax.block_until_ready(hierarchical_flow(pair.img0, pair.img1, cfg).flow)
-                ts.append((time.perf_counter() - t0) * 1e3)
-            c = np.asarray(res.centers, np.float64)
-            ok = sample_valid(pair.valid, c)
-            err = np.linalg.norm(
-                np.asarray(res.flow, np.float64) - sample_dense(pair.flow, c), axis=1
-            )
+            res, err, ok, ts = run_config(pair, FlowConfig(**kw), args.runs)
             rows.append(
                 {
                     "pair": pair.name,

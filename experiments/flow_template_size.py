@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -39,10 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON document instead")
     args = ap.parse_args(argv)
 
-    import jax
-    from bench_flow import load_pairs, opencv_methods
+    from bench_flow import load_pairs, opencv_methods, run_config
 
-    from jvslam.flow import FlowConfig, hierarchical_flow
+    from jvslam.flow import FlowConfig
     from jvslam.flow import _synthetic as syn
     from jvslam.flow._flo import sample_dense, sample_valid
 
@@ -60,19 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     for pair in pairs:
         pts = None
         for name, kw in VARIANTS.items():
-            cfg = FlowConfig(**kw)
-            res = hierarchical_flow(pair.img0, pair.img1, cfg)
-            jax.block_until_ready(res.flow)
-            ts = []
-            for _ in range(args.runs):
-                t0 = time.perf_counter()
-                jax.block_until_ready(hierarchical_flow(pair.img0, pair.img1, cfg).flow)
-                ts.append((time.perf_counter() - t0) * 1e3)
+            res, e, ok, ts = run_config(pair, FlowConfig(**kw), args.runs)
             pts = np.asarray(res.centers, np.float64)
-            ok = sample_valid(pair.valid, pts)
-            e = np.linalg.norm(
-                np.asarray(res.flow, np.float64) - sample_dense(pair.flow, pts), axis=1
-            )
             errs.setdefault(name, {}).setdefault(pair.name, []).append(e[ok])
             times.setdefault(name, {}).setdefault(pair.name, []).append(float(np.median(ts)))
         ok = sample_valid(pair.valid, pts)
