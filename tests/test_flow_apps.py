@@ -482,6 +482,11 @@ def test_cli_flow_user_errors(tmp_path, capsys):
     assert ".flo or .npz" in capsys.readouterr().err
     assert main(["flow", str(a), str(b), "--fine-window", "26"]) == 2
     assert "26x19" in capsys.readouterr().err
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.zeros((12, 14, 3), np.uint8))
+    assert main(["flow", str(tiny), str(tiny)]) == 2
+    err = capsys.readouterr().err
+    assert "too small for n_levels=6" in err and "n_levels <= 4" in err, err
 
 
 def test_simulator_footage_supersampled_frames_keep_the_ground_truth():

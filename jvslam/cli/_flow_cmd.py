@@ -137,7 +137,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CliError(str(e)) from None
     t0 = time.perf_counter()
-    res = hierarchical_flow(img0, img1, cfg)
+    try:
+        res = hierarchical_flow(img0, img1, cfg)
+    except ValueError as e:  # e.g. an image too small for the window levels
+        raise CliError(str(e)) from None
     jax.block_until_ready(res.flow)
     t_first = (time.perf_counter() - t0) * 1e3
     t0 = time.perf_counter()

@@ -27,7 +27,7 @@ import numpy as np
 
 from ._config import FlowConfig
 from ._inverse_compositional import inverse_compositional
-from ._pyramid import build_pyramid
+from ._pyramid import build_pyramid, pyramid_shapes
 from ._quality import MatchQuality, match_quality, median_test
 from ._search import SearchResult, descent, gauss_newton, particles
 from ._template import Template, make_template, rotation_2d, ssd_of, template_offsets
@@ -202,6 +202,29 @@ def _match_level(
     return jax.vmap(one)(centers_l, init_l, keys)
 
 
+#: The coarsest pyramid level must keep at least this many pixels per side.
+MIN_COARSE_PX = 2
+
+
+def max_levels(hw: tuple[int, int]) -> int:
+    """The most window levels an (H, W) image supports (coarsest pyramid level >= 2 px)."""
+    n = 1
+    while min(pyramid_shapes(hw, n + 1)[-1]) >= MIN_COARSE_PX:
+        n += 1
+    return n
+
+
+def _check_size(hw: tuple[int, int], n_levels: int) -> None:
+    """ValueError when an (H, W) image is too small for ``n_levels`` window levels."""
+    coarse = pyramid_shapes(hw, n_levels)[-1]
+    if min(coarse) < MIN_COARSE_PX:
+        raise ValueError(
+            f"image {hw[1]}x{hw[0]} px is too small for n_levels={n_levels} (the coarsest "
+            f"pyramid level would be {coarse[1]}x{coarse[0]} px); use n_levels <= "
+            f"{max_levels(hw)} (jvslam flow --levels)"
+        )
+
+
 def _subsample_index(window: tuple[int, int], stride: int) -> np.ndarray:
     """Indices into a ``window`` template (row-major) of every ``stride``-th pixel in x and y
     (the grid centred in each stride cell)."""
@@ -313,6 +336,7 @@ def _hierarchical_flow_pyr(
     if len(pyr0) < n_levels or len(pyr1) < n_levels:
         raise ValueError(f"pyramids need {n_levels} levels, got {len(pyr0)} and {len(pyr1)}")
     hw = tuple(int(s) for s in pyr0[0].shape[:2])
+    _check_size(hw, n_levels)
     params0 = jnp.broadcast_to(jnp.asarray(init, jnp.float32), (1, 3))
     levels = []
     prev_centers = None
