@@ -16,7 +16,19 @@ import sys
 from jvslam.cli._common import CliError
 
 # Order is the order shown by --help.
-_COMMANDS = ("demo", "simulate", "info", "import", "replay", "flow")
+_COMMANDS = (
+    "demo",
+    "run",
+    "simulate",
+    "info",
+    "import",
+    "replay",
+    "flow",
+    "calibrate",
+    "overlay",
+    "eval",
+    "tune",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
