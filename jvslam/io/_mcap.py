@@ -4,12 +4,14 @@
 sqlite3 storage) or a ROS 1 ``.bag``; ``write_mcap`` writes a single MCAP file (chunked, zstd /
 lz4 / uncompressed) or, with ``rosbag2_dir=True``, a rosbag2 directory that ``ros2 bag`` opens.
 
-MCAP files are read with a streaming pass over the records (``mcap.stream_reader``, chunk by
-chunk, no summary needed), so a truncated or partly corrupt file yields every message before the
-damage plus a warning saying where it stopped. Messages are decoded with rosbags from the
-schemas stored in the file. Image payloads are not kept in memory: each frame is located by
-(chunk offset, offset in the decompressed chunk) and re-read on access through a small cache of
-decompressed chunks. Frames, policies and the topic map: docs/io.md.
+MCAP files are read with a streaming pass over the records (parsed here after the MCAP spec,
+chunk by chunk, no summary needed), so a truncated or partly corrupt file yields every message
+before the damage plus a warning saying where it stopped; schemas and channels are taken from
+the summary section first when it is intact, so a damaged chunk loses only its own messages.
+Messages are decoded with rosbags from the schemas stored in the file. Image payloads are not
+kept in memory: each frame is located by (chunk offset, offset in the decompressed chunk) and
+re-read on access through a small cache of decompressed chunks. Frames, policies and the topic
+map: docs/io.md.
 """
 
 from __future__ import annotations
@@ -24,7 +26,6 @@ import zlib
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from io import BytesIO
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +42,8 @@ REFERENCE_LLA_KEY = "jvslam.reference_lla"
 UNMAPPED_KEY = "jvslam.read.unmapped_topics"
 _IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 _MAGIC = b"\x89MCAP0\r\n"
-_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0F
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_STATISTICS, _OP_METADATA, _OP_DATA_END = 0x0B, 0x0C, 0x0F
 
 
 # --------------------------------------------------------------------------- collection
@@ -178,6 +180,7 @@ class _Accumulator:
         self.topics: dict[str, _Topic] = {}
         self.channels: dict[tuple[int, int], _Topic | None] = {}
         self.count = 0
+        self.dropped_unknown = 0  # messages whose channel was never defined
         self.warnings: list[str] = []
 
     def add_channel(
@@ -211,8 +214,11 @@ class _Accumulator:
         data: Any,
         loc: tuple[int, int, int, int] | None,
     ) -> None:
-        t = self.channels.get((file_idx, cid))
-        if t is None:
+        t = self.channels.get((file_idx, cid), False)
+        if t is False:
+            self.dropped_unknown += 1
+            return
+        if t is None:  # a channel skipped on purpose (no schema, type clash): warned already
             return
         self.count += 1
         t.log_time.append(log_time)
@@ -264,26 +270,143 @@ def _read_chunk_at(path: Path, offset: int) -> bytes:
     return out
 
 
-def _scan_mcap(path: Path, file_idx: int, acc: _Accumulator, metadata: dict[str, str]) -> None:
-    """Stream every record of one MCAP file into ``acc``; damage -> warning, keep what was read."""
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Chunk, DataEnd, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+class _Rec:
+    """Little-endian MCAP record-body reader (spec: mcap.dev/spec); raises ValueError on
+    overruns, so a damaged record is an error, never an IndexError deep inside."""
 
+    __slots__ = ("b", "p")
+
+    def __init__(self, b: bytes | memoryview, p: int = 0) -> None:
+        self.b, self.p = b, p
+
+    def _take(self, n: int) -> bytes | memoryview:
+        if n < 0 or self.p + n > len(self.b):
+            raise ValueError(f"field of {n} bytes overruns its record")
+        out = self.b[self.p : self.p + n]
+        self.p += n
+        return out
+
+    def u16(self) -> int:
+        return struct.unpack("<H", self._take(2))[0]
+
+    def u32(self) -> int:
+        return struct.unpack("<I", self._take(4))[0]
+
+    def u64(self) -> int:
+        return struct.unpack("<Q", self._take(8))[0]
+
+    def string(self) -> str:
+        return bytes(self._take(self.u32())).decode("utf-8")
+
+    def bytes32(self) -> bytes:
+        return bytes(self._take(self.u32()))
+
+    def str_map(self) -> dict[str, str]:
+        end = self.u32() + self.p
+        out = {}
+        while self.p < end:
+            k = self.string()
+            out[k] = self.string()
+        if self.p != end:
+            raise ValueError("map overruns its length")
+        return out
+
+
+def _parse_schema(body: bytes | memoryview) -> tuple[int, str, str, bytes]:
+    r = _Rec(body)
+    return r.u16(), r.string(), r.string(), r.bytes32()
+
+
+def _parse_channel(body: bytes | memoryview) -> tuple[int, int, str, str]:
+    """(channel id, schema id, topic, message encoding); the metadata map is not needed."""
+    r = _Rec(body)
+    cid, sid = r.u16(), r.u16()
+    return cid, sid, r.string(), r.string()
+
+
+def _read_summary(
+    f: Any, size: int
+) -> tuple[dict[int, tuple[str, str, str]], list[tuple[int, int, str, str]], dict[int, int]] | None:
+    """Schemas, channels and per-channel message counts from the summary section, or None
+    when the file has no (intact) footer / summary. Checked with the footer's summary CRC."""
+    foot = 9 + 20
+    if size < 8 + foot + 8:
+        return None
+    f.seek(size - 8 - foot)
+    tail = f.read(foot + 8)
+    if tail[-8:] != _MAGIC or tail[0] != _OP_FOOTER:
+        return None
+    summary_start, offset_start, crc = struct.unpack_from("<QQI", tail, 9)
+    footer_at = size - 8 - foot
+    if summary_start == 0 or not 8 <= summary_start <= footer_at:
+        return None
+    end = offset_start if 8 <= summary_start <= offset_start <= footer_at else footer_at
+    f.seek(summary_start)
+    buf = f.read(footer_at - summary_start)
+    if crc and zlib.crc32(tail[:25], zlib.crc32(buf)) != crc:
+        return None
+    schemas: dict[int, tuple[str, str, str]] = {}
+    channels: list[tuple[int, int, str, str]] = []
+    counts: dict[int, int] = {}
+    pos, n = 0, end - summary_start
     try:
-        with open(path, "rb") as f:
-            magic = f.read(8)
+        while pos + 9 <= n:
+            op, ln = struct.unpack_from("<BQ", buf, pos)
+            body = memoryview(buf)[pos + 9 : pos + 9 + ln]
+            if pos + 9 + ln > n:
+                return None
+            if op == _OP_SCHEMA:
+                sid, name, enc, data = _parse_schema(body)
+                schemas[sid] = (name, enc, data.decode("utf-8", "replace"))
+            elif op == _OP_CHANNEL:
+                channels.append(_parse_channel(body))
+            elif op == _OP_STATISTICS:
+                r = _Rec(body, 8 + 2 + 4 + 4 + 4 + 4 + 8 + 8)
+                stop = r.u32() + r.p
+                while r.p < stop:
+                    cid = r.u16()
+                    counts[cid] = r.u64()
+            pos += 9 + ln
+    except (ValueError, UnicodeDecodeError, struct.error):
+        return None
+    return schemas, channels, counts
+
+
+def _scan_mcap(path: Path, file_idx: int, acc: _Accumulator, metadata: dict[str, str]) -> None:
+    """Stream every record of one MCAP file into ``acc``; damage -> warning, keep what was read.
+
+    The file is parsed here (MCAP spec, no private API of the ``mcap`` package). Schemas and
+    channels come from the summary section when it is intact (writers put each one only into
+    the first chunk that uses it, so one damaged chunk would otherwise orphan every later
+    message of its topics), then from the records met while streaming. Messages whose channel
+    is unknown are counted and reported.
+    """
+    try:
+        f = open(path, "rb")  # noqa: SIM115 - closed in the finally below
     except OSError as e:
         raise DatasetError(f"{path}: cannot open ({e.strerror})") from None
+    try:
+        _scan_mcap_file(path, f, file_idx, acc, metadata)
+    finally:
+        f.close()
+
+
+def _scan_mcap_file(
+    path: Path, f: Any, file_idx: int, acc: _Accumulator, metadata: dict[str, str]
+) -> None:
+    magic = f.read(8)
     if magic != _MAGIC:
         raise DatasetError(
             f"{path}: not an MCAP file (starts with {magic[:8]!r}, expected MCAP magic)"
         )
+    f.seek(0, 2)
+    size = f.tell()
     schemas: dict[int, tuple[str, str, str]] = {}
     n_before = acc.count
+    dropped_before = acc.dropped_unknown
 
     def on_schema(sid: int, name: str, enc: str, data: bytes) -> None:
-        schemas[sid] = (name, enc, data.decode("utf-8", "replace"))
+        schemas.setdefault(sid, (name, enc, data.decode("utf-8", "replace")))
 
     def on_channel(cid: int, topic: str, msg_enc: str, sid: int) -> None:
         if (file_idx, cid) in acc.channels:
@@ -295,10 +418,24 @@ def _scan_mcap(path: Path, file_idx: int, acc: _Accumulator, metadata: dict[str,
             return
         acc.add_channel(file_idx, cid, topic, name, enc, text, msg_enc)
 
+    expected: dict[int, int] = {}
+    summary = None
+    try:
+        summary = _read_summary(f, size)
+    except (OSError, ValueError, struct.error):
+        summary = None
+    if summary is not None:
+        s_schemas, s_channels, expected = summary
+        for sid, v in s_schemas.items():
+            schemas.setdefault(sid, v)
+        for cid, sid, topic, enc in s_channels:
+            on_channel(cid, topic, enc, sid)
+
     def inner(buf: bytes, chunk_start: int, salvage: bool = False) -> int:
         """Records of a decompressed chunk. ``salvage``: the chunk is cut off; stop quietly at
         the first incomplete record and keep payloads in memory (the chunk cannot be re-read)."""
         pos, n, count = 0, len(buf), 0
+        mv = memoryview(buf)
         while pos + 9 <= n:
             op, ln = struct.unpack_from("<BQ", buf, pos)
             pos += 9
@@ -308,88 +445,107 @@ def _scan_mcap(path: Path, file_idx: int, acc: _Accumulator, metadata: dict[str,
                     break
                 raise DatasetError(f"record overruns its chunk at byte {chunk_start}")
             if op == _OP_MESSAGE:
+                if ln < 22:
+                    raise DatasetError(f"message record of {ln} bytes")
                 cid, _seq, lt, _pt = struct.unpack_from("<HIQQ", buf, pos)
                 acc.add_message(
                     file_idx,
                     cid,
                     lt,
-                    memoryview(buf)[pos + 22 : end],
+                    mv[pos + 22 : end],
                     None if salvage else (file_idx, chunk_start, pos + 22, end - pos - 22),
                 )
                 count += 1
             elif op == _OP_SCHEMA:
-                from mcap.data_stream import ReadDataStream
-
-                s = Schema.read(ReadDataStream(BytesIO(buf[pos:end])))
-                on_schema(s.id, s.name, s.encoding, s.data)
+                on_schema(*_parse_schema(mv[pos:end]))
             elif op == _OP_CHANNEL:
-                from mcap.data_stream import ReadDataStream
-
-                c = Channel.read(ReadDataStream(BytesIO(buf[pos:end])))
-                on_channel(c.id, c.topic, c.message_encoding, c.schema_id)
+                cid, sid, topic, enc = _parse_channel(mv[pos:end])
+                on_channel(cid, topic, enc, sid)
             pos = end
         return count
 
-    reader = StreamReader(open(path, "rb"), emit_chunks=True)  # noqa: SIM115
-    stream = reader._stream
-    records = reader.records
     last_ok = 8
+    pos = 8
     in_summary = False
+    ended = False
+    f.seek(8)
     try:
         while True:
-            try:
-                rec = next(records)
-            except StopIteration:
+            head = f.read(9)
+            if not head or (in_summary and len(head) < 9):
                 break
-            except Exception:
-                if in_summary:  # channels without messages are listed there; not essential
+            if len(head) < 9:
+                raise EOFError(f"record header cut off at byte {pos}")
+            op, ln = struct.unpack("<BQ", head)
+            if op == 0:
+                raise DatasetError(f"invalid record opcode 0 at byte {pos}")
+            if ln > size - pos - 9:
+                if in_summary:  # a cut-off summary: every message was read already
                     break
-                raise
-            end = stream.count
-            if in_summary:
-                if isinstance(rec, Schema):
-                    on_schema(rec.id, rec.name, rec.encoding, rec.data)
-                elif isinstance(rec, Channel):
-                    on_channel(rec.id, rec.topic, rec.message_encoding, rec.schema_id)
-                continue
-            if isinstance(rec, Chunk):
-                start = end - (9 + 40 + len(rec.compression.encode()) + len(rec.data))
+                raise EOFError(f"record at byte {pos} needs {ln} bytes, {size - pos - 9} left")
+            body = f.read(ln)
+            start, pos = pos, pos + 9 + ln
+            if op == _OP_FOOTER:
+                ended = True
+                break
+            if in_summary:  # schemas/channels only (already taken when the footer is intact)
                 try:
-                    buf = _decompress(rec.compression, rec.data, rec.uncompressed_size)
-                    if rec.uncompressed_crc and zlib.crc32(buf) != rec.uncompressed_crc:
+                    if op == _OP_SCHEMA:
+                        on_schema(*_parse_schema(body))
+                    elif op == _OP_CHANNEL:
+                        cid, sid, topic, enc = _parse_channel(body)
+                        on_channel(cid, topic, enc, sid)
+                except (ValueError, UnicodeDecodeError, struct.error):
+                    break  # channels without messages are listed there; not essential
+                last_ok = pos
+                continue
+            if op == _OP_CHUNK:
+                try:
+                    r = _Rec(body)
+                    r.u64(), r.u64()
+                    usize, ucrc = r.u64(), r.u32()
+                    comp = r.string()
+                    dlen = r.u64()
+                    if r.p + dlen != len(body):
+                        raise ValueError("records length does not match the chunk length")
+                    buf = _decompress(comp, bytes(body[r.p :]), usize)
+                    if len(buf) != usize:
+                        raise ValueError(f"{len(buf)} bytes decompressed, header says {usize}")
+                    if ucrc and zlib.crc32(buf) != ucrc:
                         raise DatasetError("CRC mismatch")
                 except Exception as e:  # noqa: BLE001 - a damaged chunk is skipped, not fatal
                     acc.warnings.append(
                         f"{path}: chunk at byte {start} is corrupt ({e}); its messages skipped"
                     )
-                    last_ok = end
+                    last_ok = pos
                     continue
                 try:
                     inner(buf, start)
-                except (DatasetError, struct.error, McapError, ValueError) as e:
+                except (DatasetError, struct.error, ValueError, UnicodeDecodeError) as e:
                     acc.warnings.append(
                         f"{path}: chunk at byte {start} has damaged records ({e}); "
                         "the rest of it skipped"
                     )
-            elif isinstance(rec, Message):
-                acc.add_message(
-                    file_idx,
-                    rec.channel_id,
-                    rec.log_time,
-                    rec.data,
-                    (file_idx, -1, end - len(rec.data), len(rec.data)),
-                )
-            elif isinstance(rec, Schema):
-                on_schema(rec.id, rec.name, rec.encoding, rec.data)
-            elif isinstance(rec, Channel):
-                on_channel(rec.id, rec.topic, rec.message_encoding, rec.schema_id)
-            elif isinstance(rec, Metadata):
-                _merge_metadata(rec.name, dict(rec.metadata), metadata)
-            elif isinstance(rec, DataEnd):
-                in_summary = True  # only schemas/channels are taken from the summary
-            last_ok = end
+            elif op == _OP_MESSAGE:
+                if ln < 22:
+                    raise DatasetError(f"message record of {ln} bytes at byte {start}")
+                cid, _seq, lt, _pt = struct.unpack_from("<HIQQ", body, 0)
+                acc.add_message(file_idx, cid, lt, body[22:], (file_idx, -1, start + 31, ln - 22))
+            elif op == _OP_SCHEMA:
+                on_schema(*_parse_schema(body))
+            elif op == _OP_CHANNEL:
+                cid, sid, topic, enc = _parse_channel(body)
+                on_channel(cid, topic, enc, sid)
+            elif op == _OP_METADATA:
+                r = _Rec(body)
+                name = r.string()
+                _merge_metadata(name, r.str_map(), metadata)
+            elif op == _OP_DATA_END:
+                in_summary = True
+            last_ok = pos
+        if not ended and not in_summary:
+            raise EOFError("file ends without a data-end record")
     except (
-        McapError,
         DatasetError,
         struct.error,
         EOFError,
@@ -412,8 +568,19 @@ def _scan_mcap(path: Path, file_idx: int, acc: _Accumulator, metadata: dict[str,
             "message(s) "
             f"before it{extra}"
         )
-    finally:
-        stream._stream.close()
+    dropped = acc.dropped_unknown - dropped_before
+    if dropped:
+        acc.warnings.append(
+            f"{path}: {dropped} message(s) dropped: their channel's definition was not found "
+            "(it was in a damaged part of the file and the summary section is unreadable)"
+        )
+    total = sum(expected.values())
+    kept = acc.count - n_before
+    if total and kept + dropped < total:
+        acc.warnings.append(
+            f"{path}: read {kept} of the {total} messages the file's statistics record lists "
+            f"({total - kept} lost to damage)"
+        )
 
 
 def _salvage_chunk(path: Path, offset: int, inner: Callable[..., int]) -> int:
