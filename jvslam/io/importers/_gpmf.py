@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..._quaternion_np import quat_from_rotmat_np, quat_to_rotmat_np
 from .._dataset import Dataset, DatasetError, Stream
 from ._summary import use_default_topics
 
@@ -557,62 +558,10 @@ def _quat_from_euler(rpy: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
-def _quat_from_rotmat(R: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) -> (n, 4) w-first unit quaternions with w >= 0 (Shepperd's method)."""
-    R = np.asarray(R, np.float64).reshape(-1, 3, 3)
-    out = np.zeros((R.shape[0], 4))
-    tr = np.trace(R, axis1=1, axis2=2)
-    for n in range(R.shape[0]):
-        m, t = R[n], tr[n]
-        if t > 0:
-            s = 2.0 * np.sqrt(1.0 + t)
-            q = [
-                0.25 * s,
-                (m[2, 1] - m[1, 2]) / s,
-                (m[0, 2] - m[2, 0]) / s,
-                (m[1, 0] - m[0, 1]) / s,
-            ]
-        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-            s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-            q = [
-                (m[2, 1] - m[1, 2]) / s,
-                0.25 * s,
-                (m[0, 1] + m[1, 0]) / s,
-                (m[0, 2] + m[2, 0]) / s,
-            ]
-        elif m[1, 1] > m[2, 2]:
-            s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-            q = [
-                (m[0, 2] - m[2, 0]) / s,
-                (m[0, 1] + m[1, 0]) / s,
-                0.25 * s,
-                (m[1, 2] + m[2, 1]) / s,
-            ]
-        else:
-            s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-            q = [
-                (m[1, 0] - m[0, 1]) / s,
-                (m[0, 2] + m[2, 0]) / s,
-                (m[1, 2] + m[2, 1]) / s,
-                0.25 * s,
-            ]
-        q = np.asarray(q)
-        out[n] = q if q[0] >= 0 else -q
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
-
-
 def _quat_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """(n, 4) w-first quaternions (normalised here) -> (n, 3, 3)."""
     q = np.asarray(q, np.float64).reshape(-1, 4)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        axis=1,
-    )
+    return quat_to_rotmat_np(q / np.linalg.norm(q, axis=1, keepdims=True))
 
 
 @dataclass
@@ -776,7 +725,7 @@ def _gpmf_to_dataset(
         ds.streams["camera_orientation"] = Stream(
             "camera_orientation",
             t,
-            {"q_ref_from_body": _quat_from_rotmat(R_f)},
+            {"q_ref_from_body": quat_from_rotmat_np(R_f)},
             "/gopro/cori",
             "gopro_imu",
         )
