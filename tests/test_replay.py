@@ -26,6 +26,7 @@ from jvslam.io import (
     iter_replay_chunks,
     load_frames,
     merge_order,
+    steps_at_offset,
 )
 from jvslam.io._replay import _timing_dataset
 
@@ -324,6 +325,90 @@ def test_imu_dt_at_offset_is_exact_and_differentiable(ds, steps):
     assert np.isfinite(g)
     fd = (total(OFFSET_S + 1e-6) - total(OFFSET_S - 1e-6)) / 2e-6
     assert float(g) == pytest.approx(float(fd), rel=1e-5, abs=1e-9)
+
+
+def _crossings(ds, steps, d):
+    """Steps whose frame interval keeps the same IMU samples and aux samples when every frame
+    moves by d (no IMU stamp / aux stamp between t and t + d at either end)."""
+    t0 = steps.info.t0_ns
+    stamps = [_rel(ds.streams["imu"].t_ns, t0)] + [_rel(ds.streams[n].t_ns, t0) for n in steps.aux]
+    s = np.sort(np.concatenate(stamps))
+    lo, hi = (steps.t, steps.t + d) if d > 0 else (steps.t + d, steps.t)
+    crosses = np.searchsorted(s, hi, side="right") > np.searchsorted(s, lo, side="left")
+    return ~crosses & ~np.concatenate([[False], crosses[:-1]])
+
+
+def test_imu_dt_at_offset_first_step_of_slice(ds, steps):
+    # Regression: t_prev was the previous element of the *slice*, so the first step of any slice
+    # or chunk got imu_dt = 0 in every slot. Each step now uses its own dt_frame.
+    full = np.asarray(imu_dt_at_offset(steps, OFFSET_S + 2e-4))
+    for start in (1, 5, 37):
+        part = steps.slice(start, start + 20)
+        np.testing.assert_allclose(
+            np.asarray(imu_dt_at_offset(part, OFFSET_S)),
+            steps.imu_dt[start : start + 20],
+            atol=1e-12,
+        )
+        got = np.asarray(imu_dt_at_offset(part, OFFSET_S + 2e-4))
+        np.testing.assert_allclose(got, full[start : start + 20], atol=1e-12)
+        assert got[0].sum() == pytest.approx(steps.dt_frame[start], abs=1e-12)
+    for c in iter_replay_chunks(steps, chunk=32):
+        got = np.asarray(imu_dt_at_offset(c.steps, OFFSET_S + 2e-4))
+        np.testing.assert_allclose(
+            got[: c.n_valid], full[c.start : c.start + c.n_valid], atol=1e-12
+        )
+        assert np.all(got[c.n_valid :] == 0)  # padding steps stay inert
+
+
+def test_steps_at_offset_moves_aux_ages_and_frame_times(ds, steps):
+    # Regression: the aux sample ages stayed at the build offset when the offset moved.
+    same = steps_at_offset(steps, OFFSET_S)
+    for a, b in zip(jax.tree.leaves(same), jax.tree.leaves(steps), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
+    for d in (3e-4, -3e-4):
+        moved = steps_at_offset(steps, OFFSET_S + d)
+        other = build_replay_steps(ds, OFFSET_S + d)
+        K = min(other.info.max_imu_per_step, steps.info.max_imu_per_step)
+        ok = _crossings(ds, steps, d)
+        np.testing.assert_array_equal(other.imu_dt[ok, K:], 0.0)
+        assert ok.mean() > 0.4
+        np.testing.assert_allclose(np.asarray(moved.t), other.t, atol=1e-12)
+        np.testing.assert_allclose(
+            np.asarray(moved.imu_dt)[ok, :K], other.imu_dt[ok, :K], atol=1e-12
+        )
+        for name, a in moved.aux.items():
+            b = other.aux[name]
+            np.testing.assert_array_equal(np.asarray(a.valid)[ok], b.valid[ok])
+            np.testing.assert_allclose(np.asarray(a.age)[ok], b.age[ok], atol=1e-12)
+            np.testing.assert_allclose(np.asarray(a.t)[ok], b.t[ok], atol=1e-12)
+            v = steps.aux[name].valid
+            np.testing.assert_allclose(np.asarray(a.age)[v], steps.aux[name].age[v] + d, atol=1e-12)
+        # idempotent: from the moved steps to another offset == straight from the original
+        twice = steps_at_offset(moved, OFFSET_S - d)
+        once = steps_at_offset(steps, OFFSET_S - d)
+        for a, b in zip(jax.tree.leaves(twice), jax.tree.leaves(once), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
+    # a chunk gives the same as the full replay
+    full = steps_at_offset(steps, OFFSET_S + 3e-4)
+    part = steps_at_offset(steps.slice(40, 70), OFFSET_S + 3e-4)
+    for a, b in zip(jax.tree.leaves(part), jax.tree.leaves(full.slice(40, 70)), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
+
+
+def test_steps_at_offset_gradient_matches_finite_differences(steps):
+    chunk = jax.tree.map(jnp.asarray, next(iter(iter_replay_chunks(steps.slice(30, 90), 64))).steps)
+
+    def loss(off):
+        s = steps_at_offset(chunk, off)
+        w = jnp.sum(s.imu_dt * s.imu_gyro[..., 0] ** 2)
+        a = sum(jnp.sum(jnp.sin(3.0 * x.age) * x.valid) for x in s.aux.values())
+        return w + a + jnp.sum(jnp.cos(s.t))
+
+    x0 = OFFSET_S + 1e-4
+    g = jax.jit(jax.grad(loss))(jnp.asarray(x0))
+    fd = (loss(x0 + 1e-7) - loss(x0 - 1e-7)) / 2e-7
+    assert np.isfinite(float(g)) and abs(float(g)) > 1e-3
+    assert float(g) == pytest.approx(float(fd), rel=1e-6, abs=1e-9)
 
 
 def test_chunks_and_frames(ds, steps):

@@ -39,6 +39,7 @@ _LAZY = {
     "iter_replay_chunks": "_replay",
     "load_frames": "_replay",
     "merge_order": "_replay",
+    "steps_at_offset": "_replay",
     "PacedReplayer": "_paced",
     "ReplayStats": "_paced",
     "lateness_stats": "_paced",
@@ -66,6 +67,7 @@ if TYPE_CHECKING:
     from ._replay import iter_replay_chunks as iter_replay_chunks
     from ._replay import load_frames as load_frames
     from ._replay import merge_order as merge_order
+    from ._replay import steps_at_offset as steps_at_offset
 
 
 def __getattr__(name: str):

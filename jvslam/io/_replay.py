@@ -47,6 +47,7 @@ __all__ = [
     "iter_replay_chunks",
     "load_frames",
     "imu_dt_at_offset",
+    "steps_at_offset",
 ]
 
 #: Tie-break order for samples with equal (offset-applied) timestamps: IMU first (propagate
@@ -427,26 +428,65 @@ class ReplaySteps(eqx.Module):
         )
 
 
+def _moved_frame_times(steps: ReplaySteps, t_offset_cam_to_imu: Any) -> tuple[Any, Any]:
+    """(t_k, t_prev) at another camera offset: ``t_cam + offset`` and ``t_k - dt_frame``.
+
+    ``t_prev`` comes from the step's own ``dt_frame`` (not from the previous element), so a
+    slice or chunk of the steps gives the same values as the full replay."""
+    import jax.numpy as jnp
+
+    t_cam = jnp.asarray(steps.t_cam)
+    off = jnp.asarray(t_offset_cam_to_imu, dtype=t_cam.dtype)
+    t_k = t_cam + off
+    return t_k, t_k - jnp.asarray(steps.dt_frame)
+
+
 def imu_dt_at_offset(steps: ReplaySteps, t_offset_cam_to_imu: Any) -> Any:
     """``imu_dt`` recomputed for another camera offset (jnp, differentiable in the offset).
 
     The frame times move to ``t_cam + offset`` and each slot's dt becomes the overlap of its hold
-    segment ``[imu_t_start, imu_t_end)`` with the new ``[t[k-1], t[k])``:
-    ``clip(min(end, t_k) - max(start, t_{k-1}), 0)``. This is continuous and piecewise linear in
-    the offset (only the first and last slot of a step change) and equals ``steps.imu_dt`` at
-    the offset the steps were built with. It stays exact while the offset moves by less than
-    the distance from each frame time to the nearest IMU stamp (a few ms at 200 Hz); beyond
-    that, rebuild the steps at the new offset outside jit.
+    segment ``[imu_t_start, imu_t_end)`` with the new ``[t[k] - dt_frame[k], t[k])``:
+    ``clip(min(end, t_k) - max(start, t_k - dt_frame), 0)``. This is continuous and piecewise
+    linear in the offset (only the first and last slot of a step change) and equals
+    ``steps.imu_dt`` at the offset the steps were built with. It stays exact while the offset
+    moves by less than the distance from each frame time to the nearest IMU segment boundary
+    (a few ms at 200 Hz); beyond that, rebuild the steps at the new offset outside jit. Works on
+    any slice or chunk of the steps (each step carries its own ``dt_frame``). See
+    :func:`steps_at_offset` for the whole steps (frame times and aux sample ages too).
     """
     import jax.numpy as jnp
 
-    d = t_offset_cam_to_imu - steps.info.t_offset_cam_to_imu
-    t_k = jnp.asarray(steps.t) + d
-    t_prev = jnp.concatenate([t_k[:1], t_k[:-1]])
+    t_k, t_prev = _moved_frame_times(steps, t_offset_cam_to_imu)
     end = jnp.minimum(jnp.asarray(steps.imu_t_end), t_k[:, None])
     start = jnp.maximum(jnp.asarray(steps.imu_t_start), t_prev[:, None])
     dt = jnp.clip(end - start, 0.0)
     return jnp.where(jnp.asarray(steps.imu_mask), dt, 0.0)
+
+
+def steps_at_offset(steps: ReplaySteps, t_offset_cam_to_imu: Any) -> ReplaySteps:
+    """The steps at another camera offset (jnp leaves, differentiable in a traced offset).
+
+    Moves what depends on the offset and keeps the rest: frame times ``t = t_cam + offset``,
+    ``imu_dt`` as in :func:`imu_dt_at_offset`, and each auxiliary sample's ``age`` (``t - aux.t``
+    where valid, 0 elsewhere; ``aux.t`` of invalid slots is the frame time, so it moves too).
+    ``dt_frame`` does not change (every frame moves by the same amount). The *assignment* of
+    samples to steps (``imu_mask``, aux ``valid``/``index``) is that of the offset the steps were
+    built with (``info.t_offset_cam_to_imu``, which is kept), so the result equals a rebuild only
+    while no IMU segment boundary or aux sample crosses a frame time; an aux age can then become
+    slightly negative (the sample would belong to the next step). Idempotent: everything is
+    recomputed from ``t_cam`` and the stored segments, so applying it twice equals applying it
+    once with the second offset. Works on slices and chunks (padding steps stay inert).
+    """
+    import jax.numpy as jnp
+
+    t_k, _ = _moved_frame_times(steps, t_offset_cam_to_imu)
+    imu_dt = imu_dt_at_offset(steps, t_offset_cam_to_imu)
+    aux = {}
+    for name, a in steps.aux.items():
+        valid = jnp.asarray(a.valid)
+        t_s = jnp.where(valid, jnp.asarray(a.t), t_k)
+        aux[name] = a._replace(t=t_s, age=jnp.where(valid, t_k - t_s, 0.0))
+    return eqx.tree_at(lambda z: (z.t, z.imu_dt, z.aux), steps, (t_k, imu_dt, aux))
 
 
 def _rel_s(t_ns: np.ndarray, t0_ns: int) -> np.ndarray:
