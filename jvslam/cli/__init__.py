@@ -28,6 +28,7 @@ _COMMANDS = (
     "overlay",
     "eval",
     "tune",
+    "cache",
 )
 
 
