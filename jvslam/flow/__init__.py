@@ -1,9 +1,10 @@
 """Hierarchical RGB template-matching optical flow.
 
 Windows of frame 0 are matched in frame 1 under a translation + rotation model by SSD over the
-RGB channels, coarse to fine over a binomial pyramid (:func:`hierarchical_flow`), or at given
-points only (:func:`flow_at_points`). Images are (H, W, 3) RGB: uint8 at the edges, float32
-in [0, 1] inside. See ``docs/flow.md``.
+RGB channels, coarse to fine over a binomial pyramid (:func:`hierarchical_flow`), at given
+points only (:func:`flow_at_points`), or as stored landmark templates tracked from predictions
+inside a search ellipse (:func:`extract_point_templates`, :func:`track_point_templates`).
+Images are (H, W, 3) RGB: uint8 at the edges, float32 in [0, 1] inside. See ``docs/flow.md``.
 """
 
 from ._config import FlowConfig as FlowConfig
@@ -32,6 +33,15 @@ from ._hierarchy import hierarchical_flow as hierarchical_flow
 from ._hierarchy import hierarchical_flow_pyr as hierarchical_flow_pyr
 from ._hierarchy import window_centers as window_centers
 from ._inverse_compositional import inverse_compositional as inverse_compositional
+from ._points import LevelTemplates as LevelTemplates
+from ._points import PointTemplates as PointTemplates
+from ._points import PointTrack as PointTrack
+from ._points import empty_point_templates as empty_point_templates
+from ._points import extract_point_templates as extract_point_templates
+from ._points import levels_for_radius as levels_for_radius
+from ._points import scatter_point_templates as scatter_point_templates
+from ._points import search_radius as search_radius
+from ._points import track_point_templates as track_point_templates
 from ._pyramid import BINOMIAL_KERNEL as BINOMIAL_KERNEL
 from ._pyramid import binomial_blur as binomial_blur
 from ._pyramid import build_pyramid as build_pyramid

@@ -75,6 +75,14 @@ class FlowConfig(eqx.Module):
             recovers ~10 px prediction errors (zero-initialised 640x480 simulator pairs:
             EPE 0.35 px vs 5 px with 2 levels), ~0.5 ms more for 64 points than 2 levels.
         point_gn_iters: LM iterations per level in :func:`flow_at_points`, coarsest first.
+        point_capture_px: :func:`track_point_templates`: capture radius (level-0 px) of the
+            finest level; pyramid level ``l >= 1`` is used for a point only when its n-sigma
+            search radius exceeds ``point_capture_px * 2**(l - 1)``.
+        point_track_iters: :func:`track_point_templates`: at most this many LM iterations at
+            pyramid level 0, 1, 2, ... (**finest first**; the last value is reused); the loop
+            stops as soon as every point has converged.
+        point_min_quality: :func:`track_point_templates`: a match with a lower ``quality``
+            is ``LOST`` (0.2: a standard deviation of ~1 px along the weakest direction).
         neighbour_levels: on the finest ``neighbour_levels`` window levels each window
             starts from the best of four predictions, its own parent's and those of the three
             other parents nearest to it, by the SSD on a subsampled template (a parent that
@@ -135,6 +143,9 @@ class FlowConfig(eqx.Module):
     min_grad: float = 1e-3
     point_levels: int = 3
     point_gn_iters: tuple[int, ...] = (3, 2, 1)
+    point_capture_px: float = 2.0
+    point_track_iters: tuple[int, ...] = (3, 2, 2)
+    point_min_quality: float = 0.2
     neighbour_levels: int = 2
     neighbour_stride: int = 3
     neighbour_margin: float = 0.75
@@ -180,6 +191,10 @@ class FlowConfig(eqx.Module):
     def iters_at(self, k: int) -> int:
         """LM iterations at window level ``k`` (0 = coarsest)."""
         return int(self.gn_iters[min(k, len(self.gn_iters) - 1)])
+
+    def point_track_iters_at(self, level: int) -> int:
+        """LM iterations of :func:`track_point_templates` at pyramid ``level`` (0 = finest)."""
+        return int(self.point_track_iters[min(level, len(self.point_track_iters) - 1)])
 
     def point_iters_at(self, i: int) -> int:
         """LM iterations at the ``i``-th (coarsest first) level of :func:`flow_at_points`."""

@@ -1,0 +1,245 @@
+"""Stored point templates and bounded active search (jvslam.flow._points).
+
+References: analytic textures moved by exactly known sub-pixel shifts and rotations (rendered
+from the texture function, so the truth is exact), cv2.warpAffine of the real Middlebury frame
+by a known rotation + shift, the Middlebury ground-truth flow, and cv2.calcOpticalFlowPyrLK on
+the same points.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jvslam.flow as F
+from jvslam._status import Status
+
+CFG = F.FlowConfig()
+OK = int(Status.OK)
+
+
+def texture(xs: np.ndarray, ys: np.ndarray, seed: int = 0, n: int = 14) -> np.ndarray:
+    """(..., 3) smooth RGB texture in [0, 1]: random sinusoids with periods 10..40 px."""
+    rng = np.random.default_rng(seed)
+    out = np.full(xs.shape + (3,), 0.5)
+    for c in range(3):
+        for _ in range(n):
+            period = rng.uniform(10.0, 40.0)
+            th, ph = rng.uniform(0, 2 * np.pi, 2)
+            k = 2 * np.pi / period
+            out[..., c] += 0.3 / n * 2 * np.cos(k * (np.cos(th) * xs + np.sin(th) * ys) + ph)
+    return np.clip(out, 0.0, 1.0)
+
+
+def moved_pair(hw=(180, 240), shift=(0.37, -0.61), angle_deg=2.0, seed=0):
+    """Frame 0 = texture; frame 1 = texture rotated about the image centre and shifted:
+    a frame-0 point p appears at ``c + R (p - c) + shift`` (exact, analytic rendering)."""
+    h, w = hw
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    a = math.radians(angle_deg)
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    q = np.stack([xs - c[0] - shift[0], ys - c[1] - shift[1]], -1) @ rot  # R^T (q - c - t)
+    img1 = texture(q[..., 0] + c[0], q[..., 1] + c[1], seed)
+    img0 = texture(xs, ys, seed)
+
+    def truth(p):
+        return (p - c) @ rot.T + c + np.asarray(shift)
+
+    return jnp.asarray(img0, jnp.float32), jnp.asarray(img1, jnp.float32), truth
+
+
+def grid_points(hw, n_side, margin):
+    h, w = hw
+    xs = np.linspace(margin, w - 1 - margin, n_side)
+    ys = np.linspace(margin, h - 1 - margin, n_side)
+    gx, gy = np.meshgrid(xs, ys)
+    return np.stack([gx.ravel(), gy.ravel()], -1).astype(np.float32)
+
+
+def iso_cov(n, sigma):
+    return np.tile(np.eye(2, dtype=np.float32) * sigma**2, (n, 1, 1))
+
+
+def mahalanobis2(xy, pred, cov):
+    d = np.asarray(xy, np.float64) - pred
+    return np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov), d)
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    img0, img1, truth = moved_pair()
+    pyr0, pyr1 = F.build_pyramid(img0, 3), F.build_pyramid(img1, 3)
+    pts = grid_points((180, 240), 8, 40.0)  # 64 points
+    return pyr0, pyr1, pts, truth(pts.astype(np.float64)), F.extract_point_templates(pyr0, pts)
+
+
+def test_templates_fixed_shapes_and_mask(synthetic):
+    pyr0, _, pts, _, tpl = synthetic
+    assert len(tpl.levels) == CFG.point_levels
+    assert tpl.levels[0].values.shape == (64, 300, 3) and tpl.levels[0].values.dtype == jnp.float32
+    assert tpl.levels[2].hess.shape == (64, 3, 3) and bool(jnp.all(tpl.valid))
+    bad = np.array([[-5.0, 10.0], [np.nan, 3.0], [10.0, 10.0]], np.float32)
+    t2 = F.extract_point_templates(pyr0, bad)
+    assert np.asarray(t2.valid).tolist() == [False, False, True]
+    for leaf in jax.tree.leaves(t2):
+        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+
+
+def test_recovers_known_subpixel_shift_and_rotation(synthetic):
+    _, pyr1, pts, gt, tpl = synthetic
+    rng = np.random.default_rng(1)
+    pred = gt + rng.uniform(-1.5, 1.5, gt.shape)
+    r = F.track_point_templates(pyr1, tpl, pred, iso_cov(64, 1.0))
+    err = np.linalg.norm(np.asarray(r.xy) - gt, axis=1)
+    assert np.all(np.asarray(r.status) == OK), np.asarray(r.status)
+    assert np.max(err) < 0.05 and np.median(err) < 0.02, err
+    np.testing.assert_allclose(np.degrees(np.asarray(r.alpha)), 2.0, atol=0.1)
+    assert np.all(np.asarray(r.quality) > 0.5) and np.all(np.isfinite(np.asarray(r.cov)))
+
+
+@pytest.mark.parametrize("k_px", [1.0, 3.0, 6.0])
+def test_prediction_off_by_k_inside_ellipse_converges(synthetic, k_px):
+    """A prediction k px off (random direction) with sigma = k/2 (truth at 2 sigma, inside
+    the 3-sigma ellipse) converges; the levels used grow with the ellipse."""
+    _, pyr1, pts, gt, tpl = synthetic
+    ang = np.random.default_rng(2).uniform(0, 2 * np.pi, 64)
+    pred = gt + k_px * np.stack([np.cos(ang), np.sin(ang)], 1)
+    r = F.track_point_templates(pyr1, tpl, pred, iso_cov(64, k_px / 2))
+    err = np.linalg.norm(np.asarray(r.xy) - gt, axis=1)
+    assert np.mean(np.asarray(r.status) == OK) >= 0.95 and np.median(err) < 0.03, (err, r.status)
+    expect = np.asarray(F.levels_for_radius(jnp.full(64, 3 * k_px / 2), CFG))
+    np.testing.assert_array_equal(np.asarray(r.n_levels), expect)
+
+
+def test_prediction_outside_ellipse_is_gated(synthetic):
+    """Truth 4 px from the prediction, sigma 0.5 px (8 sigma): no match may be reported OK
+    outside the 3-sigma ellipse, and the points that found the truth are GATED."""
+    _, pyr1, pts, gt, tpl = synthetic
+    ang = np.random.default_rng(3).uniform(0, 2 * np.pi, 64)
+    pred = gt + 4.0 * np.stack([np.cos(ang), np.sin(ang)], 1)
+    cov = iso_cov(64, 0.5)
+    r = F.track_point_templates(pyr1, tpl, pred, cov)
+    st = np.asarray(r.status)
+    m2 = mahalanobis2(r.xy, pred, cov)
+    assert np.all((st & int(Status.GATED) != 0) | (m2 <= 9.0 + 1e-3))
+    assert np.all(st != OK) or np.all(m2[st == OK] <= 9.0 + 1e-3)
+    assert np.asarray(r.n_levels).max() == 1  # 1.5 px radius: the finest level only
+    assert np.mean(st != OK) > 0.9, st
+
+
+def test_black_and_constant_images_lost_without_nan():
+    for value in (0, 128):
+        img = np.full((120, 160, 3), value, np.uint8)
+        pyr = F.build_pyramid(img, 3)
+        pts = grid_points((120, 160), 4, 30.0)
+        tpl = F.extract_point_templates(pyr, pts)
+        r = F.track_point_templates(pyr, tpl, pts + 0.5, iso_cov(16, 2.0))
+        for leaf in r:
+            assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+        assert np.all(np.asarray(r.status) & int(Status.LOST)), r.status
+        np.testing.assert_allclose(np.asarray(r.quality), 0.0)
+
+
+def test_outside_image_nan_and_empty_slots(synthetic):
+    _, pyr1, pts, gt, tpl = synthetic
+    pred = np.array(gt, np.float64)
+    pred[0] = [-30.0, 50.0]  # outside the image
+    pred[1] = [np.nan, 50.0]  # bad input
+    cov = iso_cov(64, 1.0)
+    store = F.scatter_point_templates(
+        tpl, jnp.array([2]), F.empty_point_templates(1), jnp.array([True])
+    )  # slot 2 emptied
+    r = F.track_point_templates(pyr1, store, pred, cov)
+    st = np.asarray(r.status)
+    assert st[0] & int(Status.BEHIND_CAMERA)
+    assert st[1] & int(Status.NONFINITE_INPUT) and st[1] & int(Status.LOST)
+    assert st[2] & int(Status.LOST) and st[3] == OK
+    for leaf in r:
+        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+
+
+def test_scatter_replaces_rows_and_jitted_step_matches(synthetic):
+    """A fixed-capacity map filled by scatters tracks like the templates it holds, inside a
+    jitted step that builds the pyramid once (under vmap over two frames too)."""
+    pyr0, pyr1, pts, gt, tpl = synthetic
+    store = F.empty_point_templates(80)
+    slots = jnp.arange(64) + 8
+    store = F.scatter_point_templates(store, slots, tpl)
+    assert int(jnp.sum(store.valid)) == 64
+    np.testing.assert_array_equal(np.asarray(store.levels[1].values[8:72]),
+                                  np.asarray(tpl.levels[1].values))  # fmt: skip
+    pred = np.zeros((80, 2), np.float32)
+    pred[8:72] = gt + 0.8
+
+    @jax.jit
+    def step(img, store, pred, cov):
+        pyr = F.build_pyramid(img, 3)  # once per frame
+        return F.track_point_templates(pyr, store, pred, cov)
+
+    img1 = pyr1[0]
+    r = step(img1, store, pred, iso_cov(80, 1.0))
+    r0 = F.track_point_templates(pyr1, tpl, pred[8:72], iso_cov(64, 1.0))
+    np.testing.assert_allclose(np.asarray(r.xy[8:72]), np.asarray(r0.xy), atol=1e-4)
+    assert np.all(np.asarray(r.status[:8]) & int(Status.LOST))
+    rv = jax.vmap(step, in_axes=(0, None, None, None))(
+        jnp.stack([img1, img1]), store, pred, iso_cov(80, 1.0)
+    )
+    np.testing.assert_allclose(np.asarray(rv.xy[1, 8:72]), np.asarray(r0.xy), atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- real images
+@pytest.fixture(scope="module")
+def rubberwhale(shared_data):
+    d = shared_data / "flow" / "middlebury-rubberwhale"
+    a = cv2.cvtColor(cv2.imread(str(d / "rubberwhale1.png")), cv2.COLOR_BGR2RGB)
+    b = cv2.cvtColor(cv2.imread(str(d / "rubberwhale2.png")), cv2.COLOR_BGR2RGB)
+    gt, known = F.read_flo(d / "flow_gt_from_OpticalFlowToolkit.flo")
+    return a, b, gt, known
+
+
+def test_real_image_known_warp(rubberwhale):
+    """The real Middlebury frame rotated by 1.5 deg and shifted by (3.2, -1.7) px
+    (cv2.warpAffine): tracked from predictions within 1.5 px, as PyrLK on the same points."""
+    a = rubberwhale[0]
+    h, w = a.shape[:2]
+    m = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), -1.5, 1.0)
+    m[:, 2] += (3.2, -1.7)
+    b = cv2.warpAffine(a, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    pts = grid_points((h, w), 8, 45.0)
+    gt = pts.astype(np.float64) @ m[:, :2].T + m[:, 2]
+    pred = gt + np.random.default_rng(4).uniform(-1.5, 1.5, gt.shape)
+    tpl = F.extract_point_templates(F.build_pyramid(a, 3), pts)
+    r = F.track_point_templates(F.build_pyramid(b, 3), tpl, pred, iso_cov(64, 1.0))
+    err = np.linalg.norm(np.asarray(r.xy) - gt, axis=1)
+    ok = np.asarray(r.status) == OK
+    assert ok.mean() > 0.9 and np.median(err[ok]) < 0.05 and np.mean(err[ok] < 0.2) > 0.95, err
+    assert abs(np.degrees(np.median(np.asarray(r.alpha)[ok])) - 1.5) < 0.1
+    ga, gb = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cv2.cvtColor(b, cv2.COLOR_RGB2GRAY)
+    p1, _, _ = cv2.calcOpticalFlowPyrLK(ga, gb, pts[:, None], pred[:, None].astype(np.float32),
+                                        winSize=(21, 21), maxLevel=2,
+                                        flags=cv2.OPTFLOW_USE_INITIAL_FLOW)  # fmt: skip
+    err_lk = np.linalg.norm(p1[:, 0] - gt, axis=1)
+    assert np.median(err[ok]) <= np.median(err_lk) + 0.01, (np.median(err), np.median(err_lk))
+
+
+def test_real_pair_ground_truth(rubberwhale):
+    """RubberWhale frame 1 -> 2 (non-rigid, occlusions) against the ground-truth flow, from
+    predictions within 1 px of it: OK points are accurate, and those flagged are worse."""
+    a, b, gt_flow, gt_known = rubberwhale
+    h, w = a.shape[:2]
+    pts = grid_points((h, w), 16, 30.0)  # 256 points
+    ix, iy = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+    gt = pts + gt_flow[iy, ix].astype(np.float64)
+    pred = gt + np.random.default_rng(5).uniform(-1.0, 1.0, gt.shape)
+    tpl = F.extract_point_templates(F.build_pyramid(a, 3), pts)
+    r = F.track_point_templates(F.build_pyramid(b, 3), tpl, pred, iso_cov(len(pts), 1.0))
+    err = np.linalg.norm(np.asarray(r.xy) - gt, axis=1)[gt_known[iy, ix]]
+    ok = (np.asarray(r.status) == OK)[gt_known[iy, ix]]
+    assert ok.mean() > 0.7 and np.median(err[ok]) < 0.15, (ok.mean(), np.median(err[ok]))
+    assert np.mean(err[ok] > 1.0) < 0.05
