@@ -200,8 +200,9 @@ def test_karma_flight_controller_streams(shared_data):
     assert 5.0 < np.linalg.norm(fimu["accel"], axis=1).mean() < 15.0  # g -> m/s^2
     assert fimu["accel"].mean(0)[2] < 0  # FRD: specific force up = -z
     assert any("SCPR" in w for w in ds.warnings)  # pressure present but empty in this chunk
-    cam = ds.streams["imu"]
-    assert 190 < len(cam) < 200
+    cam = ds.streams["imu"]  # at the camera gyro's ~400 Hz, accel (~200 Hz) interpolated
+    assert 380 < len(cam) < 410
+    assert 190 < len(ds.streams["accel_lowrate"]) < 200
     assert 7.0 < np.linalg.norm(cam["accel"], axis=1).mean() < 13.0
 
 
@@ -211,9 +212,12 @@ def test_karma_flight_controller_streams(shared_data):
 )
 def test_gpmf_chunks_rates_units(shared_data, name, gyro_hz):
     ds = im.import_gpmf_raw(shared_data / CHUNKS / name)
-    imu = ds.streams["imu"]
-    assert 190 <= len(imu) <= 210  # one second of ~200 Hz accel
-    n_gyro = len(ds.streams.get("gyro_highrate", imu))
+    imu = ds.streams["imu"]  # at the gyro's own rate (one second of it)
+    assert abs(len(imu) - gyro_hz) / gyro_hz < 0.05
+    assert 190 <= len(ds.streams.get("accel_lowrate", imu)) <= 210  # ~200 Hz accel
+    acc = im.import_gpmf_raw(shared_data / CHUNKS / name, imu_rate="accel")
+    assert 190 <= len(acc.streams["imu"]) <= 210
+    n_gyro = len(acc.streams.get("gyro_highrate", acc.streams["imu"]))
     assert abs(n_gyro - gyro_hz) / gyro_hz < 0.05
     a = np.linalg.norm(imu["accel"], axis=1).mean()
     assert 8.8 < a < 11.0

@@ -88,3 +88,170 @@ def test_messages_of_undefined_channels_are_counted(tmp_path: Path):
     n_dropped = int(msg[0].split(": ")[1].split(" ")[0])
     n_chunk0 = sum(int(np.sum(s.t_ns <= ci[0].message_end_time)) for s in full.streams.values())
     assert n_read + n_dropped + n_chunk0 == sum(len(s) for s in full.streams.values())
+
+
+# --------------------------------------------------------------------------------- GoPro GPMF
+
+GOPRO = "video-imu/gopro-max-heromode/max-heromode.mp4"
+
+
+def _gpmd_stts_last(src: Path, dst: Path, delta: int) -> int:
+    """Copy an MP4 with the gpmd track's last stts delta set to ``delta`` (in place, same size)."""
+    import struct
+
+    from jvslam.io.importers._gpmf import _find
+
+    buf = bytearray(src.read_bytes())
+    with open(src, "rb") as f:
+        moov = _find(f, 0, len(buf), ["moov"])[0]
+        for ts, te in _find(f, *moov, ["trak"]):
+            stbl = _find(f, ts, te, ["mdia", "minf", "stbl"])[0]
+            sd = _find(f, *stbl, ["stsd"])[0][0]
+            if bytes(buf[sd + 12 : sd + 16]) != b"gpmd":
+                continue
+            st = _find(f, *stbl, ["stts"])[0][0]
+            ne = struct.unpack(">I", buf[st + 4 : st + 8])[0]
+            last = st + 8 + 8 * (ne - 1)
+            cnt, old = struct.unpack(">II", buf[last : last + 8])
+            assert cnt == 1
+            struct.pack_into(">I", buf, last + 4, delta)
+            dst.write_bytes(bytes(buf))
+            return old
+    raise AssertionError("no gpmd track")
+
+
+def test_stream_clock_with_short_last_payload():
+    """True clock 199.8 Hz; 10 full payloads of 1.001 s and a last one holding 0.07 s whose
+    stts still says 1.001 s: the fit must not stretch the clock."""
+    from jvslam.io.importers import stream_times_ns
+
+    rate, dur = 199.8, 1_001_000_000
+    t_true = np.arange(int(10.07 * rate)) / rate * 1e9  # sample k at k / rate
+    start = np.arange(11) * dur
+    counts = np.histogram(t_true, bins=np.append(start, 11 * dur))[0]
+    assert counts[-1] < 20
+    t = stream_times_ns(counts, start, np.full(11, dur))
+    # sample k is somewhere in [its true time, + one period) since payload starts are not
+    # sample-aligned; the fitted clock is within one period everywhere, drift-free
+    assert np.abs(t - t_true).max() < 1e9 / rate
+    slope = np.polyfit(np.arange(len(t)), t, 1)[0]
+    assert abs(1e9 / slope / rate - 1) < 2e-4
+    # a payload that could not be decoded: same clock on both sides of the gap
+    c2 = counts.copy()
+    c2[4] = 0
+    valid = np.ones(11, bool)
+    valid[4] = False
+    t2 = stream_times_ns(c2, start, np.full(11, dur), valid=valid)
+    keep = np.ones(len(t_true), bool)
+    keep[counts[:4].sum() : counts[:5].sum()] = False
+    assert np.abs(t2 - t_true[keep]).max() < 1e9 / rate
+
+
+@pytest.fixture(scope="module")
+def gopro_short_last(shared_data, tmp_path_factory):
+    """The MAX clip with its last payload's stts duration set to the nominal 1.001 s (as
+    HERO5 writes it) although it holds 0.53 s of samples."""
+    from jvslam.io.importers import import_gopro
+
+    p = tmp_path_factory.mktemp("gopro") / "last1001.mp4"
+    assert _gpmd_stts_last(shared_data / GOPRO, p, 1001) == 533
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return import_gopro(shared_data / GOPRO), import_gopro(p)
+
+
+def test_gopro_one_per_frame_stream_on_the_frames(gopro_short_last):
+    import json
+
+    for ds in gopro_short_last:
+        cam, cori = ds.images["camera"], ds.streams["camera_orientation"]
+        n = min(len(cam), len(cori))
+        assert n >= 314
+        assert np.abs(cori.t_ns[:n] - cam.t_ns[:n]).max() < 1_000_000  # 1 ms over the clip
+        chk = json.loads(ds.metadata["jvslam.import.gpmf"])["per_frame_check"]
+        assert chk["camera_orientation"]["max_abs_ms"] < 1.0
+        assert not any("drifts" in w for w in ds.warnings)
+    a, b = (d.streams["imu"] for d in gopro_short_last)
+    np.testing.assert_array_equal(a.t_ns, b.t_ns)  # the nominal last duration changes nothing
+    # the rate agrees with the camera's own STMP microsecond stamps to 0.1 %
+    meta = json.loads(gopro_short_last[1].metadata["jvslam.import.gpmf"])["streams"]
+    acc = meta["GoPro Max/ACCL"]
+    assert abs(acc["rate_hz"] / acc["stmp_rate_hz"] - 1) < 1e-3
+
+
+def test_gopro_multirow_samples_are_one_sample(gopro_short_last):
+    """MAX SCEN (6 class rows per sample) and HUES (3 rows) are sampled like YAVG (~9.25 Hz)."""
+    ds = gopro_short_last[0]
+    y, sc, hu = (ds.streams[f"gpmf_max_{k}"] for k in ("yavg", "scen", "hues"))
+    for s, rows in ((sc, 6), (hu, 3)):
+        np.testing.assert_array_equal(s.t_ns, y.t_ns)
+        assert np.all(s["rows"] == rows) and s["value"].shape == (len(y), rows * 2)
+    assert 9.0 < sc.rate_hz < 9.5
+    span = (sc.t_ns[-1] - sc.t_ns[0]) * 1e-9
+    assert span < 10.6  # within the 10.5 s clip
+    # the SCEN probabilities of one sample sum to ~1
+    p = sc["value"][:, 1::2].sum(axis=1)
+    assert np.abs(p - 1).max() < 0.05
+
+
+def test_gopro_damaged_payload_is_skipped(shared_data, tmp_path):
+    from jvslam.io.importers import import_gopro
+    from jvslam.io.importers._gpmf import mp4_track_samples
+
+    src = shared_data / GOPRO
+    t = next(t for t in mp4_track_samples(src) if t.codec == "gpmd")
+    buf = bytearray(src.read_bytes())
+    o = int(t.offsets[3])
+    buf[o + 20 : o + 60] = b"\xff" * 40
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(bytes(buf))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = import_gopro(src, frames=False)
+        ds = import_gopro(bad, frames=True)
+    w = [x for x in ds.warnings if "payloads damaged and skipped" in x]
+    assert w and "1 of 11" in w[0] and "payload 3" in w[0] and str(bad) in w[0]
+    assert len(ds.images["camera"]) == 315  # the video survives
+    imu, r = ds.streams["imu"], ref.streams["imu"]
+    assert 0.85 * len(r) < len(imu) < 0.95 * len(r)
+    # the intact payloads' samples: same values at the same times (to the clock fit's ns)
+    j = np.clip(np.searchsorted(r.t_ns, imu.t_ns), 1, len(r) - 1)
+    j = np.where(np.abs(r.t_ns[j - 1] - imu.t_ns) < np.abs(r.t_ns[j] - imu.t_ns), j - 1, j)
+    assert np.abs(r.t_ns[j] - imu.t_ns).max() < 1_000_000  # 1 ms (gyro period 5 ms)
+    np.testing.assert_array_equal(r["gyro"][j], imu["gyro"])
+
+
+def test_raw_gpmf_truncated_keeps_streams_before_the_cut(shared_data, tmp_path):
+    from jvslam.io.importers import import_gpmf_raw
+
+    src = shared_data / "video-imu/gpmf-chunks/hero5.raw"
+    data = src.read_bytes()
+    cut = tmp_path / "cut.raw"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        full = import_gpmf_raw(src)
+        ds = import_gpmf_raw(cut)
+    assert any("damaged part" in w and "truncated" in w for w in ds.warnings)
+    assert 0 < len(ds.streams) < len(full.streams)
+    for name, s in ds.streams.items():
+        if name in full.streams and len(s) == len(full.streams[name]):
+            for k in s.fields:
+                np.testing.assert_array_equal(s[k], full.streams[name][k])
+
+
+def test_gpmf_decode_error_names_the_source():
+    from jvslam.io import DatasetError
+    from jvslam.io.importers import parse_gpmf_payload
+
+    def klv(key: str, typ: str, size: int, data: bytes) -> bytes:
+        pad = (-len(data)) % 4
+        return key.encode() + typ.encode() + bytes([size]) + (len(data) // size).to_bytes(2, "big") + data + b"\0" * pad
+
+    strm = klv("STNM", "G", 16, b"x" * 16) + klv("ACCL", "s", 6, b"\0" * 12)
+    buf = klv("DEVC", "\0", 1, klv("DVNM", "c", 1, b"cam") + klv("STRM", "\0", 1, strm))
+    with pytest.raises(DatasetError, match=r"clip\.mp4 payload 7.*STNM.*unsupported type"):
+        parse_gpmf_payload(buf, "clip.mp4 payload 7")
+    problems: list[str] = []
+    assert parse_gpmf_payload(buf, "clip.mp4", problems) == []
+    assert problems and "clip.mp4" in problems[0]

@@ -114,8 +114,15 @@ class Klv:
     children: list[Klv] = field(default_factory=list)
 
 
-def walk_gpmf(buf: bytes, source: str = "gpmf") -> list[Klv]:
-    """Parse a GPMF byte buffer into a KLV tree (big-endian, 32-bit aligned)."""
+def walk_gpmf(
+    buf: bytes, source: str = "gpmf", problems: list[str] | None = None, _base: int = 0
+) -> list[Klv]:
+    """Parse a GPMF byte buffer into a KLV tree (big-endian, 32-bit aligned).
+
+    A truncated buffer raises DatasetError, unless ``problems`` is a list: then the KLVs before
+    the cut are returned (a nest cut off keeps its complete children) and the problem is
+    appended there.
+    """
     out: list[Klv] = []
     i, n = 0, len(buf)
     while i + 8 <= n:
@@ -125,21 +132,31 @@ def walk_gpmf(buf: bytes, source: str = "gpmf") -> list[Klv]:
             continue
         try:
             key = key_b.decode("ascii")
+            if not key.isprintable():
+                raise UnicodeDecodeError("ascii", key_b, 0, 4, "not printable")
         except UnicodeDecodeError as e:
-            raise DatasetError(f"{source}: byte {i}: not a GPMF key {key_b!r}") from e
+            raise DatasetError(f"{source}: byte {_base + i}: not a GPMF key {key_b!r}") from e
         typ = chr(buf[i + 4])
         size = buf[i + 5]
         (repeat,) = struct.unpack(">H", buf[i + 6 : i + 8])
         length = size * repeat
         j = i + 8
         if j + length > n:
-            raise DatasetError(
-                f"{source}: KLV {key!r} at byte {i} needs {length} bytes, {n - j} left (truncated)"
+            msg = (
+                f"{source}: KLV {key!r} at byte {_base + i} needs {length} bytes, {n - j} left "
+                "(truncated)"
             )
+            if problems is None:
+                raise DatasetError(msg)
+            problems.append(msg)
+            if typ == "\0":  # keep the complete children of a cut-off nest
+                kids = walk_gpmf(bytes(buf[j:n]), source, problems, _base + j)
+                out.append(Klv(key, typ, size, repeat, bytes(buf[j:n]), kids))
+            break
         data = bytes(buf[j : j + length])
         item = Klv(key, typ, size, repeat, data)
         if typ == "\0":
-            item.children = walk_gpmf(data, source)
+            item.children = walk_gpmf(data, source, problems, _base + j)
         out.append(item)
         i = j + ((length + 3) & ~3)
     return out
@@ -236,10 +253,16 @@ def _split_units(u: object, n: int) -> list[str]:
     return [str(u).strip()] * n
 
 
-def parse_gpmf_payload(buf: bytes, source: str = "gpmf") -> list[GpmfStream]:
-    """Decode every STRM of one GPMF payload (all DEVCs) into :class:`GpmfStream` items."""
+def parse_gpmf_payload(
+    buf: bytes, source: str = "gpmf", problems: list[str] | None = None
+) -> list[GpmfStream]:
+    """Decode every STRM of one GPMF payload (all DEVCs) into :class:`GpmfStream` items.
+
+    Errors name ``source`` and the stream. ``problems``: see :func:`walk_gpmf` (a truncated
+    payload gives the streams before the cut; a stream that cannot be decoded is skipped).
+    """
     out: list[GpmfStream] = []
-    for dev in walk_gpmf(buf, source):
+    for dev in walk_gpmf(buf, source, problems):
         if dev.key != "DEVC":
             continue
         dvnm, dvid = "", 0
@@ -250,40 +273,53 @@ def parse_gpmf_payload(buf: bytes, source: str = "gpmf") -> list[GpmfStream]:
                 v = _prop_value(item)
                 dvid = int(v) if isinstance(v, int | float) else 0
             elif item.key == "STRM":
-                props: dict[str, object] = {}
-                type_str = ""
-                for sub in item.children:
-                    if sub.key == "TYPE":
-                        type_str = str(_prop_value(sub))
-                        continue
-                    if sub.key in _PROPS or sub.type == "\0":
-                        props[sub.key] = _prop_value(sub) if sub.type != "\0" else None
-                        continue
-                    vals = _decode_values(sub, type_str)
-                    if isinstance(vals, list):  # string data stream
-                        props[sub.key] = vals
-                        continue
-                    scal = props.get("SCAL")
-                    if scal is not None:
-                        s = np.asarray(scal, dtype=np.float64).reshape(-1)
-                        s = np.where(s == 0, 1.0, s)
-                        if s.size == vals.shape[1] or s.size == 1:
-                            vals = vals / s
-                        elif vals.shape[1] % s.size == 0:  # per-field scale repeated
-                            vals = vals / np.tile(s, vals.shape[1] // s.size)
-                    units = _split_units(props.get("SIUN", props.get("UNIT")), vals.shape[1])
-                    out.append(
-                        GpmfStream(
-                            dvnm,
-                            dvid,
-                            sub.key,
-                            str(props.get("STNM", "")),
-                            vals,
-                            units,
-                            dict(props),
-                            type_str,
-                        )
-                    )
+                try:
+                    out.extend(_parse_strm(item, dvnm, dvid))
+                except (DatasetError, ValueError) as e:
+                    where = f"{source}: device {dvnm!r} STRM: {e}"
+                    if problems is None:
+                        raise DatasetError(where) from None
+                    problems.append(where + "; stream skipped")
+    return out
+
+
+def _parse_strm(item: Klv, dvnm: str, dvid: int) -> list[GpmfStream]:
+    """The data KLVs of one STRM, with its sticky properties applied."""
+    out: list[GpmfStream] = []
+    props: dict[str, object] = {}
+    type_str = ""
+    for sub in item.children:
+        if sub.key == "TYPE":
+            type_str = str(_prop_value(sub))
+            continue
+        if sub.key in _PROPS or sub.type == "\0":
+            props[sub.key] = _prop_value(sub) if sub.type != "\0" else None
+            continue
+        vals = _decode_values(sub, type_str)
+        if isinstance(vals, list):  # string data stream
+            props[sub.key] = vals
+            continue
+        scal = props.get("SCAL")
+        if scal is not None:
+            s = np.asarray(scal, dtype=np.float64).reshape(-1)
+            s = np.where(s == 0, 1.0, s)
+            if s.size == vals.shape[1] or s.size == 1:
+                vals = vals / s
+            elif vals.shape[1] % s.size == 0:  # per-field scale repeated
+                vals = vals / np.tile(s, vals.shape[1] // s.size)
+        units = _split_units(props.get("SIUN", props.get("UNIT")), vals.shape[1])
+        out.append(
+            GpmfStream(
+                dvnm,
+                dvid,
+                sub.key,
+                str(props.get("STNM", "")),
+                vals,
+                units,
+                dict(props),
+                type_str,
+            )
+        )
     return out
 
 
@@ -468,28 +504,62 @@ def gpmd_payloads(path: str | Path) -> tuple[list[bytes], np.ndarray, np.ndarray
     return payloads, start.astype(np.int64), dur.astype(np.int64)
 
 
-def stream_times_ns(counts: np.ndarray, start_ns: np.ndarray, dur_ns: np.ndarray) -> np.ndarray:
+def stream_times_ns(
+    counts: np.ndarray,
+    start_ns: np.ndarray,
+    dur_ns: np.ndarray,
+    *,
+    valid: np.ndarray | None = None,
+    end_bound_ns: int | None = None,
+) -> np.ndarray:
     """Per-sample times for a stream with ``counts[i]`` samples in payload i.
 
-    Fits ``t = a + b * k`` (k the cumulative sample index) through the payload boundaries
-    (k = samples before payload i at its start time, and the total at the last payload's end),
-    so the sample clock is uniform over the clip; with one payload the samples are spread
-    uniformly over it. Returns (sum(counts),) int64 ns.
+    Fits one clock ``t = a_s + b * k`` (k the cumulative sample index, one slope ``b``) through
+    the *starts* of the payloads: the start of payload i is the time of sample ``sum(counts[:i])``
+    wherever the stream has data in payload i or i - 1. The end of the last payload is not used
+    when the slope is otherwise determined: a clip's last payload is usually cut short while its
+    ``stts`` duration stays nominal (1.001 s), which would stretch every stream. Payloads that
+    could not be decoded (``valid[i]`` False) hold an unknown number of samples: the fit gets a
+    new intercept ``a_s`` after each of them (same slope). With a single usable start the
+    samples are spread uniformly over the payload, its end bounded by ``end_bound_ns`` (e.g. the
+    video's end). Returns (sum(counts),) int64 ns.
     """
     counts = np.asarray(counts, np.int64)
+    start_ns = np.asarray(start_ns, np.int64)
+    dur_ns = np.asarray(dur_ns, np.int64)
     total = int(counts.sum())
     if total == 0:
         return np.zeros(0, np.int64)
+    n = len(counts)
+    valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
     cum = np.concatenate([[0], np.cumsum(counts)])
-    k = cum.astype(np.float64)
-    t = np.concatenate([start_ns, [start_ns[-1] + dur_ns[-1]]]).astype(np.float64)
-    keep = np.concatenate([counts > 0, [True]])  # boundaries where a stream has data
-    k, t = k[keep], t[keep]
-    if len(k) >= 2 and np.ptp(k) > 0:
-        b, a = np.polyfit(k, t, 1)
-    else:
-        a, b = float(start_ns[0]), float(dur_ns[0]) / max(total, 1)
-    return np.round(a + b * np.arange(total)).astype(np.int64)
+    seg = np.cumsum(np.concatenate([[0], ~valid[:-1]]))  # segment of each payload's start
+    has = counts > 0
+    prev = np.concatenate([[False], has[:-1] & valid[:-1]])
+    use = valid & (has | prev)
+    k = cum[:-1][use].astype(np.float64)
+    t = start_ns[use].astype(np.float64)
+    s = seg[use]
+    num = den = 0.0
+    for g in np.unique(s):
+        m = s == g
+        dk, dt = k[m] - k[m].mean(), t[m] - t[m].mean()
+        num += float(dk @ dt)
+        den += float(dk @ dk)
+    if den > 0:
+        b = num / den
+    else:  # one usable start: spread the first payload with data over its (bounded) duration
+        i = int(np.flatnonzero(has)[0])
+        end = int(start_ns[i] + dur_ns[i])
+        if end_bound_ns is not None and start_ns[i] < end_bound_ns < end:
+            end = int(end_bound_ns)
+        b = (end - start_ns[i]) / max(int(counts[i]), 1)
+    a = {int(g): float(np.mean(t[s == g] - b * k[s == g])) for g in np.unique(s)}
+    p_of = np.repeat(np.arange(n), counts)  # payload of each sample
+    seg_s = seg[p_of]
+    # a sample in a segment without a usable start cannot happen (its payload's start is one)
+    off = np.array([a.get(int(g), a[min(a)]) for g in seg_s])
+    return np.round(off + b * np.arange(total)).astype(np.int64)
 
 
 def apply_orin(values: np.ndarray, orin: str) -> np.ndarray:
@@ -574,32 +644,51 @@ class _Collected:
     values: list[np.ndarray] = field(default_factory=list)
     counts: list[int] = field(default_factory=list)
     props: list[dict[str, object]] = field(default_factory=list)
+    rows: list[int] | None = None  # multi-row samples (SCEN, HUES, FACE): rows of each sample
 
 
 def _collect(payloads: list[list[GpmfStream]]) -> dict[tuple[str, str, str], _Collected]:
-    """Group per-payload streams by (device, key, name); counts[i] = samples in payload i."""
-    out: dict[tuple[str, str, str], _Collected] = {}
-    for i, streams in enumerate(payloads):
-        seen: dict[tuple[str, str, str], int] = {}
+    """Group per-payload streams by (device, key, name); counts[i] = samples in payload i.
+
+    A key repeated inside one STRM (GoPro MAX ``SCEN`` / ``HUES``, ``FACE``) holds one time
+    sample per KLV, each with several class rows: such a sample is one flattened row (padded
+    with zeros to the widest) and ``rows`` records how many rows it had.
+    """
+    per: list[dict[tuple[str, str, str], list[GpmfStream]]] = []
+    for streams in payloads:
+        d: dict[tuple[str, str, str], list[GpmfStream]] = {}
         for s in streams:
-            k = (s.device, s.key, s.name)
-            c = out.setdefault(k, _Collected(s.device, s.key, s.name, s.units, s.type_str))
+            d.setdefault((s.device, s.key, s.name), []).append(s)
+        per.append(d)
+    multi = {k for d in per for k, v in d.items() if len(v) > 1}
+    out: dict[tuple[str, str, str], _Collected] = {}
+    for i, d in enumerate(per):
+        for k, lst in d.items():
+            s0 = lst[0]
+            c = out.setdefault(k, _Collected(s0.device, s0.key, s0.name, s0.units, s0.type_str))
             while len(c.counts) < i:
                 c.counts.append(0)
                 c.props.append({})
-            if k in seen:  # repeated KLV in one STRM (FACE-style): append to this payload
-                c.counts[-1] += len(s.values)
+            c.props.append(s0.props)
+            if k in multi:
+                if c.rows is None:
+                    c.rows = []
+                c.counts.append(len(lst))
+                for s in lst:
+                    c.values.append(s.values.reshape(1, -1))
+                    c.rows.append(len(s.values))
             else:
-                c.counts.append(len(s.values))
-                c.props.append(s.props)
-                seen[k] = 1
-            if len(s.values):
-                c.values.append(s.values)
+                c.counts.append(len(s0.values))
+                if len(s0.values):
+                    c.values.append(s0.values)
     n = len(payloads)
     for c in out.values():
         while len(c.counts) < n:
             c.counts.append(0)
             c.props.append({})
+        if c.rows is not None and c.values:
+            w = max(v.shape[1] for v in c.values)
+            c.values = [np.pad(v, ((0, 0), (0, w - v.shape[1]))) for v in c.values]
     return out
 
 
@@ -615,20 +704,71 @@ def _per_sample(c: _Collected, key: str, default: float) -> np.ndarray:
     return np.concatenate(vals) if vals else np.zeros(0)
 
 
+def _clock_checks(
+    groups: dict[tuple[str, str, str], _Collected],
+    times: dict[tuple[str, str, str], np.ndarray],
+    valid: np.ndarray,
+) -> dict[str, dict[str, float]]:
+    """Per stream: the fitted rate and, where every payload has an ``STMP`` (µs, time of the
+    payload's first sample on the camera's own clock), the rate that STMP implies."""
+    out: dict[str, dict[str, float]] = {}
+    for k, c in groups.items():
+        t = times[k]
+        rate = float((len(t) - 1) / ((t[-1] - t[0]) * 1e-9)) if len(t) > 1 and t[-1] > t[0] else 0
+        row: dict[str, float] = {"rate_hz": rate}
+        cum = np.concatenate([[0], np.cumsum(c.counts)])[:-1]
+        ok = np.array(
+            [
+                valid[i] and c.counts[i] > 0 and isinstance(c.props[i].get("STMP"), int | float)
+                for i in range(len(c.counts))
+            ]
+        )
+        seg = np.cumsum(np.concatenate([[0], ~valid[:-1]]))
+        if ok.sum() >= 3:
+            kk = cum[ok].astype(np.float64)
+            st = np.array([float(c.props[i]["STMP"]) for i in np.flatnonzero(ok)]) * 1e3
+            sg = seg[ok]
+            num = den = 0.0
+            for g in np.unique(sg):
+                m = sg == g
+                dk, dt = kk[m] - kk[m].mean(), st[m] - st[m].mean()
+                num, den = num + float(dk @ dt), den + float(dk @ dk)
+            if den > 0 and num > 0:
+                row["stmp_rate_hz"] = 1e9 / (num / den)
+        out[f"{c.device}/{c.key}"] = row
+    return out
+
+
 def _gpmf_to_dataset(
-    payloads: list[list[GpmfStream]], start_ns: np.ndarray, dur_ns: np.ndarray, source: str
+    payloads: list[list[GpmfStream]],
+    start_ns: np.ndarray,
+    dur_ns: np.ndarray,
+    source: str,
+    *,
+    valid: np.ndarray | None = None,
+    end_bound_ns: int | None = None,
+    imu_rate: str = "gyro",
 ) -> Dataset:
+    if imu_rate not in ("gyro", "accel"):
+        raise ValueError(f"imu_rate must be 'gyro' or 'accel', got {imu_rate!r}")
     ds = Dataset(source=source)
     groups = _collect(payloads)
+    valid = np.ones(len(payloads), bool) if valid is None else np.asarray(valid, bool)
     times: dict[tuple[str, str, str], np.ndarray] = {}
     n_neg = 0
     for k, c in groups.items():
-        times[k] = stream_times_ns(np.array(c.counts), start_ns, dur_ns)
+        times[k] = stream_times_ns(
+            np.array(c.counts), start_ns, dur_ns, valid=valid, end_bound_ns=end_bound_ns
+        )
+    clock = _clock_checks(groups, times, valid)
+    for k, c in groups.items():
         neg = times[k] < 0  # the fitted clock can put the first sample a few ms before 0
         if neg.any():
             m = int(neg.sum())
             n_neg += m
             c.values = [np.concatenate(c.values)[m:]]
+            if c.rows is not None:
+                c.rows = c.rows[m:]
             times[k] = times[k][m:]
             cum = np.maximum(np.cumsum(c.counts) - m, 0)  # drop from the first payloads
             c.counts = list(np.diff(np.concatenate([[0], cum])))
@@ -661,10 +801,26 @@ def _gpmf_to_dataset(
         a = camera_xyz(ca, va) * _unit_factor(ca.units[0] if ca.units else "m/s^2")
         w = camera_xyz(cg, vg) * _unit_factor(cg.units[0] if cg.units else "rad/s")
         a, w = a @ R_FRD_FROM_GOPRO.T, w @ R_FRD_FROM_GOPRO.T
+        temp = _per_sample(cg, "TMPC", np.nan)[-len(tg) :] if len(tg) else np.zeros(0)
         if len(ta) == len(tg) and np.max(np.abs(ta - tg)) < 1_000_000:
             t_imu = tg
-        else:  # different rates (HERO5 gyro 400 Hz, Fusion 3200 Hz): resample onto accel
-            t_imu = ta
+            keep = np.ones(len(tg), bool)
+        elif imu_rate == "gyro":  # HERO5 gyro ~400 Hz, accel ~200 Hz: rotation at full rate
+            keep = (tg >= ta[0]) & (tg <= ta[-1])
+            t_imu, w = tg[keep], w[keep]
+            a_lo = a
+            a = np.stack([np.interp(t_imu, ta, a_lo[:, k]) for k in range(3)], axis=1)
+            ds.streams["accel_lowrate"] = Stream(
+                "accel_lowrate", ta, {"accel": a_lo}, "/gopro/accel", "gopro_imu"
+            )
+            ds.warnings.append(
+                f"{source}: gyro ({len(tg)} samples, {clock[f'{cg.device}/GYRO']['rate_hz']:.1f} "
+                f"Hz) and accel ({len(ta)}, {clock[f'{ca.device}/ACCL']['rate_hz']:.1f} Hz) "
+                "rates differ; 'imu' is at the gyro times with accel linearly interpolated "
+                "(imu_rate='accel' for the other way), measured accel in 'accel_lowrate'"
+            )
+        else:
+            t_imu, keep = ta, None
             w_hi = w
             w = np.stack([np.interp(ta, tg, w_hi[:, k]) for k in range(3)], axis=1)
             ds.streams["gyro_highrate"] = Stream(
@@ -672,13 +828,12 @@ def _gpmf_to_dataset(
             )
             ds.warnings.append(
                 f"{source}: gyro ({len(tg)} samples) and accel ({len(ta)}) rates differ; 'imu' "
-                "uses the accel times with gyro linearly interpolated, full-rate gyro in "
-                "'gyro_highrate'"
+                "uses the accel times with gyro linearly interpolated (imu_rate='accel'), "
+                "full-rate gyro in 'gyro_highrate'"
             )
         ds.streams["imu"] = Stream("imu", t_imu, {"accel": a, "gyro": w}, "/gopro/imu", "gopro_imu")
-        temp = _per_sample(cg, "TMPC", np.nan)
-        if temp.size == len(tg) and np.all(np.isfinite(temp)) and len(t_imu) == len(tg):
-            ds.streams["imu"].fields["temperature"] = temp + 273.15
+        if keep is not None and temp.size == len(tg) and np.all(np.isfinite(temp)):
+            ds.streams["imu"].fields["temperature"] = temp[keep] + 273.15
     gps = get("GPS5", is_cam)
     gps9 = get("GPS9", is_cam) if gps is None else None
     if gps is not None or gps9 is not None:
@@ -887,8 +1042,19 @@ def _gpmf_to_dataset(
         name = f"gpmf_{dev}_{c.key.lower()}"
         if name in ds.streams:
             continue
-        ds.streams[name] = Stream(
-            name, times[k], {"value": np.concatenate(c.values)}, f"/gpmf/{c.key}"
+        fields = {"value": np.concatenate(c.values)}
+        if c.rows is not None:
+            fields["rows"] = np.asarray(c.rows, np.float64)
+        ds.streams[name] = Stream(name, times[k], fields, f"/gpmf/{c.key}")
+    off = [
+        f"{k} {v['rate_hz']:.2f} Hz (STMP says {v['stmp_rate_hz']:.2f})"
+        for k, v in clock.items()
+        if "stmp_rate_hz" in v and abs(v["rate_hz"] / v["stmp_rate_hz"] - 1) > 0.01
+    ]
+    if off:
+        ds.warnings.append(
+            f"{source}: fitted sample clock differs from the streams' own STMP timestamps by "
+            f"more than 1 %: {', '.join(off)}"
         )
     devices = sorted({c.device for c in groups.values()})
     ds.metadata["jvslam.import.gpmf"] = _json(
@@ -900,6 +1066,7 @@ def _gpmf_to_dataset(
                     "units": c.units,
                     "type": c.type_str,
                     "samples": int(sum(c.counts)),
+                    **clock.get(f"{c.device}/{c.key}", {}),
                 }
                 for c in groups.values()
             },
@@ -915,20 +1082,29 @@ def _json(obj: object) -> str:
     return json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
 
 
-def import_gpmf_raw(path: str | Path, payload_duration_s: float = 1.0) -> Dataset:
+def import_gpmf_raw(
+    path: str | Path, payload_duration_s: float = 1.0, imu_rate: str = "gyro"
+) -> Dataset:
     """Decode one raw GPMF payload file (a ``.raw``/``.bin`` chunk) into a Dataset.
 
     Without an MP4 there is no payload clock: the payload starts at its TICK (ms) when present,
-    else 0, and lasts ``payload_duration_s``; samples are spread uniformly over it.
+    else 0, and lasts ``payload_duration_s``; samples are spread uniformly over it. A truncated
+    or partly damaged chunk keeps the streams before the damage (counted warning).
+    ``imu_rate``: as for :func:`import_gopro`.
     """
     path = Path(path)
     try:
         buf = path.read_bytes()
     except OSError as e:
         raise DatasetError(f"{path}: cannot read ({e})") from e
-    streams = parse_gpmf_payload(buf, str(path))
+    problems: list[str] = []
+    try:
+        streams = parse_gpmf_payload(buf, str(path), problems)
+    except DatasetError as e:
+        raise DatasetError(f"{path}: not a GPMF payload ({e})") from None
     if not streams:
-        raise DatasetError(f"{path}: no GPMF DEVC/STRM data found")
+        extra = f" ({problems[0]})" if problems else ""
+        raise DatasetError(f"{path}: no GPMF DEVC/STRM data found{extra}")
     ticks = [s.props["TICK"] for s in streams if isinstance(s.props.get("TICK"), float)]
     t0 = int(min(ticks) * 1e6) if ticks else 0
     ds = _gpmf_to_dataset(
@@ -936,31 +1112,76 @@ def import_gpmf_raw(path: str | Path, payload_duration_s: float = 1.0) -> Datase
         np.array([t0], np.int64),
         np.array([int(payload_duration_s * 1e9)], np.int64),
         str(path),
+        imu_rate=imu_rate,
     )
+    if problems:
+        ds.warnings.append(
+            f"{path}: {len(problems)} damaged part(s) of the GPMF chunk skipped, kept the "
+            f"{len(streams)} stream(s) before/around them (first: {problems[0]})"
+        )
     ds.warnings.append(
         f"{path}: raw GPMF chunk, sample times assume a {payload_duration_s} s payload"
     )
     return use_default_topics(ds)
 
 
-def import_gopro(path: str | Path, frames: bool = True) -> Dataset:
+def import_gopro(path: str | Path, frames: bool = True, imu_rate: str = "gyro") -> Dataset:
     """Import a GoPro MP4: GPMF telemetry (imu, gps, camera_orientation, ...) + video frames.
 
     Camera-as-body: ``imu`` is in the camera's FRD frame (x through the lens, y right,
     z down; see module docstring). Telemetry and frames share the MP4 media clock (t = 0 at the
     start of the file), so ``t_offset_cam_to_imu`` is only the sensor-vs-exposure latency.
+
+    Args:
+        path: the MP4.
+        frames: also import the video frames.
+        imu_rate: where gyro and accel rates differ (HERO5: ~400 / ~200 Hz), ``"gyro"`` puts
+            ``imu`` at the gyro times with accel linearly interpolated (measured accel kept as
+            ``accel_lowrate``); ``"accel"`` the other way (full-rate gyro in ``gyro_highrate``).
+
+    A GPMF payload that cannot be decoded is skipped with a counted warning (its samples are
+    missing; the clock fit restarts its intercept after it).
     """
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: no such file")
     payloads, start_ns, dur_ns = gpmd_payloads(path)
     decoded = []
+    bad: list[str] = []
+    valid = np.ones(len(payloads), bool)
     for i, p in enumerate(payloads):
         try:
-            decoded.append(parse_gpmf_payload(p, f"{path} payload {i}"))
+            decoded.append(parse_gpmf_payload(p, f"{path} GPMF payload {i}"))
         except DatasetError as e:
-            raise DatasetError(f"{path}: GPMF payload {i}: {e}") from e
-    ds = _gpmf_to_dataset(decoded, start_ns, dur_ns, str(path))
+            decoded.append([])
+            valid[i] = False
+            bad.append(str(e))
+    if not valid.any():
+        raise DatasetError(f"{path}: none of the {len(payloads)} GPMF payloads decodes ({bad[0]})")
+    end_bound = None
+    try:
+        vids = [t for t in mp4_track_samples(path) if t.handler == "vide" and len(t.dts)]
+        if vids:
+            v = vids[0]
+            end_bound = int((v.dts[-1] + v.durations[-1]) * 1_000_000_000 // v.timescale)
+    except DatasetError:
+        end_bound = None
+    ds = _gpmf_to_dataset(
+        decoded,
+        start_ns,
+        dur_ns,
+        str(path),
+        valid=valid,
+        end_bound_ns=end_bound,
+        imu_rate=imu_rate,
+    )
+    if bad:
+        ds.warnings.insert(
+            0,
+            f"{path}: {len(bad)} of {len(payloads)} GPMF payloads damaged and skipped "
+            f"(their ~{len(bad) * float(np.median(dur_ns)) * 1e-9:.1f} s of telemetry is "
+            f"missing; first: {bad[0]})",
+        )
     if frames:
         from ._video import video_image_stream
 
@@ -972,4 +1193,36 @@ def import_gopro(path: str | Path, frames: bool = True) -> Dataset:
             ds.images["camera"] = cam
             ds.metadata["jvslam.import.video"] = _json(info.summary())
             ds.warnings.extend(info.warnings)
+            _per_frame_check(ds, str(path))
     return use_default_topics(ds)
+
+
+def _per_frame_check(ds: Dataset, source: str) -> None:
+    """Streams sampled once per video frame (CORI, IORI, GRAV, SHUT on most cameras) check the
+    fitted telemetry clock against the frame times: the largest offset goes into the metadata
+    (``jvslam.import.gpmf`` -> ``per_frame_check``), a warning above 5 ms."""
+    import json
+
+    cam = ds.images["camera"]
+    n_f = len(cam)
+    out = {}
+    for name, st in ds.streams.items():
+        if n_f < 10 or abs(len(st) - n_f) > 1:
+            continue
+        n = min(len(st), n_f)
+        d = (st.t_ns[:n] - cam.t_ns[:n]) * 1e-6
+        out[name] = {"max_abs_ms": float(np.abs(d).max()), "first_ms": float(d[0])}
+        out[name]["last_ms"] = float(d[-1])
+    if not out:
+        return
+    meta = json.loads(ds.metadata.get("jvslam.import.gpmf", "{}"))
+    meta["per_frame_check"] = out
+    ds.metadata["jvslam.import.gpmf"] = _json(meta)
+    worst = max(out, key=lambda k: out[k]["max_abs_ms"])
+    if out[worst]["max_abs_ms"] > 5.0:
+        w = out[worst]
+        ds.warnings.append(
+            f"{source}: per-frame stream {worst!r} drifts from the video frames "
+            f"({w['first_ms']:+.1f} ms at the start, {w['last_ms']:+.1f} ms at the end): the "
+            "telemetry clock fit is off"
+        )
