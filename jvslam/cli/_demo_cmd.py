@@ -112,22 +112,19 @@ def _sim_config_from(ds):
     return SimConfig(**kwargs)
 
 
-def _interp_gt(gt, t_ns):
-    import numpy as np
+def _interp_gt(gt, t0_ns: int, t):
+    """Ground truth at replay times ``t`` (s after ``t0_ns``): a jvslam.eval Trajectory, linear
+    in position and slerp in attitude (not the next sample's attitude: that is up to 5 ms late)."""
+    from jvslam.eval import Trajectory, interpolate
 
-    p = np.stack([np.interp(t_ns, gt.t_ns, gt["p_ned"][:, k]) for k in range(3)], -1)
-    q0 = gt["q_ned_from_body"]
-    idx = np.clip(np.searchsorted(gt.t_ns, t_ns), 0, len(gt) - 1)
-    q = q0[idx]
-    return p, q / np.linalg.norm(q, axis=-1, keepdims=True)
+    tr = Trajectory((gt.t_ns - t0_ns) * 1e-9, gt["p_ned"], gt["q_ned_from_body"], "ground truth")
+    return interpolate(tr, t)
 
 
 def _run_ins(ds, steps, quiet: bool) -> tuple[dict, dict]:
-    import jax.numpy as jnp
     import numpy as np
 
     from jvslam.filters import describe_ins_status, prepare_ins_measurements, run_ins
-    from jvslam.models import quat_angle_between
 
     if ds.reference_lla is None:
         raise CliError(f"{ds.source}: no reference position (reference_lla) for the NED frame")
@@ -138,20 +135,31 @@ def _run_ins(ds, steps, quiet: bool) -> tuple[dict, dict]:
     t = time.perf_counter()
     out = run_ins(steps, meas)
     t_run = time.perf_counter() - t
-    t_ns = steps.info.t0_ns + np.round(np.asarray(steps.t) * 1e9).astype(np.int64)
-    p_gt, q_gt = _interp_gt(ds.streams["gt_pose"], t_ns)
+    from jvslam.eval import Trajectory, ape_rotation, ate
+
+    gt_i = _interp_gt(ds.streams["gt_pose"], steps.info.t0_ns, np.asarray(steps.t))
+    p_gt = gt_i.p
     settle = min(len(steps) // 5, int(5.0 * max(1.0, len(steps) / max(float(steps.t[-1]), 1e-9))))
     sl = slice(settle, None)
     err = np.asarray(out.mean[:, 0:3]) - p_gt
     gps_ok = np.asarray(meas.gps_valid)
     gps_err = np.asarray(meas.gps_ned)[gps_ok] - p_gt[gps_ok]
-    ang = np.degrees(
-        np.asarray(quat_angle_between(jnp.asarray(out.mean[:, 3:7]), jnp.asarray(q_gt)))
-    )
     att_ok = np.asarray(meas.attitude_valid)
-    ang_fc = np.degrees(
-        np.asarray(quat_angle_between(jnp.asarray(meas.q_attitude), jnp.asarray(q_gt)))
-    )[att_ok]
+    # RMSEs through jvslam.eval (evo's definitions): position = RMS of the 3-D error (ATE),
+    # attitude = RMS of the angle of q_est^-1 q_gt; no alignment (both in the same NED frame).
+    t_s = np.asarray(steps.t)
+    gps = Trajectory(t_s[gps_ok], np.asarray(meas.gps_ned)[gps_ok], gt_i.q[gps_ok], "GPS")
+    gps_ate = ate(gps, gt_i.subset(gps_ok)).stats["rmse"]
+    fc = Trajectory(t_s[att_ok], p_gt[att_ok], np.asarray(meas.q_attitude)[att_ok], "FC")
+    fc_att = ape_rotation(fc, gt_i.subset(att_ok)).stats["rmse"]
+    if np.all(np.isfinite(np.asarray(out.mean))):
+        est = Trajectory(t_s, out.mean[:, 0:3], out.mean[:, 3:7], "INS EKF")
+        ang = ape_rotation(est, gt_i).values
+        ins_ate = ate(est.subset(sl), gt_i.subset(sl)).stats["rmse"]
+        ins_att = ape_rotation(est.subset(sl), gt_i.subset(sl)).stats["rmse"]
+    else:  # reported as nonfinite_state below
+        ang = np.full(len(steps), np.nan)
+        ins_ate = ins_att = float("nan")
     sd = np.sqrt(np.asarray(out.cov_diag[:, 0:3]))
     rms = lambda a, axis=None: float(np.sqrt(np.mean(np.square(a), axis=axis)))  # noqa: E731
     res = {
@@ -159,12 +167,12 @@ def _run_ins(ds, steps, quiet: bool) -> tuple[dict, dict]:
         "compile_and_first_run_s": t_first,
         "run_s": t_run,
         "steps_per_s": len(steps) / max(t_run, 1e-9),
-        "position_rmse_m": {"ins": rms(err[sl]), "gps": rms(gps_err)},
+        "position_rmse_m": {"ins": ins_ate, "gps": gps_ate},
         "position_rmse_axis_m": {
             "ins_ned": [rms(err[sl, k]) for k in range(3)],
             "gps_ned": [rms(gps_err[:, k]) for k in range(3)],
         },
-        "attitude_rmse_deg": {"ins": rms(ang[sl]), "flight_controller": rms(ang_fc)},
+        "attitude_rmse_deg": {"ins": ins_att, "flight_controller": fc_att},
         "position_within_3sigma": float(np.mean(np.all(np.abs(err[sl]) < 3 * sd[sl], axis=1))),
         "status_counts": describe_ins_status(np.asarray(out.status)),
         "nonfinite_state": bool(not np.all(np.isfinite(np.asarray(out.mean)))),
