@@ -112,3 +112,78 @@ def test_update_is_differentiable_in_noise():
     fd = (nll(0.1 + eps) - nll(0.1 - eps)) / (2 * eps)
     assert np.isfinite(float(g))
     assert float(g) == pytest.approx(float(fd), rel=1e-6)
+
+
+def _masked_problem(seed=3, n=6):
+    rng = np.random.default_rng(seed)
+    P = _random_spd(rng, n, 0.2)
+    b = Gaussian(jnp.asarray(rng.normal(size=n)), jnp.asarray(P))
+    H = rng.normal(size=(4, n))
+    A = rng.normal(size=(4, 4))
+    R = 0.05 * (A @ A.T) + np.diag([0.1, 0.2, 0.3, 0.4])
+    r = rng.normal(size=4)
+    return b, H, R, r
+
+
+def test_partial_mask_loglik_equals_smaller_update():
+    """Regression: masked rows entered log det S (as log 1e12) but not the 2 pi count."""
+    b, H, R, r = _masked_problem()
+    keep = np.array([True, False, True, False])
+    full, info_f = ekf_update(
+        b, jnp.asarray(H), jnp.asarray(r), jnp.asarray(R), mask=jnp.asarray(keep)
+    )
+    small, info_s = ekf_update(
+        b, jnp.asarray(H[keep]), jnp.asarray(r[keep]), jnp.asarray(R[keep][:, keep])
+    )
+    np.testing.assert_allclose(np.asarray(full.mean), np.asarray(small.mean), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(full.cov), np.asarray(small.cov), rtol=1e-11, atol=1e-14)
+    assert float(info_f.log_likelihood) == pytest.approx(float(info_s.log_likelihood), rel=1e-12)
+    assert float(info_f.mahalanobis) == pytest.approx(float(info_s.mahalanobis), rel=1e-12)
+    # and the small update's log-likelihood is the Gaussian density of r under S
+    S = H[keep] @ np.asarray(b.cov) @ H[keep].T + R[keep][:, keep]
+    ref = -0.5 * (r[keep] @ np.linalg.solve(S, r[keep]) + np.linalg.slogdet(S)[1])
+    ref -= np.log(2 * np.pi)
+    assert float(info_s.log_likelihood) == pytest.approx(ref, rel=1e-12)
+
+
+def test_nan_in_masked_out_row_is_ignored():
+    """Regression: a NaN in a masked-out row marked the whole update nonfinite and skipped it."""
+    b, H, R, r = _masked_problem(seed=5)
+    keep = np.array([True, True, False, True])
+    Hn, Rn, rn = H.copy(), R.copy(), r.copy()
+    Hn[2, 1] = np.nan
+    Rn[2, 2] = np.inf
+    Rn[0, 2] = Rn[2, 0] = np.nan
+    rn[2] = np.nan
+    bad, info_b = jax.jit(ekf_update)(
+        b, jnp.asarray(Hn), jnp.asarray(rn), jnp.asarray(Rn), None, jnp.asarray(keep)
+    )
+    ok, info_o = ekf_update(b, jnp.asarray(H), jnp.asarray(r), jnp.asarray(R), mask=keep)
+    assert int(info_b.status) == 0
+    np.testing.assert_allclose(np.asarray(bad.mean), np.asarray(ok.mean), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(bad.cov), np.asarray(ok.cov), rtol=1e-11, atol=1e-14)
+    # a NaN in an active row still rejects the update
+    keep2 = keep.copy()
+    keep2[2] = True
+    post, info = ekf_update(b, jnp.asarray(Hn), jnp.asarray(rn), jnp.asarray(Rn), mask=keep2)
+    assert Status(int(info.status)) & Status.NONFINITE_INPUT
+    np.testing.assert_array_equal(np.asarray(post.mean), np.asarray(b.mean))
+
+
+def test_column_update_equals_dense_update():
+    from jvslam.filters import ekf_update_columns
+
+    rng = np.random.default_rng(11)
+    n = 9
+    b = Gaussian(jnp.asarray(rng.normal(size=n)), jnp.asarray(_random_spd(rng, n, 0.3)))
+    cols = np.array([1, 4, 5, 8])
+    Hc = rng.normal(size=(3, 4))
+    H = np.zeros((3, n))
+    H[:, cols] = Hc
+    R = np.diag([0.2, 0.3, 0.1])
+    r = rng.normal(size=3)
+    d, info_d = ekf_update(b, jnp.asarray(H), jnp.asarray(r), jnp.asarray(R))
+    c, info_c = ekf_update_columns(b, jnp.asarray(cols), jnp.asarray(Hc), jnp.asarray(r), R)
+    np.testing.assert_allclose(np.asarray(c.mean), np.asarray(d.mean), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(c.cov), np.asarray(d.cov), rtol=1e-10, atol=1e-13)
+    assert float(info_c.log_likelihood) == pytest.approx(float(info_d.log_likelihood), rel=1e-12)

@@ -19,12 +19,20 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jvslam._numerics import joseph_update, symmetrize
+from jvslam._numerics import symmetrize
 from jvslam._status import Status
 
 Array = jax.Array
 
-__all__ = ["Gaussian", "UpdateInfo", "ekf_predict", "ekf_update", "chi2_threshold"]
+__all__ = [
+    "Gaussian",
+    "UpdateInfo",
+    "ekf_predict",
+    "ekf_update",
+    "ekf_update_columns",
+    "ekf_update_factored",
+    "chi2_threshold",
+]
 
 
 class Gaussian(NamedTuple):
@@ -83,51 +91,114 @@ def ekf_update(
         innovation: (m,) z - h(x) (angles already wrapped to (-pi, pi] by the caller).
         R: (m, m) measurement noise covariance.
         gate: chi-square threshold on r^T S^-1 r; None disables gating.
-        mask: optional (m,) bool; rows with False are ignored (their H rows and innovations are
-            zeroed and their noise made large), so measurement count can vary under jit.
+        mask: optional (m,) bool; rows with False are ignored exactly: the result (mean,
+            covariance, Mahalanobis distance and log-likelihood) equals the update with those
+            rows removed, and non-finite values in them are not looked at.
 
     Returns:
         The posterior (or the unchanged prior when the update was rejected) and UpdateInfo.
     """
     m = innovation.shape[0]
+    mask = jnp.ones((m,), bool) if mask is None else jnp.asarray(mask, bool)
+    H = jnp.where(mask[:, None], H, 0.0)
+    PHt = belief.cov @ jnp.where(jnp.isfinite(H), H, 0.0).T
+    HPHt = H @ PHt
+    finite_h = jnp.all(jnp.isfinite(H))
+    return ekf_update_factored(belief, PHt, HPHt, innovation, R, gate, mask, finite_h)
+
+
+def ekf_update_columns(
+    belief: Gaussian,
+    columns: Array,
+    H_columns: Array,
+    innovation: Array,
+    R: Array,
+    gate: float | Array | None = None,
+    mask: Array | None = None,
+) -> tuple[Gaussian, UpdateInfo]:
+    """:func:`ekf_update` for a Jacobian that is zero outside ``columns`` (sub-block Jacobian).
+
+    ``H = zeros((m, n)).at[:, columns].set(H_columns)`` without forming it: ``P H^T`` is
+    ``P[:, columns] @ H_columns^T`` (O(n k m) instead of O(n^2 m)).
+
+    Args:
+        columns: (k,) int state indices the measurement depends on (distinct).
+        H_columns: (m, k) the Jacobian w.r.t. those states.
+        Others as :func:`ekf_update`.
+    """
+    m = innovation.shape[0]
+    mask = jnp.ones((m,), bool) if mask is None else jnp.asarray(mask, bool)
+    Hc = jnp.where(mask[:, None], H_columns, 0.0)
+    finite_h = jnp.all(jnp.isfinite(Hc))
+    Hc = jnp.where(jnp.isfinite(Hc), Hc, 0.0)
+    PHt = belief.cov[:, columns] @ Hc.T
+    HPHt = Hc @ PHt[columns, :]
+    return ekf_update_factored(belief, PHt, HPHt, innovation, R, gate, mask, finite_h)
+
+
+def ekf_update_factored(
+    belief: Gaussian,
+    PHt: Array,
+    HPHt: Array,
+    innovation: Array,
+    R: Array,
+    gate: float | Array | None = None,
+    mask: Array | None = None,
+    finite_jacobian: Array | bool = True,
+) -> tuple[Gaussian, UpdateInfo]:
+    """The EKF update from ``P H^T`` (n, m) and ``H P H^T`` (m, m) (block-sparse Jacobians).
+
+    Callers with structured Jacobians (a landmark map: ``H = [H_r, 0, .., H_l, 0, ..]``) build
+    both products from the blocks; nothing here needs ``H`` itself: with ``K = P H^T S^-1``
+    the Joseph form is ``P - K (P H^T)^T - (P H^T) K^T + K S K^T`` (``H P = (P H^T)^T``).
+
+    Masked rows (``mask`` False) are removed exactly: their columns of ``P H^T`` and rows and
+    columns of ``H P H^T`` and ``R`` become 0 with a unit diagonal in ``S`` and a zero
+    innovation, so they add nothing to the Mahalanobis distance, ``log det S`` or the
+    ``2 pi`` count. Finiteness is tested after masking: a NaN in a masked-out row is ignored.
+    ``finite_jacobian`` says the (masked) Jacobian the caller used was finite.
+    """
+    m = innovation.shape[0]
     dtype = belief.cov.dtype
-    status = jnp.asarray(0, jnp.int32)
+    mask = jnp.ones((m,), bool) if mask is None else jnp.asarray(mask, bool)
+    both = mask[:, None] & mask[None, :]
+    innovation = jnp.where(mask, innovation, 0.0)
+    R = jnp.where(both, R, 0.0)
+    PHt = jnp.where(mask[None, :], PHt, 0.0)
+    HPHt = jnp.where(both, HPHt, 0.0)
     finite_in = (
-        jnp.all(jnp.isfinite(innovation)) & jnp.all(jnp.isfinite(H)) & jnp.all(jnp.isfinite(R))
+        jnp.all(jnp.isfinite(innovation))
+        & jnp.all(jnp.isfinite(R))
+        & jnp.all(jnp.isfinite(PHt))
+        & jnp.all(jnp.isfinite(HPHt))
+        & jnp.asarray(finite_jacobian)
     )
-    if mask is not None:
-        mask = jnp.asarray(mask, bool)
-        big = jnp.asarray(1e12, dtype)
-        H = jnp.where(mask[:, None], H, 0.0)
-        innovation = jnp.where(mask, innovation, 0.0)
-        R = jnp.where(mask[:, None] & mask[None, :], R, 0.0) + jnp.diag(jnp.where(mask, 0.0, big))
-        active = jnp.any(mask)
-    else:
-        active = jnp.asarray(True)
-    # Replace non-finite inputs by harmless values so that nothing downstream becomes NaN.
-    H = jnp.where(jnp.isfinite(H), H, 0.0)
+    active = jnp.any(mask)
+    # Replace non-finite values by harmless ones so that nothing downstream becomes NaN.
     innovation = jnp.where(jnp.isfinite(innovation), innovation, 0.0)
-    R = jnp.where(jnp.isfinite(R), R, 0.0) + jnp.where(finite_in, 0.0, 1.0) * jnp.eye(
-        m, dtype=dtype
-    )
-    P = belief.cov
-    PHt = P @ H.T
-    S = symmetrize(H @ PHt + R)
+    R = jnp.where(jnp.isfinite(R), R, 0.0)
+    PHt = jnp.where(jnp.isfinite(PHt), PHt, 0.0)
+    HPHt = jnp.where(jnp.isfinite(HPHt), HPHt, 0.0)
+    eye = jnp.eye(m, dtype=dtype)
+    unit = jnp.where(mask & finite_in, 0.0, 1.0).astype(dtype)
+    S = symmetrize(HPHt + R) + unit[:, None] * eye
     L = jnp.linalg.cholesky(S)
     spd = jnp.all(jnp.isfinite(L))
-    L = jnp.where(spd, L, jnp.eye(m, dtype=dtype))
+    L = jnp.where(spd, L, eye)
     # K = P H^T S^-1 via two triangular solves
-    Kt = jax.scipy.linalg.cho_solve((L, True), PHt.T)
-    K = Kt.T
+    K = jax.scipy.linalg.cho_solve((L, True), PHt.T).T
     w = jax.scipy.linalg.solve_triangular(L, innovation, lower=True)
     d2 = jnp.sum(w * w)
-    logdet = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diagonal(L))))
-    n_active = jnp.sum(mask) if mask is not None else m
+    logdet = 2.0 * jnp.sum(jnp.where(mask, jnp.log(jnp.abs(jnp.diagonal(L))), 0.0))
+    n_active = jnp.sum(mask)
     loglik = -0.5 * (d2 + logdet + n_active * jnp.log(2.0 * jnp.pi))
     gated = jnp.asarray(False) if gate is None else d2 > gate
+    P = belief.cov
     mean_new = belief.mean + K @ innovation
-    cov_new = joseph_update(P, K, H, R)
+    KPHt = K @ PHt.T
+    cov_new = symmetrize(P - KPHt - KPHt.T + K @ (S - unit[:, None] * eye) @ K.T)
     finite_out = jnp.all(jnp.isfinite(mean_new)) & jnp.all(jnp.isfinite(cov_new))
+    status = jnp.asarray(0, jnp.int32)
     status = status | jnp.where(finite_in, 0, int(Status.NONFINITE_INPUT))
     status = status | jnp.where(spd, 0, int(Status.NOT_POSITIVE_DEFINITE))
     status = status | jnp.where(gated, int(Status.GATED), 0)

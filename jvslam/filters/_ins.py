@@ -26,18 +26,23 @@ compensation of the sample's age), GPS velocity ``v``, attitude as the rotation-
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jvslam._numerics import symmetrize
 from jvslam._status import Status
-from jvslam.filters._ekf import Gaussian, chi2_threshold, ekf_update
+from jvslam.filters._ekf import Gaussian, chi2_threshold, ekf_update_columns
+from jvslam.filters._state import (
+    INS_LAYOUT,
+    StateLayout,
+    normalise_quaternion_block,
+    propagate_robot_block,
+)
 from jvslam.models._measurement import attitude_quat_innovation, baro_altitude
-from jvslam.models._motion import INS_BG, INS_P, INS_Q, INS_V, InertialModel
+from jvslam.models._motion import INS_P, InertialModel
 from jvslam.models._rotation import quat_exp, quat_multiply
 
 Array = jax.Array
@@ -53,6 +58,17 @@ __all__ = [
     "initial_ins_belief",
     "run_ins",
     "ins_negative_log_likelihood",
+    "InsInputs",
+    "ins_inputs",
+    "RobotUpdater",
+    "GpsPositionUpdater",
+    "GpsVelocityUpdater",
+    "AttitudeUpdater",
+    "BaroUpdater",
+    "INS_UPDATERS",
+    "robot_update",
+    "apply_robot_updates",
+    "ins_process",
 ]
 
 INS_STATE_DIM = 23
@@ -256,121 +272,42 @@ def initial_ins_belief(
     return Gaussian(jnp.asarray(x0), jnp.asarray(P0))
 
 
-def _normalise_quaternion(belief: Gaussian) -> Gaussian:
-    """Renormalise the quaternion and map the covariance through d(q/|q|)/dq (RT-SLAM)."""
-    x, P = belief
-    q = x[INS_Q]
-    nq = jnp.sqrt(jnp.maximum(jnp.sum(q * q), 1e-30))
-    qn = q / nq
-    J = (jnp.eye(4, dtype=x.dtype) - jnp.outer(qn, qn)) / nq
-    Jfull = jnp.eye(x.shape[0], dtype=x.dtype).at[INS_Q, INS_Q].set(J)
-    return Gaussian(x.at[INS_Q].set(qn), symmetrize(Jfull @ P @ Jfull.T))
+class InsInputs(NamedTuple):
+    """Per-step inputs of the INS step (step axis first; one row per frame), public so that
+    :func:`ins_negative_log_likelihood` and the SLAM filter take them without private helpers.
+
+    Attributes:
+        accel, gyro: (S, K, 3) IMU samples (m/s^2 specific force, rad/s; body FRD).
+        dt: (S, K) s each sample is integrated over; mask: (S, K) bool real samples.
+        step_valid: (S,) bool, False for padding steps.
+        gps, gps_valid, gps_age: (S, 3) NED antenna position (m), bool, age (s).
+        gps_vel, gps_vel_valid: (S, 3) NED velocity (m/s), bool.
+        q_attitude, attitude_valid, attitude_age: (S, 4) FC ``q_ned_from_body``, bool, age (s).
+        baro_alt, baro_valid: (S,) barometric altitude (m), bool.
+    """
+
+    accel: Array
+    gyro: Array
+    dt: Array
+    mask: Array
+    step_valid: Array
+    gps: Array
+    gps_valid: Array
+    gps_age: Array
+    gps_vel: Array
+    gps_vel_valid: Array
+    q_attitude: Array
+    attitude_valid: Array
+    attitude_age: Array
+    baro_alt: Array
+    baro_valid: Array
 
 
-def _sensor_update(belief, residual_fn, R, valid, gate_scale, dof):
-    """EKF update for innovation r(x) = z - h(x); H = -dr/dx by forward-mode autodiff."""
-    x = belief.mean
-    r = residual_fn(x)
-    H = -jax.jacfwd(residual_fn)(x)
-    gate = None if gate_scale <= 0 else gate_scale * chi2_threshold(dof)
-    post, info = ekf_update(belief, H, r, R, gate=gate, mask=jnp.broadcast_to(valid, r.shape))
-    status = jnp.where(valid, info.status, 0)
-    nis = jnp.where(valid, info.mahalanobis, 0.0)
-    return _normalise_quaternion(post), status, nis, info.log_likelihood
-
-
-def _propagate(noise: InsNoise, belief: Gaussian, accel, gyro, dt, mask) -> Gaussian:
-    x, P = belief
-    xi, Phi, Qd = noise.motion.integrate(x[:19], accel, gyro, dt, mask)
-    n = INS_STATE_DIM
-    F = jnp.eye(n, dtype=x.dtype).at[:19, :19].set(Phi)
-    Q = jnp.zeros((n, n), x.dtype).at[:19, :19].set(Qd)
-    dt_total = jnp.sum(jnp.where(mask, dt, 0.0))
-    q_baro = jnp.exp(2.0 * noise.log_sigma_baro_bias).astype(x.dtype) * dt_total
-    Q = Q.at[19, 19].set(q_baro)
-    # Gauss-Markov GPS error: exact discretisation over the step
-    phi = jnp.exp(-dt_total / jnp.exp(noise.log_tau_gps_bias).astype(x.dtype))
-    var_b = jnp.exp(
-        2.0 * jnp.stack([noise.log_sigma_gps_bias_h] * 2 + [noise.log_sigma_gps_bias_v])
-    )
-    idx = jnp.arange(20, 23)
-    F = F.at[idx, idx].set(phi)
-    Q = Q.at[idx, idx].set(var_b.astype(x.dtype) * (1.0 - phi**2))
-    x_new = jnp.concatenate([xi, x[19:20], phi * x[20:23]])
-    return Gaussian(x_new, symmetrize(F @ P @ F.T + Q))
-
-
-def _step(noise: InsNoise, belief: Gaussian, inp) -> tuple[Gaussian, tuple]:
-    (
-        accel,
-        gyro,
-        dt,
-        mask,
-        step_valid,
-        gps,
-        gps_ok,
-        gps_age,
-        vel,
-        vel_ok,
-        q_att,
-        att_ok,
-        att_age,
-        baro,
-        baro_ok,
-    ) = inp
-    dtype = belief.mean.dtype
-    belief = _propagate(noise, belief, accel, gyro, dt, mask & step_valid)
-    s2 = lambda ls: jnp.exp(2.0 * ls).astype(dtype)  # noqa: E731
-    R_gps = jnp.diag(jnp.stack([s2(noise.log_sigma_gps_h)] * 2 + [s2(noise.log_sigma_gps_v)]))
-    belief, st0, nis0, ll0 = _sensor_update(
-        belief,
-        lambda x: gps - (x[INS_P] - x[INS_V] * gps_age + x[INS_GPS_ERROR]),
-        R_gps,
-        gps_ok & step_valid,
-        noise.gate_scale,
-        3,
-    )
-    R_vel = s2(noise.log_sigma_gps_vel) * jnp.eye(3, dtype=dtype)
-    belief, st1, nis1, ll1 = _sensor_update(
-        belief, lambda x: vel - x[INS_V], R_vel, vel_ok & step_valid, noise.gate_scale, 3
-    )
-    R_att = s2(noise.log_sigma_attitude) * jnp.eye(3, dtype=dtype)
-    # The attitude sample is att_age old: predict it by rotating back with the latest
-    # bias-corrected rate, q(t - age) = q(t) exp(-(w - b_g) age).
-    last = jnp.clip(jnp.sum(mask) - 1, 0, mask.shape[0] - 1)
-    w_last = jnp.where(jnp.any(mask), gyro[last], jnp.zeros(3, dtype))
-
-    def att_residual(x):
-        q_then = quat_multiply(x[INS_Q], quat_exp(-(w_last - x[INS_BG]) * att_age))
-        return attitude_quat_innovation(q_att, q_then)
-
-    belief, st2, nis2, ll2 = _sensor_update(
-        belief,
-        att_residual,
-        R_att,
-        att_ok & step_valid,
-        noise.gate_scale,
-        3,
-    )
-    R_baro = s2(noise.log_sigma_baro) * jnp.eye(1, dtype=dtype)
-    belief, st3, nis3, ll3 = _sensor_update(
-        belief,
-        lambda x: jnp.atleast_1d(baro - baro_altitude(x[INS_P], x[19])),
-        R_baro,
-        baro_ok & step_valid,
-        noise.gate_scale,
-        1,
-    )
-    status = jnp.stack([st0, st1, st2, st3]).astype(jnp.int32)
-    nis = jnp.stack([nis0, nis1, nis2, nis3])
-    out = (belief.mean, jnp.diagonal(belief.cov), status, nis, ll0 + ll1 + ll2 + ll3)
-    return belief, out
-
-
-def _scan_inputs(steps, meas: InsMeasurements, dtype):
+def ins_inputs(steps, meas: InsMeasurements, dtype=jnp.float64) -> InsInputs:
+    """:class:`InsInputs` from ReplaySteps and :class:`InsMeasurements` (jnp arrays)."""
     f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     b = lambda a: jnp.asarray(a, bool)  # noqa: E731
-    return (
+    return InsInputs(
         f(steps.imu_accel),
         f(steps.imu_gyro),
         f(steps.imu_dt),
@@ -387,6 +324,214 @@ def _scan_inputs(steps, meas: InsMeasurements, dtype):
         f(meas.baro_alt),
         b(meas.baro_valid),
     )
+
+
+_scan_inputs = ins_inputs  # the former private name
+
+
+def _s2(log_sigma: Array, dtype) -> Array:
+    return jnp.exp(2.0 * log_sigma).astype(dtype)
+
+
+class RobotUpdater(eqx.Module):
+    """One aiding sensor of the robot state: forms ``r = z - h(x)`` and ``R``; the EKF algebra
+    and the sub-block Jacobian (``jax.jacfwd`` w.r.t. the ``columns`` blocks only) are shared
+    (:func:`apply_robot_updates`). Subclasses set ``name``, ``dof`` and ``columns``."""
+
+    name: ClassVar[str]
+    dof: ClassVar[int]
+    columns: ClassVar[tuple[str, ...]]
+
+    def valid(self, inp: InsInputs) -> Array:
+        raise NotImplementedError
+
+    def noise_cov(self, noise: InsNoise, dtype) -> Array:
+        raise NotImplementedError
+
+    def residual(self, x: Array, inp: InsInputs, layout: StateLayout) -> Array:
+        """Innovation (dof,) for the robot mean ``x`` (robot_dim,)."""
+        raise NotImplementedError
+
+
+class GpsPositionUpdater(RobotUpdater):
+    """GPS antenna position ``p - v age + b_gps`` (first-order age compensation)."""
+
+    name: ClassVar[str] = "gps"
+    dof: ClassVar[int] = 3
+    columns: ClassVar[tuple[str, ...]] = ("p", "v", "gps_error")
+
+    def valid(self, inp):
+        return inp.gps_valid
+
+    def noise_cov(self, noise, dtype):
+        h, v = _s2(noise.log_sigma_gps_h, dtype), _s2(noise.log_sigma_gps_v, dtype)
+        return jnp.diag(jnp.stack([h, h, v]))
+
+    def residual(self, x, inp, layout):
+        p, v, b = x[layout["p"]], x[layout["v"]], x[layout["gps_error"]]
+        return inp.gps - (p - v * inp.gps_age + b)
+
+
+class GpsVelocityUpdater(RobotUpdater):
+    """GPS velocity ``v`` (NED)."""
+
+    name: ClassVar[str] = "gps_vel"
+    dof: ClassVar[int] = 3
+    columns: ClassVar[tuple[str, ...]] = ("v",)
+
+    def valid(self, inp):
+        return inp.gps_vel_valid
+
+    def noise_cov(self, noise, dtype):
+        return _s2(noise.log_sigma_gps_vel, dtype) * jnp.eye(3, dtype=dtype)
+
+    def residual(self, x, inp, layout):
+        return inp.gps_vel - x[layout["v"]]
+
+
+class AttitudeUpdater(RobotUpdater):
+    """Flight-controller attitude, rotation-vector innovation ``log(q_pred^-1 q_fc)`` (no wrap
+    problem at +-180 deg). The sample is ``attitude_age`` old: predicted by rotating back with
+    the latest bias-corrected rate, ``q(t - age) = q(t) exp(-(w - b_g) age)``."""
+
+    name: ClassVar[str] = "attitude"
+    dof: ClassVar[int] = 3
+    columns: ClassVar[tuple[str, ...]] = ("q", "bg")
+
+    def valid(self, inp):
+        return inp.attitude_valid
+
+    def noise_cov(self, noise, dtype):
+        return _s2(noise.log_sigma_attitude, dtype) * jnp.eye(3, dtype=dtype)
+
+    def residual(self, x, inp, layout):
+        mask = inp.mask
+        last = jnp.clip(jnp.sum(mask) - 1, 0, mask.shape[0] - 1)
+        w_last = jnp.where(jnp.any(mask), inp.gyro[last], jnp.zeros(3, x.dtype))
+        q_then = quat_multiply(
+            x[layout["q"]], quat_exp(-(w_last - x[layout["bg"]]) * inp.attitude_age)
+        )
+        return attitude_quat_innovation(inp.q_attitude, q_then)
+
+
+class BaroUpdater(RobotUpdater):
+    """Barometric altitude ``-p_down + baro_bias``."""
+
+    name: ClassVar[str] = "baro"
+    dof: ClassVar[int] = 1
+    columns: ClassVar[tuple[str, ...]] = ("p", "baro_bias")
+
+    def valid(self, inp):
+        return inp.baro_valid
+
+    def noise_cov(self, noise, dtype):
+        return _s2(noise.log_sigma_baro, dtype) * jnp.eye(1, dtype=dtype)
+
+    def residual(self, x, inp, layout):
+        bias = x[layout["baro_bias"]][0]
+        return jnp.atleast_1d(inp.baro_alt - baro_altitude(x[layout["p"]], bias))
+
+
+#: The INS's sensors, in the order they are applied (and of the status / NIS columns).
+INS_UPDATERS: tuple[RobotUpdater, ...] = (
+    GpsPositionUpdater(),
+    GpsVelocityUpdater(),
+    AttitudeUpdater(),
+    BaroUpdater(),
+)
+
+
+def robot_update(
+    noise: InsNoise,
+    belief: Gaussian,
+    layout: StateLayout,
+    updater: RobotUpdater,
+    inp: InsInputs,
+    valid: Array,
+) -> tuple[Gaussian, Array, Array, Array]:
+    """One sensor's EKF update with ``H = -dr/dx`` on its ``columns`` blocks only, followed by
+    the block quaternion normalisation. Returns ``(belief, status, nis, log_likelihood)``
+    (status and nis 0 when ``valid`` is False)."""
+    x = belief.mean
+    rdim = layout.robot_dim
+    xr = x[:rdim]
+    cols = layout.indices(*updater.columns)
+
+    def res(xc):
+        return updater.residual(xr.at[cols].set(xc), inp, layout)
+
+    r = res(xr[cols])
+    H = -jax.jacfwd(res)(xr[cols])
+    gate = None if noise.gate_scale <= 0 else noise.gate_scale * chi2_threshold(updater.dof)
+    R = updater.noise_cov(noise, x.dtype)
+    post, info = ekf_update_columns(
+        belief, jnp.asarray(cols), H, r, R, gate=gate, mask=jnp.broadcast_to(valid, r.shape)
+    )
+    status = jnp.where(valid, info.status, 0)
+    nis = jnp.where(valid, info.mahalanobis, 0.0)
+    return normalise_quaternion_block(post, layout), status, nis, info.log_likelihood
+
+
+def apply_robot_updates(
+    noise: InsNoise,
+    belief: Gaussian,
+    layout: StateLayout,
+    updaters: tuple[RobotUpdater, ...],
+    inp: InsInputs,
+) -> tuple[Gaussian, Array, Array, Array]:
+    """Apply each updater in turn (those whose sample is valid in this step).
+
+    Returns ``(belief, status (k,), nis (k,), total log-likelihood)``.
+    """
+    st, ns, ll = [], [], jnp.zeros((), belief.mean.dtype)
+    for u in updaters:
+        belief, s_, n_, l_ = robot_update(
+            noise, belief, layout, u, inp, u.valid(inp) & inp.step_valid
+        )
+        st.append(s_)
+        ns.append(n_)
+        ll = ll + l_
+    return belief, jnp.stack(st).astype(jnp.int32), jnp.stack(ns), ll
+
+
+def ins_process(
+    noise: InsNoise, x_robot: Array, inp: InsInputs, layout: StateLayout = None
+) -> tuple[Array, Array, Array]:
+    """Robot-block transition over one step's IMU samples: ``(x_new, F, Q)`` (robot_dim).
+
+    Strapdown integration (``InertialModel.integrate``), a baro-bias random walk and the GPS
+    error's exact first-order Gauss-Markov discretisation ``b' = exp(-dt/tau) b``.
+    """
+    layout = INS_LAYOUT if layout is None else layout
+    x = x_robot
+    mask = inp.mask & inp.step_valid
+    ns = InertialModel.state_dim
+    xi, Phi, Qd = noise.motion.integrate(x[:ns], inp.accel, inp.gyro, inp.dt, mask)
+    n = layout.robot_dim
+    F = jnp.eye(n, dtype=x.dtype).at[:ns, :ns].set(Phi)
+    Q = jnp.zeros((n, n), x.dtype).at[:ns, :ns].set(Qd)
+    dt_total = jnp.sum(jnp.where(mask, inp.dt, 0.0))
+    q_baro = jnp.exp(2.0 * noise.log_sigma_baro_bias).astype(x.dtype) * dt_total
+    ib = layout["baro_bias"].start
+    Q = Q.at[ib, ib].set(q_baro)
+    phi = jnp.exp(-dt_total / jnp.exp(noise.log_tau_gps_bias).astype(x.dtype))
+    var_b = jnp.exp(
+        2.0 * jnp.stack([noise.log_sigma_gps_bias_h] * 2 + [noise.log_sigma_gps_bias_v])
+    )
+    idx = jnp.asarray(layout.indices("gps_error"))
+    F = F.at[idx, idx].set(phi)
+    Q = Q.at[idx, idx].set(var_b.astype(x.dtype) * (1.0 - phi**2))
+    x_new = x.at[:ns].set(xi).at[idx].set(phi * x[idx])
+    return x_new, F, Q
+
+
+def _step(noise: InsNoise, belief: Gaussian, inp: InsInputs) -> tuple[Gaussian, tuple]:
+    layout = INS_LAYOUT
+    x_new, F, Q = ins_process(noise, belief.mean[: layout.robot_dim], inp, layout)
+    belief = propagate_robot_block(belief, layout, x_new, F, Q)
+    belief, status, nis, ll = apply_robot_updates(noise, belief, layout, INS_UPDATERS, inp)
+    out = (belief.mean, jnp.diagonal(belief.cov), status, nis, ll)
+    return belief, out
 
 
 @eqx.filter_jit
@@ -412,14 +557,14 @@ def run_ins(
         noise64 = jax.tree.map(
             lambda a: jnp.asarray(a, jnp.float64) if eqx.is_inexact_array(a) else a, noise
         )
-        out = _run(noise64, belief0, _scan_inputs(steps, meas, jnp.float64))
+        out = _run(noise64, belief0, ins_inputs(steps, meas, jnp.float64))
         return jax.tree.map(np.asarray, out)
 
 
-def ins_negative_log_likelihood(noise: InsNoise, belief0: Gaussian, inputs) -> Array:
+def ins_negative_log_likelihood(noise: InsNoise, belief0: Gaussian, inputs: InsInputs) -> Array:
     """Total negative log-likelihood of all accepted updates: differentiable in ``noise``.
 
-    ``inputs`` is ``_scan_inputs(steps, meas, dtype)``; use with ``jax.grad`` /
+    ``inputs`` is :func:`ins_inputs` ``(steps, meas, dtype)``; use with ``jax.grad`` /
     ``eqx.filter_grad`` under float64 to tune noise levels by gradients through the whole
     flight.
     """
@@ -427,10 +572,12 @@ def ins_negative_log_likelihood(noise: InsNoise, belief0: Gaussian, inputs) -> A
     return -jnp.sum(out[4])
 
 
-def describe_ins_status(status: np.ndarray) -> dict[str, dict[str, int]]:
+def describe_ins_status(
+    status: np.ndarray, names: tuple[str, ...] | None = None
+) -> dict[str, dict[str, int]]:
     """Counts of each status bit per sensor over a run (for summaries)."""
     res = {}
-    for k, name in enumerate(_SENSORS):
+    for k, name in enumerate(names or _SENSORS):
         col = np.asarray(status)[:, k]
         res[name] = {m.name.lower(): int(np.sum((col & int(m)) != 0)) for m in Status if m}
     return res
