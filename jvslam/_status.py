@@ -18,6 +18,10 @@ class Status(enum.IntFlag):
     BEHIND_CAMERA = 16  # point behind the camera / outside the image
     NOT_CONVERGED = 32  # iterative solver hit its iteration limit
     LOST = 64  # too few measurements to constrain the state
+    MAP_FULL = 128  # no free landmark slot: landmarks were evicted to make room
+    DIVERGED = 256  # the covariance exceeded its bounds (or the state was reset to the prior)
+    IMAGE_UNUSABLE = 512  # black / flat frame: no visual update
+    FROZEN_IMAGE = 1024  # the frame repeats the previous one: no visual update
 
 
 def describe(status: int) -> str:
