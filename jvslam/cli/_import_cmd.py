@@ -1,4 +1,4 @@
-"""``jvslam import {video,telemetry,gopro,px4,euroc,rosbag} INPUT --out FILE.mcap``."""
+"""``jvslam import {video,telemetry,gopro,px4,euroc,rosbag,opl} INPUT --out FILE.mcap``."""
 
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ _KINDS = {
     "px4": "a PX4 ULog (.ulg)",
     "euroc": "an EuRoC / ASL mav0 folder",
     "rosbag": "a ROS 2 .mcap, a rosbag2 folder or a ROS 1 .bag",
+    "opl": "an OpenPilot / LibrePilot ground-station log (.opl, UAVTalk) with the firmware's "
+    "UAVObject XML definitions",
 }
 
 
@@ -62,6 +64,21 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
             p.add_argument("--camera", default="cam0", help="camera folder (default cam0)")
         if kind == "rosbag":
             p.add_argument("--topic-map", help="canonical name -> topic TOML/JSON file")
+        if kind == "opl":
+            p.add_argument(
+                "--uavobjects",
+                type=Path,
+                required=True,
+                metavar="DEFS_DIR",
+                help="folder of the firmware's UAVObject XMLs (shared/uavobjectdefinition)",
+            )
+            p.add_argument("--strict", action="store_true", help="fail instead of repairing")
+            p.add_argument(
+                "--receive-time",
+                action="store_true",
+                help="stamp every sample with the GCS receive time, even where the FC's own "
+                "timestamp is logged",
+            )
         _common.add_common_flags(p)
         p.set_defaults(func=run)
     return parser
@@ -85,6 +102,14 @@ def _load(args: argparse.Namespace):
         return im.import_euroc(args.input, args.camera)
     if k == "rosbag":
         return im.import_rosbag(args.input, args.topic_map)
+    if k == "opl":
+        return im.import_opl(
+            args.input,
+            args.uavobjects,
+            strict=args.strict,
+            time_source="receive" if args.receive_time else "auto",
+            progress=not args.quiet,
+        )
     raise _common.CliError(f"unknown kind {k!r}")
 
 
@@ -97,8 +122,14 @@ def run(args: argparse.Namespace) -> int:
     except DatasetError as e:
         raise _common.CliError(str(e)) from e
     summary = summarize(ds)
+    if args.kind == "opl":
+        from jvslam.io.importers._opl import format_opl_summary, opl_summary
+
+        summary["opl"] = opl_summary(ds)
     if not args.json:
         print(format_summary(summary))
+        if summary.get("opl"):
+            print(format_opl_summary(summary["opl"]))
     if args.out is not None:
         try:
             from jvslam.io._mcap import write_mcap

@@ -6,6 +6,7 @@
 - :func:`import_px4_ulog` - PX4 ULog via pyulog
 - :func:`import_euroc` - EuRoC / ASL ``mav0`` folders
 - :func:`import_rosbag` - ROS 2 MCAP, rosbag2 folders, ROS 1 bags (via ``read_mcap``)
+- :func:`import_opl` - OpenPilot / LibrePilot GCS logs (.opl, UAVTalk) + UAVObject XMLs
 
 See docs/importers.md.
 """
@@ -27,11 +28,18 @@ from ._gpmf import mp4_track_samples as mp4_track_samples
 from ._gpmf import parse_gpmf_payload as parse_gpmf_payload
 from ._gpmf import stream_times_ns as stream_times_ns
 from ._gpmf import walk_gpmf as walk_gpmf
+from ._opl import import_opl as import_opl
+from ._opl import parse_uavtalk as parse_uavtalk
+from ._opl import read_opl_records as read_opl_records
 from ._px4 import import_px4_ulog as import_px4_ulog
 from ._px4 import px4_topics_to_dataset as px4_topics_to_dataset
 from ._rosbag import import_rosbag as import_rosbag
 from ._summary import format_summary as format_summary
 from ._summary import summarize as summarize
+from ._uavobjects import UAVObjectDef as UAVObjectDef
+from ._uavobjects import UAVObjectSet as UAVObjectSet
+from ._uavobjects import read_uavobject_definitions as read_uavobject_definitions
+from ._uavobjects import uavobject_id as uavobject_id
 from ._video import VideoInfo as VideoInfo
 from ._video import import_video as import_video
 from ._video import probe_video as probe_video
