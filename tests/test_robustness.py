@@ -255,3 +255,78 @@ def test_gpmf_decode_error_names_the_source():
     problems: list[str] = []
     assert parse_gpmf_payload(buf, "clip.mp4", problems) == []
     assert problems and "clip.mp4" in problems[0]
+
+
+# ----------------------------------------------------------------------------- reference_lla
+
+
+def _gps_stream(n: int = 20) -> Stream:
+    t = T0 + np.arange(n, dtype=np.int64) * 200_000_000
+    lat = np.deg2rad(47.1 + np.arange(n) * 1e-6)
+    lat[0] = np.nan  # no fix yet: NaN / (0, 0) / fix -1 rows come first in real logs
+    lon = np.deg2rad(np.full(n, 8.5))
+    lon[1] = lat[1] = 0.0
+    fix = np.zeros(n, np.int64)
+    fix[2] = -1
+    return Stream(
+        "gps",
+        t,
+        {"lat": lat, "lon": lon, "h": 400.0 + np.arange(n), "geoid_sep": np.zeros(n),
+         "pos_cov": np.tile(np.eye(3), (n, 1, 1)), "fix": fix},
+    )
+
+
+def test_reference_lla_from_first_valid_fix_px4_and_rosbag(tmp_path):
+    from jvslam.io.importers import import_rosbag, px4_topics_to_dataset
+
+    g = _gps_stream()
+    n = len(g)
+    lat_d, lon_d = np.rad2deg(g["lat"]), np.rad2deg(g["lon"])
+    lat_d[0] = lon_d[0] = 0.0  # PX4 logs 0 before the first fix
+    px4 = {
+        "vehicle_gps_position": {
+            "timestamp": (g.t_ns // 1000).astype(np.uint64),
+            "lat": (lat_d * 1e7).astype(np.int64),
+            "lon": (lon_d * 1e7).astype(np.int64),
+            "alt": (g["h"] * 1e3).astype(np.int64),
+            "alt_ellipsoid": (g["h"] * 1e3).astype(np.int64),
+            "fix_type": np.where(np.arange(n) == 2, 1, 3),
+        }
+    }
+    ds = px4_topics_to_dataset(px4, "x.ulg")
+    assert ds.reference_lla is not None
+    i = 3  # rows 0 (0, 0 / no lat), 1 (0, 0), 2 (fix_type 1) are not fixes
+    np.testing.assert_allclose(ds.reference_lla[:2], np.deg2rad([lat_d[i], lon_d[i]]), atol=1e-9)
+    assert ds.reference_lla[2] == pytest.approx(g["h"][i], abs=1e-3)
+    assert "first valid fix" in ds.metadata["jvslam.reference_lla.source"]
+    # rosbag: a NavSatFix topic without jvslam metadata
+    p = write_mcap(Dataset({"gps": g}, source="t"), tmp_path / "gps.mcap")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = import_rosbag(p)
+    np.testing.assert_allclose(r.reference_lla, (g["lat"][3], g["lon"][3], g["h"][3]), atol=1e-12)
+    # a file's own reference wins over the first fix
+    ref = (0.8, 0.1, 12.0)
+    p2 = write_mcap(Dataset({"gps": g}, reference_lla=ref, source="t"), tmp_path / "ref.mcap")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert import_rosbag(p2).reference_lla == pytest.approx(ref)
+
+
+def test_reference_lla_gopro_and_karma_gps_accuracy(shared_data):
+    from jvslam.io.importers import import_gpmf_raw
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = import_gpmf_raw(shared_data / "video-imu/gpmf-chunks/hero5.raw")
+        k = import_gpmf_raw(shared_data / "video-imu/gpmf-chunks/karma.raw")
+    for d in (ds, k):
+        g = d.streams["gps"]
+        i = int(np.flatnonzero(g["fix"] >= 0)[0])
+        assert d.reference_lla == (g["lat"][i], g["lon"][i], g["h"][i])
+    # Karma GPS_RAW_INT eph/epv are dilutions (x 100), not metres: 0.25 with 20 satellites
+    g = k.streams["gps"]
+    assert np.all(g["satellites"] >= 10) and np.all(g["hdop"] < 1.0)
+    sig = np.sqrt(g["pos_cov"][:, 0, 0])
+    np.testing.assert_allclose(sig, np.maximum(g["hdop"], 0.5) * 2.0)
+    assert sig.min() >= 1.0  # not the 0.25 m a metre reading would give

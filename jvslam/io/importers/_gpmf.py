@@ -34,7 +34,7 @@ import numpy as np
 
 from ..._quaternion_np import quat_from_rotmat_np, quat_to_rotmat_np
 from .._dataset import Dataset, DatasetError, Stream
-from ._summary import use_default_topics
+from ._summary import reference_from_first_fix, use_default_topics
 
 __all__ = [
     "Klv",
@@ -966,9 +966,14 @@ def _gpmf_to_dataset(
                 "/karma/local_velocity",
             )
         elif key == "GPRI":  # GPS_RAW_INT: time, lat, lon, alt(MSL), eph, epv, vel, cog, fix, sats
+            # eph / epv are HDOP / VDOP x 100 in MAVLink's GPS_RAW_INT (dimensionless; Karma
+            # declares "m" after MAVLink's old "cm (m*100)" wording). The chunk's 0.25 / 0.42
+            # with 20 satellites are dilutions, not metres: sigma = max(DOP, 0.5) x 2 m, the
+            # heuristic used for the camera's own GPS5 (docs/importers.md).
+            hdop, vdop = vs[:, 4], vs[:, 5]
             cov = np.zeros((len(t), 3, 3))
-            cov[:, 0, 0] = cov[:, 1, 1] = vs[:, 4] ** 2
-            cov[:, 2, 2] = vs[:, 5] ** 2
+            cov[:, 0, 0] = cov[:, 1, 1] = (np.maximum(hdop, 0.5) * 2.0) ** 2
+            cov[:, 2, 2] = (np.maximum(vdop, 0.5) * 2.0) ** 2
             name = "gps" if "gps" not in ds.streams else "fc_gps"
             ds.streams[name] = Stream(
                 name,
@@ -983,6 +988,8 @@ def _gpmf_to_dataset(
                     "ground_speed": vs[:, 6],
                     "course": vs[:, 7],
                     "satellites": v[:, 9],
+                    "hdop": hdop,
+                    "vdop": vdop,
                     "t_device_s": t_dev,
                 },
                 "/karma/gps_raw",
@@ -1056,6 +1063,7 @@ def _gpmf_to_dataset(
             f"{source}: fitted sample clock differs from the streams' own STMP timestamps by "
             f"more than 1 %: {', '.join(off)}"
         )
+    reference_from_first_fix(ds)
     devices = sorted({c.device for c in groups.values()})
     ds.metadata["jvslam.import.gpmf"] = _json(
         {

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .._dataset import Dataset, DatasetError, Stream
-from ._summary import use_default_topics
+from ._summary import reference_from_first_fix, use_default_topics
 
 __all__ = ["import_px4_ulog", "px4_topics_to_dataset"]
 
@@ -257,6 +257,8 @@ def px4_topics_to_dataset(
             )
             if np.isfinite(lat0) and (lat0 != 0 or lon0 != 0):
                 ds.reference_lla = (np.radians(lat0), np.radians(lon0), alt0)
+    if ds.reference_lla is not None:
+        ds.metadata["jvslam.reference_lla.source"] = "vehicle_local_position ref_lat/lon/alt"
     for name in list(ds.streams):
         st = ds.streams[name]
         if len(st) == 0:
@@ -273,4 +275,5 @@ def px4_topics_to_dataset(
             f"found (topics: {have})"
         )
     ds.metadata["jvslam.import.px4"] = json.dumps({"topics_used": used, "topics": sorted(topics)})
+    reference_from_first_fix(ds)  # when the log has no local-position origin
     return ds

@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from .._dataset import Dataset, DatasetError
-from ._summary import use_default_topics
+from ._summary import reference_from_first_fix, use_default_topics
 
 __all__ = ["import_rosbag"]
 
@@ -65,4 +65,5 @@ def import_rosbag(
     except Exception as e:  # noqa: BLE001 - a library error becomes a message naming the file
         raise DatasetError(f"{p}: cannot read {kind} ({type(e).__name__}: {e})") from e
     ds.metadata.setdefault("jvslam.import.rosbag", kind)
+    reference_from_first_fix(ds)  # a jvslam file's own reference (metadata) wins
     return use_default_topics(ds)

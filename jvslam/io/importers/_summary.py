@@ -8,7 +8,7 @@ import numpy as np
 
 from .._dataset import Dataset
 
-__all__ = ["summarize", "format_summary"]
+__all__ = ["summarize", "format_summary", "reference_from_first_fix"]
 
 
 def _intervals(t_ns: np.ndarray) -> dict[str, float]:
@@ -141,3 +141,28 @@ def use_default_topics(ds: Dataset) -> Dataset:
     if "camera" in ds.images:
         ds.images["camera"].topic = ""
     return ds
+
+
+def reference_from_first_fix(ds: Dataset, stream: str = "gps") -> bool:
+    """Set ``ds.reference_lla`` (when unset) from the first valid fix of a GPS stream: fix
+    status >= 0, finite lat/lon/h, not (0, 0). Records where it came from in the metadata
+    (``jvslam.reference_lla.source``). Returns True when it was set."""
+    if ds.reference_lla is not None or stream not in ds.streams:
+        return False
+    g = ds.streams[stream]
+    if not len(g) or not all(k in g.fields for k in ("lat", "lon", "h")):
+        return False
+    lat, lon, h = (np.asarray(g[k], np.float64) for k in ("lat", "lon", "h"))
+    ok = np.isfinite(lat) & np.isfinite(lon) & np.isfinite(h) & ((lat != 0) | (lon != 0))
+    ok &= (np.abs(lat) <= np.pi / 2) & (np.abs(lon) <= 2 * np.pi)
+    if "fix" in g.fields:
+        ok &= np.asarray(g["fix"]) >= 0
+    idx = np.flatnonzero(ok)
+    if not idx.size:
+        return False
+    i = int(idx[0])
+    ds.reference_lla = (float(lat[i]), float(lon[i]), float(h[i]))
+    ds.metadata["jvslam.reference_lla.source"] = (
+        f"first valid fix of '{stream}' (sample {i}, t = {int(g.t_ns[i])} ns)"
+    )
+    return True
