@@ -330,3 +330,63 @@ def test_reference_lla_gopro_and_karma_gps_accuracy(shared_data):
     sig = np.sqrt(g["pos_cov"][:, 0, 0])
     np.testing.assert_allclose(sig, np.maximum(g["hdop"], 0.5) * 2.0)
     assert sig.min() >= 1.0  # not the 0.25 m a metre reading would give
+
+
+# ------------------------------------------------------------------------------ ROS 1 bags
+
+
+def _ros1_imu_bag(path: Path, n: int, compression: str | None = None) -> None:
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    T = ts.types
+    Imu, Header, Time = T["sensor_msgs/msg/Imu"], T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
+    Q, V = T["geometry_msgs/msg/Quaternion"], T["geometry_msgs/msg/Vector3"]
+    w = Writer(path)
+    if compression:
+        w.set_compression(getattr(Writer.CompressionFormat, compression.upper()))
+    w.chunk_threshold = 16 * 1024
+    with w:
+        c = w.add_connection("/imu/data", Imu.__msgtype__, typestore=ts)
+        for i in range(n):
+            t = T0 + i * 5_000_000
+            m = Imu(
+                Header(i, Time(t // 10**9, t % 10**9), "imu"), Q(0, 0, 0, 1), np.zeros(9),
+                V(0.1, 0.2, 0.3), np.zeros(9), V(float(i), 1.0, 9.81), np.zeros(9),
+            )
+            w.write(c, t, ts.serialize_ros1(m, Imu.__msgtype__))
+
+
+@pytest.mark.parametrize("compression", [None, "lz4"])
+def test_truncated_ros1_bag_recovers_the_chunks_before_the_cut(tmp_path, compression):
+    from jvslam.io.importers import import_rosbag
+
+    p = tmp_path / "full.bag"
+    _ros1_imu_bag(p, 3000, compression)
+    data = p.read_bytes()
+    prev = 0
+    for frac in (0.3, 0.6, 0.9):
+        cut = tmp_path / f"cut{frac}.bag"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ds = import_rosbag(cut)
+        w = [x for x in ds.warnings if "index unusable" in x]
+        assert w and "recovered" in w[0] and str(cut) in w[0]
+        imu = ds.streams["imu"]
+        n = len(imu)
+        assert prev < n < 3000 and n > 0.2 * 3000 * frac
+        prev = n
+        np.testing.assert_array_equal(imu.t_ns, T0 + np.arange(n) * 5_000_000)  # the first n
+        np.testing.assert_allclose(imu["accel"][:, 0], np.arange(n))
+        assert f"recovered {n} message(s)" in w[0]
+    # a bag whose header points to no index (rosbag record interrupted): same path
+    b = bytearray(data)
+    i = b.index(b"index_pos=") + len(b"index_pos=")
+    b[i : i + 8] = b"\0" * 8
+    (tmp_path / "noindex.bag").write_bytes(bytes(b))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = import_rosbag(tmp_path / "noindex.bag")
+    assert len(ds.streams["imu"]) == 3000

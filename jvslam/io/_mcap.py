@@ -26,6 +26,7 @@ import zlib
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
@@ -650,6 +651,103 @@ def _merge_rosbag2_yaml(text: str, out: dict[str, str]) -> dict[str, Any]:
     return info
 
 
+def _salvage_ros1(path: Path, acc: _Accumulator, why: str) -> None:
+    """Read a ROS 1 bag without its index: records in file order, chunk by chunk, up to the
+    first damage (an interrupted ``rosbag record`` leaves exactly that: no index, a cut-off
+    last chunk). Uses rosbags' record pieces (``Header``, the chunk decompressors)."""
+    from rosbags.rosbag1.reader import Header, RecordType, decompressors
+
+    n_before = acc.count
+    chunks = 0
+    stop = ""
+    conns: set[int] = set()
+
+    def add_conn(hdr: Any, data: bytes) -> None:
+        cid = hdr.get_uint32("conn")
+        if cid in conns:
+            return
+        d = Header.read(BytesIO(struct.pack("<I", len(data)) + data))
+        acc.add_channel(
+            0,
+            cid,
+            hdr.get_string("topic"),
+            d.get_string("type"),
+            "ros2msg",
+            d.get_string("message_definition"),
+            "ros1",
+        )
+        conns.add(cid)
+
+    def records(src: BytesIO, n: int, partial: bool) -> None:
+        """Connection and message records of a (decompressed) chunk."""
+        while src.tell() < n:
+            at = src.tell()
+            try:
+                hdr = Header.read(src)
+                (ln,) = struct.unpack("<I", src.read(4))
+                data = src.read(ln)
+                if len(data) != ln:
+                    raise EOFError
+            except Exception:  # noqa: BLE001 - cut-off record
+                if partial:
+                    return
+                raise DatasetError(f"damaged record at byte {at} of a chunk") from None
+            op = hdr.get_uint8("op")
+            if op == RecordType.CONNECTION:
+                add_conn(hdr, data)
+            elif op == RecordType.MSGDATA:
+                acc.add_message(0, hdr.get_uint32("conn"), hdr.get_time("time"), data, None)
+
+    with open(path, "rb") as f:
+        f.readline()  # magic
+        pos = f.tell()
+        try:
+            hdr = Header.read(f, RecordType.BAGHEADER)
+            f.seek(struct.unpack("<I", f.read(4))[0], 1)  # the header's padding
+            while True:
+                pos = f.tell()
+                head = f.read(4)
+                if not head:
+                    break
+                f.seek(pos)
+                hdr = Header.read(f)
+                (ln,) = struct.unpack("<I", f.read(4))
+                data = f.read(ln)
+                op = hdr.get_uint8("op")
+                if op == RecordType.CHUNK:
+                    comp = hdr.get_string("compression")
+                    if len(data) != ln:  # a chunk cut off by the end of the file
+                        if comp == "none":
+                            records(BytesIO(data), len(data), partial=True)
+                            stop = f"cut-off chunk at byte {pos}, its complete records kept"
+                        else:
+                            stop = f"cut-off {comp} chunk at byte {pos} skipped"
+                        break
+                    raw = decompressors[comp](data)
+                    records(BytesIO(raw), len(raw), partial=False)
+                    chunks += 1
+                elif len(data) != ln:
+                    stop = f"record cut off at byte {pos}"
+                    break
+                elif op == RecordType.CONNECTION:
+                    add_conn(hdr, data)
+                elif op == RecordType.MSGDATA:
+                    acc.add_message(0, hdr.get_uint32("conn"), hdr.get_time("time"), data, None)
+        except Exception as e:  # noqa: BLE001 - stop at the damage, keep what was read
+            stop = f"damaged record at byte {pos} ({type(e).__name__}: {e})"
+    n = acc.count - n_before
+    acc.warnings.append(
+        f"{path}: ROS 1 bag index unusable ({why}); read the records in file order instead: "
+        f"recovered {n} message(s) on {len(conns)} connection(s) from {chunks} complete "
+        f"chunk(s)" + (f"; stopped at a {stop}" if stop else "")
+    )
+    if not conns:
+        raise DatasetError(
+            f"{path}: ROS 1 bag index unusable ({why}) and no connection record found before "
+            f"the damage" + (f" ({stop})" if stop else "")
+        )
+
+
 def _scan_rosbags(path: Path, acc: _Accumulator, metadata: dict[str, str], ros1: bool) -> None:
     """ROS 1 bags and sqlite3 rosbag2 via rosbags' readers (messages kept in memory)."""
     try:
@@ -660,6 +758,9 @@ def _scan_rosbags(path: Path, acc: _Accumulator, metadata: dict[str, str], ros1:
         reader = Reader(path)
         reader.open()
     except Exception as e:  # noqa: BLE001 - library error -> DatasetError naming the file
+        if ros1 and not isinstance(e, PermissionError | FileNotFoundError):
+            _salvage_ros1(path, acc, str(e).rstrip("."))
+            return
         kind = "ROS 1 bag" if ros1 else "rosbag2"
         raise DatasetError(f"{path}: cannot open as {kind}: {e}") from None
     try:
