@@ -7,3 +7,14 @@ Conventions (frames, quaternions, units, time offset sign): ``docs/conventions.m
 """
 
 __version__ = "0.1.0"
+
+# Compiled-code cache helpers, loaded on first use (see jvslam/_cache.py and `jvslam cache`).
+_LAZY_CACHE = ("cache_dir", "compile_cached", "enable_compilation_cache")
+
+
+def __getattr__(name: str):
+    if name in _LAZY_CACHE:
+        from jvslam import _cache
+
+        return getattr(_cache, name)
+    raise AttributeError(f"module 'jvslam' has no attribute {name!r}")

@@ -22,9 +22,7 @@ This module imports JAX only inside the functions that need it (``import jvslam`
 
 from __future__ import annotations
 
-import hashlib
 import os
-import pickle
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -98,7 +96,9 @@ def enable_compilation_cache(min_compile_time_s: float = 0.3) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(d))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # no size threshold
-    jax.config.update("jax_compilation_cache_max_size", max(cache_max_bytes() // 2, 1))
+    # JAX's own bound (jax_compilation_cache_max_size) needs the filelock package: bound the
+    # folder here instead, once per process, least recently written entries first
+    _evict(d, cache_max_bytes() // 2, pattern="*")
     try:  # JAX decides once per process whether the cache is on; re-decide with the new dir
         from jax._src import compilation_cache as _cc
 
@@ -109,12 +109,23 @@ def enable_compilation_cache(min_compile_time_s: float = 0.3) -> Path | None:
     return d
 
 
-def _source_hash() -> str:
-    """sha256 over jvslam's own .py files (a changed function must not load a stale binary)."""
+def _source_hash(packages: tuple[str, ...] | None = None, extra: tuple[str, ...] = ()) -> str:
+    """sha256 over jvslam's own .py files (a changed function must not load a stale binary):
+    the top-level modules plus the subpackages ``packages`` (all of jvslam when None) and the
+    ``extra`` files (e.g. the file defining the compiled function)."""
+    import hashlib
+
     root = Path(__file__).resolve().parent
+    if packages is None:
+        files = sorted(root.rglob("*.py"))
+    else:
+        files = sorted(root.glob("*.py"))
+        for pkg in packages:
+            files += sorted((root / pkg).rglob("*.py"))
+    files += [Path(f) for f in extra]
     h = hashlib.sha256()
-    for p in sorted(root.rglob("*.py")):
-        h.update(str(p.relative_to(root)).encode())
+    for p in files:
+        h.update(p.name.encode())
         try:
             h.update(p.read_bytes())
         except OSError:
@@ -123,6 +134,8 @@ def _source_hash() -> str:
 
 
 def _cpu_flags() -> str:
+    import hashlib
+
     try:
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
             for line in f:
@@ -137,6 +150,8 @@ def _cpu_flags() -> str:
 
 def environment_fingerprint() -> str:
     """What a saved executable depends on besides its function and arguments."""
+    import hashlib
+
     global _fingerprint
     if _fingerprint is None:
         import jax
@@ -152,7 +167,6 @@ def environment_fingerprint() -> str:
             len(jax.devices()),
             _cpu_flags(),
             os.environ.get("XLA_FLAGS", ""),
-            _source_hash(),
         )
         _fingerprint = hashlib.sha256(repr(parts).encode()).hexdigest()
     import jax
@@ -176,10 +190,12 @@ def _spec(x: Any) -> tuple:
     raise TypeError(f"compile_cached: unsupported leaf {type(x).__name__}")
 
 
-def _evict(folder: Path, max_bytes: int, keep: Path | None = None) -> None:
+def _evict(
+    folder: Path, max_bytes: int, keep: Path | None = None, pattern: str = "*" + _AOT_SUFFIX
+) -> None:
     """Delete the least recently used entries until ``folder`` holds at most ``max_bytes``."""
     try:
-        files = [(p.stat().st_mtime, p.stat().st_size, p) for p in folder.glob("*" + _AOT_SUFFIX)]
+        files = [(p.stat().st_mtime, p.stat().st_size, p) for p in folder.glob(pattern)]
     except OSError:
         return
     total = sum(s for _, s, _ in files)
@@ -226,6 +242,7 @@ def compile_cached(
     static: Any = (),
     label: str | None = None,
     log: Callable[[str], None] | None = None,
+    packages: tuple[str, ...] | None = None,
 ) -> CachedCall:
     """Compile ``fn(*args)`` once per machine and reuse the executable in later processes.
 
@@ -238,18 +255,31 @@ def compile_cached(
         static: settings baked into the computation (hashed by ``repr``).
         label: human description for ``log`` ("flow for 640x480").
         log: called with one line before a compilation and one after it (or after a load).
+        packages: the jvslam subpackages ``fn`` runs code of (e.g. ``("flow",)``): their
+            source, jvslam's top-level modules and the file defining ``fn`` are hashed into the
+            key (default: all of jvslam, so any edit anywhere recompiles).
 
     Returns a :class:`CachedCall` taking arguments of the same structure, shapes and dtypes.
     Falls back to a plain compilation (not saved) when the cache is off or saving fails.
     """
+    import hashlib
+    import pickle
+
     import jax
 
     label = label or name
     say = log or (lambda _m: None)
     leaves, in_treedef = jax.tree.flatten(args)
     specs = [_spec(x) for x in leaves]
+    import inspect
+
+    try:
+        fn_file = (inspect.getsourcefile(fn) or "",)
+    except TypeError:
+        fn_file = ()
+    src = _source_hash(packages, fn_file)
     key = hashlib.sha256(
-        repr((name, repr(static), str(in_treedef), specs, environment_fingerprint())).encode()
+        repr((name, repr(static), str(in_treedef), specs, environment_fingerprint(), src)).encode()
     ).hexdigest()[:32]
     use_disk = not compile_cache_disabled()
     path = aot_dir() / f"{name}-{key}{_AOT_SUFFIX}"
@@ -286,7 +316,8 @@ def compile_cached(
         jax.ShapeDtypeStruct(s[1], s[2]) if s[0] == "a" else x
         for s, x in zip(specs, leaves, strict=True)
     ]
-    compiled = jax.jit(flat_fn).lower(*abstract).compile()
+    lowered = jax.jit(flat_fn).lower(*abstract)
+    compiled = _fresh_compile(lowered) if use_disk else lowered.compile()
     dt = time.perf_counter() - t0
     say(f"compiled {label} in {dt:.1f} s")
     out_treedef = jax.tree.structure(holder["skeleton"])
@@ -300,12 +331,60 @@ def compile_cached(
             tmp = path.with_suffix(f".tmp{os.getpid()}")
             with open(tmp, "wb") as f:
                 pickle.dump((blob, exe_in, exe_out, holder["skeleton"]), f, protocol=5)
+            if not _loads_and_runs(tmp, abstract):
+                raise RuntimeError("the saved executable does not run when loaded")
             tmp.replace(path)
             saved = path
             _evict(path.parent, cache_max_bytes() // 2, keep=path)
         except Exception as e:  # noqa: BLE001 - saving is an optimisation only
             say(f"{label}: not saved to the cache ({type(e).__name__}: {e})")
+            try:
+                tmp.unlink(missing_ok=True)
+            except (OSError, UnboundLocalError):
+                pass
     return CachedCall(compiled, in_treedef, out_treedef, "compiled", dt, saved)
+
+
+def _fresh_compile(lowered):  # noqa: ANN001, ANN202 - jax.stages types
+    """``lowered.compile()`` bypassing JAX's persistent cache: an executable that JAX loaded from
+    its cache re-serialises without its compiled functions on CPU (jaxlib 0.10: "Function
+    ... not found" when the reloaded copy runs), so saved executables must be fresh."""
+    try:
+        from jax._src import compilation_cache as cc
+
+        mutex = cc._cache_initialized_mutex
+        with mutex:
+            saved = (cc._cache_checked, cc._cache_used)
+            cc._cache_checked, cc._cache_used = True, False
+    except (ImportError, AttributeError):  # private API moved: _loads_and_runs still checks
+        return lowered.compile()
+    try:
+        return lowered.compile()
+    finally:
+        with mutex:
+            cc._cache_checked, cc._cache_used = saved
+
+
+def _loads_and_runs(path: Path, abstract: list) -> bool:
+    """Load a saved executable and run it once on zeros (catches unloadable binaries)."""
+    import pickle
+
+    import jax
+    import numpy as np
+    from jax.experimental.serialize_executable import deserialize_and_load
+
+    try:
+        with open(path, "rb") as f:
+            blob, exe_in, exe_out, _ = pickle.load(f)
+        exe = deserialize_and_load(blob, exe_in, exe_out)
+        zeros = [
+            np.zeros(a.shape, a.dtype) if isinstance(a, jax.ShapeDtypeStruct) else a
+            for a in abstract
+        ]
+        jax.block_until_ready(exe(*zeros))
+        return True
+    except Exception:  # noqa: BLE001
+        return False
 
 
 @contextmanager

@@ -34,13 +34,14 @@ def add_topics_flag(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _to_jsonable(x: Any) -> Any:
+def to_jsonable(x: Any) -> Any:
+    """``x`` with numpy/jax arrays as lists, Paths as str, NaN/Inf as None (for json.dump)."""
     import numpy as np
 
     if isinstance(x, dict):
-        return {str(k): _to_jsonable(v) for k, v in x.items()}
+        return {str(k): to_jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_to_jsonable(v) for v in x]
+        return [to_jsonable(v) for v in x]
     if isinstance(x, Path):
         return str(x)
     if isinstance(x, np.generic):
@@ -55,7 +56,7 @@ def _to_jsonable(x: Any) -> Any:
 
 def emit_json(summary: dict[str, Any]) -> None:
     """Print ``summary`` as JSON on stdout (numpy/jax arrays become lists, NaN -> null)."""
-    json.dump(_to_jsonable(summary), sys.stdout, indent=2, allow_nan=False)
+    json.dump(to_jsonable(summary), sys.stdout, indent=2, allow_nan=False)
     sys.stdout.write("\n")
     sys.stdout.flush()
 
@@ -76,6 +77,20 @@ def progress(
             dynamic_ncols=True,
             leave=False,
         )
+    )
+
+
+def progress_bar(total: int, desc: str = "", disable: bool = False):  # noqa: ANN201 - tqdm
+    """A manual tqdm bar on stderr (``.update(n)``, ``.close()``); hidden like :func:`progress`."""
+    from tqdm.auto import tqdm
+
+    return tqdm(
+        total=total,
+        desc=desc,
+        disable=disable or None,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        leave=False,
     )
 
 

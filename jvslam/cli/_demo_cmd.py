@@ -338,7 +338,7 @@ def _plots(out: Path, tracks: dict, flow_last) -> list[str]:
     if flow_last is not None:
         img0, res, i = flow_last
         try:
-            from jvslam.flow._plots import plot_flow_field
+            from jvslam.viz import plot_flow_field
 
             p = out / "flow.png"
             plot_flow_field(
@@ -390,9 +390,9 @@ def run(args: argparse.Namespace) -> int:
     }
     import json
 
-    from jvslam.cli._common import _to_jsonable
+    from jvslam.cli._common import to_jsonable
 
-    (args.out / "summary.json").write_text(json.dumps(_to_jsonable(summary), indent=2))
+    (args.out / "summary.json").write_text(json.dumps(to_jsonable(summary), indent=2))
     if args.json:
         emit_json(summary)
         return 0

@@ -1,4 +1,5 @@
-"""``jvslam flow A.png B.png``: hierarchical RGB template-matching flow between two images."""
+"""``jvslam flow``: hierarchical RGB template-matching flow between two images, or over the
+consecutive frames of a sequence (a folder of frames, a video file, or a flight's camera topic)."""
 
 from __future__ import annotations
 
@@ -9,32 +10,47 @@ from pathlib import Path
 from jvslam.cli import _common
 from jvslam.cli._common import CliError
 
+#: Strategies of jvslam.flow.FlowConfig (checked again by FlowConfig itself).
+_STRATEGIES = ("gauss_newton", "descent", "particles")
+
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "flow",
-        help="optical flow between two images (hierarchical RGB template matching)",
+        help="optical flow between two images or over a sequence (folder, video, flight)",
         description=(
             "Optical flow from image A to image B with jvslam's hierarchical RGB template "
             "matching (translation + rotation per window). Writes a dense Middlebury .flo "
             "(bilinear over the window centres) or a per-window .npz, optional plots, and "
-            "with --gt the end-point error against a ground-truth .flo."
+            "with --gt the end-point error against a ground-truth .flo. "
+            "With one INPUT (a folder of frames, a video file, or a flight .mcap / rosbag2 "
+            "folder / .bag with --camera), computes the flow of every consecutive pair in one "
+            "process (frames decoded on a thread while the previous pair computes), writes "
+            "per-pair files to --out DIR or one .npz for the run, and optionally an MP4 of the "
+            "arrows (--video). The compiled flow is cached (see 'jvslam cache'): a second call "
+            "on images of the same size starts in about a second."
         ),
     )
-    p.add_argument("image_a", type=Path, help="first image (PNG/JPEG, RGB)")
-    p.add_argument("image_b", type=Path, help="second image, same size")
+    p.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="INPUT",
+        help="two images A B (PNG/JPEG, RGB, same size), or one sequence: a folder of frames "
+        "(sorted by name), a video file, or a flight (.mcap, rosbag2 folder, .bag)",
+    )
     p.add_argument(
         "--out",
         type=Path,
         default=None,
-        help="output file: .flo (dense, Middlebury) or .npz (per-window)",
+        help="pair: .flo (dense, Middlebury) or .npz (per-window); sequence: a folder (one "
+        "file per pair, see --per-pair) or one .npz for the whole run",
     )
     p.add_argument(
         "--plot",
         type=Path,
         default=None,
         metavar="DIR",
-        help="write flow-field, relative-depth and error-surface PNGs to DIR",
+        help="write flow-field, relative-depth and error-surface PNGs to DIR (pairs only)",
     )
     p.add_argument(
         "--strategy",
@@ -68,7 +84,53 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         type=Path,
         default=None,
         metavar="FILE.flo",
-        help="ground-truth flow (.flo) for end-point-error statistics",
+        help="ground-truth flow (.flo) for end-point-error statistics (pairs only)",
+    )
+    g = p.add_argument_group("sequences")
+    g.add_argument(
+        "--camera",
+        default=None,
+        metavar="TOPIC",
+        help="image topic (or stream name) of a flight; default: its only camera",
+    )
+    g.add_argument(
+        "--topics",
+        metavar="FILE",
+        default=None,
+        help="topic map of the flight (TOML or JSON: canonical stream name = topic)",
+    )
+    g.add_argument(
+        "--every",
+        type=int,
+        default=1,
+        metavar="N",
+        help="use every N-th frame (pairs are consecutive used frames; default 1)",
+    )
+    g.add_argument(
+        "--range",
+        default=None,
+        metavar="A:B",
+        help="frame indices A (included) to B (excluded) of the sequence, e.g. 100:400 or 50:",
+    )
+    g.add_argument(
+        "--per-pair",
+        choices=("npz", "flo"),
+        default="npz",
+        help="file type written per pair when --out is a folder (default npz, per-window)",
+    )
+    g.add_argument(
+        "--video",
+        type=Path,
+        default=None,
+        metavar="OUT.mp4",
+        help="write an MP4 of the flow arrows over the frames",
+    )
+    g.add_argument(
+        "--arrow-scale",
+        type=float,
+        default=3.0,
+        metavar="K",
+        help="arrows drawn K x the flow in --video (default 3)",
     )
     _common.add_common_flags(p)
     p.set_defaults(func=run)
@@ -81,6 +143,8 @@ def _parse_size(text: str) -> tuple[int, int]:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise CliError(f"--fine-window must look like 26x19, got {text!r}") from None
+    if min(w, h) < 2:
+        raise CliError(f"--fine-window must be at least 2x2 px, got {text!r}")
     return w, h
 
 
@@ -97,9 +161,99 @@ def _read_rgb(path: Path):  # noqa: ANN202 - numpy array
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def run(args: argparse.Namespace) -> int:
+def validate_flow_args(args: argparse.Namespace) -> dict:
+    """Check the flow settings without importing JAX; returns FlowConfig keyword arguments."""
+    if args.strategy not in _STRATEGIES:
+        raise CliError(f"--strategy must be one of {', '.join(_STRATEGIES)}, got {args.strategy!r}")
+    kw: dict = {"strategy": args.strategy, "zncc": bool(args.zncc)}
+    if args.levels is not None:
+        if args.levels < 1:
+            raise CliError(f"--levels must be >= 1, got {args.levels}")
+        kw["n_levels"] = int(args.levels)
+    if args.fine_window is not None:
+        kw["fine_window"] = _parse_size(args.fine_window)
+    return kw
+
+
+def make_config(kw: dict):  # noqa: ANN201 - FlowConfig
+    """FlowConfig(**kw), its ValueError as a CliError (imports JAX)."""
+    from jvslam.flow import FlowConfig
+
+    try:
+        return FlowConfig(**kw)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+
+
+def check_image_size(hw: tuple[int, int], cfg, what: str = "image") -> None:  # noqa: ANN001
+    """CliError when (H, W) is too small for ``cfg.n_levels`` (coarsest pyramid level < 2 px),
+    naming the largest usable --levels; checked before any compilation."""
+    from jvslam.flow import pyramid_shapes
+
+    def coarse(n: int) -> tuple[int, int]:
+        return tuple(pyramid_shapes(hw, n)[-1])
+
+    if min(coarse(cfg.n_levels)) >= 2:
+        return
+    best = 1
+    while best < cfg.n_levels and min(coarse(best + 1)) >= 2:
+        best += 1
+    c = coarse(cfg.n_levels)
+    raise CliError(
+        f"{what} {hw[1]}x{hw[0]} px is too small for n_levels={cfg.n_levels} (the coarsest "
+        f"pyramid level would be {c[1]}x{c[0]} px); use n_levels <= {best} (--levels {best})"
+    )
+
+
+def compiled_flow(cfg, hw: tuple[int, int], quiet: bool = False):  # noqa: ANN001, ANN201
+    """The hierarchical flow for (H, W, 3) uint8 pairs, compiled once per machine and image size
+    (:func:`jvslam._cache.compile_cached`); one stderr line before compiling and one after."""
     import numpy as np
 
+    from jvslam import compile_cached
+    from jvslam.flow import hierarchical_flow
+
+    def flow_fn(img0, img1):  # noqa: ANN001, ANN202
+        return hierarchical_flow(img0, img1, cfg)
+
+    example = np.zeros((*hw, 3), np.uint8)
+    try:
+        return compile_cached(
+            "flow",
+            flow_fn,
+            (example, example),
+            static=cfg,
+            label=f"flow for {hw[1]}x{hw[0]}",
+            log=None if quiet else _common.info,
+            packages=("flow",),
+        )
+    except ValueError as e:  # a static misuse found while tracing
+        raise CliError(str(e)) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    kw = validate_flow_args(args)
+    if len(args.inputs) == 1:
+        from jvslam.cli._flow_sequence import run_sequence
+
+        return run_sequence(args, kw)
+    if len(args.inputs) != 2:
+        raise CliError(
+            f"give two images (A B) or one sequence (folder, video, flight), got "
+            f"{len(args.inputs)} inputs"
+        )
+    for flag in ("camera", "range", "video"):
+        if getattr(args, flag) is not None:
+            raise CliError(f"--{flag} is for sequences (one INPUT), not for an image pair")
+    args.image_a, args.image_b = (Path(p) for p in args.inputs)
+    return _run_pair(args, kw)
+
+
+def _run_pair(args: argparse.Namespace, kw: dict) -> int:
+    import numpy as np
+
+    if args.out is not None and args.out.suffix.lower() not in (".flo", ".npz"):
+        raise CliError(f"--out must end in .flo or .npz, got {args.out}")
     img0 = _read_rgb(args.image_a)
     img1 = _read_rgb(args.image_b)
     if img0.shape != img1.shape:
@@ -107,11 +261,9 @@ def run(args: argparse.Namespace) -> int:
             f"image sizes differ: {args.image_a} is {img0.shape[1]}x{img0.shape[0]}, "
             f"{args.image_b} is {img1.shape[1]}x{img1.shape[0]}"
         )
-    if args.out is not None and args.out.suffix.lower() not in (".flo", ".npz"):
-        raise CliError(f"--out must end in .flo or .npz, got {args.out}")
     gt = None
     if args.gt is not None:
-        from jvslam.flow._flo import read_flo
+        from jvslam.flow import read_flo
 
         if not args.gt.is_file():
             raise CliError(f"ground-truth file not found: {args.gt}")
@@ -127,24 +279,15 @@ def run(args: argparse.Namespace) -> int:
 
     import jax
 
-    from jvslam.flow import FlowConfig, hierarchical_flow
-
-    try:
-        kw: dict = {} if args.levels is None else {"n_levels": args.levels}
-        if args.fine_window is not None:
-            kw["fine_window"] = _parse_size(args.fine_window)
-        cfg = FlowConfig(strategy=args.strategy, zncc=bool(args.zncc), **kw)
-    except ValueError as e:
-        raise CliError(str(e)) from None
+    cfg = make_config(kw)
+    check_image_size(img0.shape[:2], cfg, f"image {args.image_a}:")
+    flow_fn = compiled_flow(cfg, img0.shape[:2], quiet=args.quiet)
     t0 = time.perf_counter()
-    try:
-        res = hierarchical_flow(img0, img1, cfg)
-    except ValueError as e:  # e.g. an image too small for the window levels
-        raise CliError(str(e)) from None
+    res = flow_fn(img0, img1)
     jax.block_until_ready(res.flow)
     t_first = (time.perf_counter() - t0) * 1e3
     t0 = time.perf_counter()
-    res = hierarchical_flow(img0, img1, cfg)
+    res = flow_fn(img0, img1)
     jax.block_until_ready(res.flow)
     t_run = (time.perf_counter() - t0) * 1e3
 
@@ -164,14 +307,15 @@ def run(args: argparse.Namespace) -> int:
         "mean_quality": float(quality.mean()),
         "n_median_test_outliers": int((np.asarray(res.median_residual) > 2.0).sum()),
         "mean_flow_px": [float(v) for v in flow.mean(0)],
-        "compile_ms": max(t_first - t_run, 0.0),
+        "compile_ms": flow_fn.seconds * 1e3,
+        "compile_source": flow_fn.source,
         "first_call_ms": t_first,
         "run_ms": t_run,
     }
     if cfg.zncc:
         summary["median_zncc"] = float(np.median(np.asarray(res.zncc)))
     if gt is not None:
-        from jvslam.flow._flo import sample_dense, sample_valid
+        from jvslam.flow import sample_dense, sample_valid
 
         gflow, gvalid = gt
         ok = sample_valid(gvalid, centers)
@@ -185,7 +329,7 @@ def run(args: argparse.Namespace) -> int:
             "mean_not_failed": float(err[~failed[ok]].mean()) if (~failed[ok]).any() else None,
         }
     if args.out is not None:
-        from jvslam.flow._flo import densify_grid, save_flow_npz, write_flo
+        from jvslam.flow import densify_grid, save_flow_npz, write_flo
 
         args.out.parent.mkdir(parents=True, exist_ok=True)
         if args.out.suffix.lower() == ".flo":
@@ -204,7 +348,8 @@ def run(args: argparse.Namespace) -> int:
             f"{summary['n_windows']} windows, {summary['n_failed']} failed, "
             f"{summary['n_median_test_outliers']} inconsistent with their neighbours, mean "
             f"quality {summary['mean_quality']:.3f}, run {t_run:.1f} ms "
-            f"(compile {summary['compile_ms']:.0f} ms)"
+            f"({'cache load' if flow_fn.source == 'cache' else 'compile'} "
+            f"{summary['compile_ms']:.0f} ms)"
         )
         if "epe" in summary and summary["epe"]["mean"] is not None:
             e = summary["epe"]
@@ -223,10 +368,8 @@ def _plots(out_dir: Path, img0, img1, res, cfg) -> list[Path]:  # noqa: ANN001
     import jax.numpy as jnp
     import numpy as np
 
-    from jvslam.flow._depth import relative_depth
-    from jvslam.flow._flo import grid_shape
-    from jvslam.flow._plots import plot_depth, plot_error_surface, plot_flow_field
-    from jvslam.flow._quality import combined_quality
+    from jvslam.flow import combined_quality, relative_depth
+    from jvslam.viz import plot_depth, plot_error_surface, plot_flow_field
 
     out_dir.mkdir(parents=True, exist_ok=True)
     centers = np.asarray(res.centers)
@@ -243,8 +386,8 @@ def _plots(out_dir: Path, img0, img1, res, cfg) -> list[Path]:  # noqa: ANN001
         )
     ]
     rel, ok = relative_depth(jnp.asarray(res.flow), jnp.asarray(~failed))
-    try:
-        gs = grid_shape(centers)
+    gs = tuple(res.grid_shape)
+    if gs[0] * gs[1] == len(centers) and min(gs) > 1:
         paths.append(
             plot_depth(
                 out_dir / "relative_depth.png",
@@ -256,8 +399,6 @@ def _plots(out_dir: Path, img0, img1, res, cfg) -> list[Path]:  # noqa: ANN001
                 label="relative depth (1/|flow|)",
             )
         )
-    except ValueError:
-        pass
     surf = _surface_for_plot(img0, img1, res, cfg)
     if surf is not None:
         tx, ty, ssd, path_xy, title = surf
@@ -272,7 +413,7 @@ def _surface_for_plot(img0, img1, res, cfg):  # noqa: ANN001, ANN202
     core has no error_surface."""
     import numpy as np
 
-    from jvslam.flow._plots import window_surface
+    from jvslam.viz import window_surface
 
     q = np.asarray(res.quality)
     i = int(np.argsort(q)[len(q) // 2])
