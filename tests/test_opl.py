@@ -610,6 +610,7 @@ def test_wrong_definitions_and_partial_match(shared_data, d14, d12, tmp_path):
         opl.import_opl(p, d12)
     msg = str(e.value)
     assert "f14.opl" in msg and "another firmware version" in msg
+    assert re.search(r"release-14.06 matches (\d+) of the \1 packets", msg)  # sibling folder
     n_pk = sum(len(re.findall(b"\x3c[\x20-\x24]", b)) for _, b in recs)
     assert re.search(r"none of the \d+ object ID\(s\) in \d+ UAVTalk packet", msg)
     assert int(re.search(r"in (\d+) UAVTalk", msg).group(1)) <= n_pk

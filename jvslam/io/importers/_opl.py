@@ -163,16 +163,33 @@ def read_opl_records(buf: bytes, path: str = "<opl>") -> OplRecords:
     """Split an .opl file into records (robust to a truncated end and corrupt headers)."""
     n = len(buf)
     t_ms: list[int] = []
-    starts: list[int] = []
     offs: list[int] = []
-    chunks: list[bytes] = []
+    ends: list[int] = []
     issues: list[tuple[str, str]] = []
-    stats: dict[str, object] = {"file_bytes": n, "skipped_file_bytes": 0}
+    skipped = 0
+    back = 0
     pos = 0
-    total = 0
     prev = 0
     unpack = struct.Struct("<iq").unpack_from
+    t_add, o_add, e_add = t_ms.append, offs.append, ends.append
     while pos < n:
+        while pos + 12 <= n:  # fast path: well-formed records
+            ts, size = unpack(buf, pos)
+            e = pos + 12 + size
+            if size < 1 or size > MAX_RECORD_BYTES or ts < 0 or ts > prev + MAX_RECORD_GAP_MS:
+                break
+            if e > n:
+                break
+            t_add(ts)
+            o_add(pos)
+            e_add(e)
+            if ts < prev:
+                back += 1
+            else:
+                prev = ts
+            pos = e
+        if pos >= n:
+            break
         if n - pos < 12:
             issues.append(
                 (
@@ -181,75 +198,69 @@ def read_opl_records(buf: bytes, path: str = "<opl>") -> OplRecords:
                     f"record header (file cut off at byte {n}); ignored",
                 )
             )
-            stats["skipped_file_bytes"] = int(stats["skipped_file_bytes"]) + n - pos
+            skipped += n - pos
             break
         ts, size = unpack(buf, pos)
-        ok = 1 <= size <= MAX_RECORD_BYTES and ts >= 0 and ts <= max(prev, 0) + MAX_RECORD_GAP_MS
-        if not ok:
-            nxt = _resync(buf, pos, prev)
-            if not t_ms and (nxt is None or nxt > 65536):
-                raise DatasetError(
-                    f"{path}: not an OpenPilot .opl log (first record header at byte {pos}: "
-                    f"time {ts} ms, {size} bytes)"
-                )
-            if nxt is None:
-                issues.append(
-                    (
-                        "framing",
-                        f"{path}: record framing lost at byte {pos} (record "
-                        f"{len(t_ms)}: time {ts} ms, size {size}); kept the "
-                        f"{len(t_ms)} record(s) before it",
-                    )
-                )
-                stats["skipped_file_bytes"] = int(stats["skipped_file_bytes"]) + n - pos
-                break
-            issues.append(
-                (
-                    "framing",
-                    f"{path}: corrupt record header at byte {pos} (record "
-                    f"{len(t_ms)}: time {ts} ms, size {size}); resynchronised at byte "
-                    f"{nxt} ({nxt - pos} byte(s) skipped)",
-                )
-            )
-            stats["skipped_file_bytes"] = int(stats["skipped_file_bytes"]) + nxt - pos
-            pos = nxt
-            continue
-        data_end = pos + 12 + size
-        if data_end > n:
-            got = n - pos - 12
+        if 1 <= size <= MAX_RECORD_BYTES and 0 <= ts <= prev + MAX_RECORD_GAP_MS:
+            # the record runs past the end of the file
             issues.append(
                 (
                     "truncated",
                     f"{path}: last record (record {len(t_ms)}, byte {pos}) "
-                    f"is truncated: {got} of {size} byte(s) present; kept its complete "
-                    "packets",
+                    f"is truncated: {n - pos - 12} of {size} byte(s) present; kept its "
+                    "complete packets",
                 )
             )
-            data_end = n
-        if ts < prev:
-            stats["records_back_in_time"] = int(stats.get("records_back_in_time", 0)) + 1
-        t_ms.append(ts)
-        starts.append(total)
-        offs.append(pos)
-        chunk = buf[pos + 12 : data_end]
-        chunks.append(chunk)
-        total += len(chunk)
-        prev = max(prev, ts)
-        pos = data_end
+            t_add(ts)
+            o_add(pos)
+            e_add(n)
+            break
+        nxt = _resync(buf, pos, prev)
+        if not t_ms and (nxt is None or nxt > 65536):
+            raise DatasetError(
+                f"{path}: not an OpenPilot .opl log (first record header at byte {pos}: "
+                f"time {ts} ms, {size} bytes)"
+            )
+        if nxt is None:
+            issues.append(
+                (
+                    "framing",
+                    f"{path}: record framing lost at byte {pos} (record "
+                    f"{len(t_ms)}: time {ts} ms, size {size}); kept the {len(t_ms)} "
+                    "record(s) before it",
+                )
+            )
+            skipped += n - pos
+            break
+        issues.append(
+            (
+                "framing",
+                f"{path}: corrupt record header at byte {pos} (record "
+                f"{len(t_ms)}: time {ts} ms, size {size}); resynchronised at byte "
+                f"{nxt} ({nxt - pos} byte(s) skipped)",
+            )
+        )
+        skipped += nxt - pos
+        pos = nxt
     if not t_ms:
         raise DatasetError(
             f"{path}: not an OpenPilot .opl log (no complete record header in {n} byte(s))"
         )
-    stats["records"] = len(t_ms)
-    stats["stream_bytes"] = total
-    return OplRecords(
-        np.asarray(t_ms, np.int64),
-        np.asarray(starts, np.int64),
-        b"".join(chunks),
-        np.asarray(offs, np.int64),
-        issues,
-        stats,
-    )
+    o = np.asarray(offs, np.int64)
+    e = np.asarray(ends, np.int64)
+    lens = e - o - 12
+    starts = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+    mv = memoryview(buf)
+    stream = b"".join([mv[a_ + 12 : b_] for a_, b_ in zip(offs, ends, strict=True)])
+    stats: dict[str, object] = {
+        "file_bytes": n,
+        "skipped_file_bytes": skipped,
+        "records": len(t_ms),
+        "stream_bytes": len(stream),
+    }
+    if back:
+        stats["records_back_in_time"] = back
+    return OplRecords(np.asarray(t_ms, np.int64), starts, stream, o, issues, stats)
 
 
 # -------------------------------------------------------------------------- UAVTalk packets
@@ -399,6 +410,46 @@ def _crc_vectorized(a: np.ndarray, start: np.ndarray, length: np.ndarray) -> np.
     return out
 
 
+def _header_candidates(
+    a: np.ndarray, sizes: dict[int, int], max_len: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every sync position whose 8-byte header is plausible (vectorised ``_header_ok``):
+    (position, length field, type, object ID)."""
+    n = a.shape[0]
+    pos = np.flatnonzero(a[: max(n - 7, 0)] == SYNC)
+    t = a[pos + 1]
+    ln = a[pos + 2].astype(np.int64) | (a[pos + 3].astype(np.int64) << 8)
+    oid = (
+        a[pos + 4].astype(np.int64)
+        | (a[pos + 5].astype(np.int64) << 8)
+        | (a[pos + 6].astype(np.int64) << 16)
+        | (a[pos + 7].astype(np.int64) << 24)
+    )
+    kind = t & 0x07
+    ok = ((t & TYPE_MASK) == TYPE_VER) & (kind <= NACK) & (ln >= 8) & (ln <= max_len)
+    ctrl = (kind == OBJ_REQ) | (kind == ACK) | (kind == NACK)
+    rest = ln - 8 - np.where((t & TIMESTAMPED) != 0, 2, 0)
+    ids = np.fromiter(sizes.keys(), np.int64, len(sizes))
+    sz = np.fromiter(sizes.values(), np.int64, len(sizes))
+    order = np.argsort(ids)
+    ids, sz = ids[order], sz[order]
+    j = np.minimum(np.searchsorted(ids, oid), max(ids.shape[0] - 1, 0))
+    found = ids[j] == oid if ids.shape[0] else np.zeros(oid.shape[0], bool)
+    size = np.where(found, sz[j] if ids.shape[0] else 0, -2)
+    d = rest - size
+    ok_len = np.where(
+        ctrl,
+        (ln == 8) | (ln == 10),
+        np.where(
+            size >= 0,
+            (d == 0) | (d == 2),
+            np.where(size == -1, (rest >= 7) & (rest <= 10), rest >= 0),
+        ),
+    )
+    ok &= ok_len
+    return pos[ok], ln[ok], t[ok], oid[ok]
+
+
 def parse_uavtalk(
     stream: bytes,
     defs: UAVObjectSet,
@@ -406,31 +457,51 @@ def parse_uavtalk(
 ) -> UAVTalkPackets:
     """Find every CRC-valid UAVTalk packet in ``stream``.
 
-    A fast header-only pass proposes packets, their CRCs are checked together (numpy), and
-    every stretch around a failed CRC is rescanned byte by byte with the CRC checked per
-    candidate, so a corrupted or false packet never hides the real packets after it.
+    The headers at every sync byte are checked at once (numpy), the chain of back-to-back
+    packets is followed from them, all their CRCs are checked together, and every stretch
+    around a failed CRC is rescanned byte by byte with the CRC checked per candidate, so a
+    corrupted or false packet never hides the real packets after it.
     """
     n = len(stream)
     sizes = _known_sizes(defs)
     max_len = 12 + max(defs.largest, 255)
     a = np.frombuffer(stream, np.uint8)
-    cand: list[tuple[int, int, int, int]] = []
-    partial = _scan(stream, 0, n, sizes, max_len, False, cand, [], progress)
-    if cand:
-        c = np.asarray(cand, np.int64)
-        ok = _crc_vectorized(a, c[:, 0], c[:, 1]) == a[c[:, 0] + c[:, 1]]
-    else:
-        c = np.zeros((0, 4), np.int64)
-        ok = np.zeros(0, bool)
-    good = [tuple(r) for r in c[ok].tolist()]
-    fails: list[tuple[int, int]] = [(int(s), int(o)) for s, o in c[~ok][:, [0, 3]].tolist()]
+    hp, hl, ht, ho = _header_candidates(a, sizes, max_len)
+    end = hp + hl + 1
+    fits = (end <= n).tolist()
+    nxt = np.searchsorted(hp, end).tolist()  # first candidate at or after this one's end
+    m = hp.shape[0]
+    chain: list[int] = []
+    partial = None
+    i = 0
+    while i < m:
+        if fits[i]:
+            chain.append(i)
+            i = nxt[i]
+            if progress is not None and (len(chain) & 0xFFFF) == 0:
+                progress(int(hp[min(i, m - 1)]))
+        else:
+            if partial is None:
+                partial = int(hp[i])
+            i += 1
+    if partial is None:  # a sync byte in the last 7 bytes, after the last packet: cut header
+        lo = max(n - 7, int(end[chain[-1]]) if chain else 0)
+        tail = np.flatnonzero(a[lo:] == SYNC)
+        if tail.size:
+            partial = lo + int(tail[0])
+    ci = np.asarray(chain, np.int64)
+    c_start, c_len, c_type, c_oid = hp[ci], hl[ci], ht[ci], ho[ci]
+    ok = _crc_vectorized(a, c_start, c_len) == a[c_start + c_len]
+    start, length, typ, oid = c_start[ok], c_len[ok], c_type[ok], c_oid[ok]
+    fails: list[tuple[int, int]] = list(
+        zip(c_start[~ok].tolist(), c_oid[~ok].tolist(), strict=True)
+    )
     if (~ok).any() or partial is not None:
         # rescan [failed start + 1, next accepted start) exactly
-        good_starts = c[ok, 0]
         regions: list[tuple[int, int]] = []
-        for s in c[~ok, 0].tolist():
-            j = np.searchsorted(good_starts, s, side="right")
-            regions.append((s + 1, int(good_starts[j]) if j < good_starts.shape[0] else n))
+        for s_ in c_start[~ok].tolist():
+            j = int(np.searchsorted(start, s_, side="right"))
+            regions.append((s_ + 1, int(start[j]) if j < start.shape[0] else n))
         if partial is not None:
             regions.append((partial + 1, n))
         regions.sort()
@@ -446,15 +517,23 @@ def parse_uavtalk(
             if p2 is not None and (partial is None or p2 > partial):
                 partial = p2
         if extra:
-            good = sorted(good + extra)
-    g = np.asarray(good, np.int64).reshape(-1, 4)
-    start, length, typ, oid = g[:, 0], g[:, 1], g[:, 2].astype(np.uint8), g[:, 3].astype(np.uint32)
+            e = np.asarray(extra, np.int64).reshape(-1, 4)
+            start = np.concatenate([start, e[:, 0]])
+            order = np.argsort(start, kind="stable")
+            start = start[order]
+            length = np.concatenate([length, e[:, 1]])[order]
+            typ = np.concatenate([typ, e[:, 2].astype(np.uint8)])[order]
+            oid = np.concatenate([oid, e[:, 3]])[order]
+    npk = int(start.shape[0])
+    typ = typ.astype(np.uint8)
+    oid = oid.astype(np.uint32)
     # instance / timestamp layout per packet
     ts_len = np.where((typ & TIMESTAMPED) != 0, 2, 0)
     kind = typ & 0x07
-    size = np.array([sizes.get(int(o), -2) for o in oid.tolist()], np.int64)
+    u, inv = np.unique(oid, return_inverse=True)
+    size = np.array([sizes.get(int(o), -2) for o in u.tolist()], np.int64)[inv.reshape(-1)]
     rest = length - 8
-    inst_len = np.full(len(g), -1, np.int64)
+    inst_len = np.full(npk, -1, np.int64)
     ctrl = (kind == OBJ_REQ) | (kind == ACK) | (kind == NACK)
     inst_len[ctrl] = rest[ctrl]
     ts_len[ctrl] = 0
@@ -468,12 +547,12 @@ def parse_uavtalk(
     il = np.maximum(inst_len, 0)
     data_start = start + 8 + il + ts_len
     data_len = np.where(ctrl, 0, length - 8 - il - ts_len)
-    inst = np.zeros(len(g), np.int64)
+    inst = np.zeros(npk, np.int64)
     has_inst = inst_len == 2
     if has_inst.any():
         p = start[has_inst] + 8
         inst[has_inst] = a[p].astype(np.int64) | (a[p + 1].astype(np.int64) << 8)
-    fc = np.full(len(g), -1, np.int64)
+    fc = np.full(npk, -1, np.int64)
     has_ts = ts_len == 2
     if has_ts.any():
         p = start[has_ts] + 8 + il[has_ts]
@@ -486,20 +565,21 @@ def parse_uavtalk(
     # are counted as CRC errors, not as garbage)
     fs = np.asarray([s for s, _ in known_fail], np.int64)
     fl = np.asarray([struct.unpack_from("<H", stream, s + 2)[0] for s, _ in known_fail], np.int64)
-    covered = np.zeros(n + 1, np.int32)
-    np.add.at(covered, start, 1)
-    np.add.at(covered, start + length + 1, -1)
-    np.add.at(covered, fs, 1)
-    np.add.at(covered, np.minimum(fs + fl + 1, n), -1)
-    inside = np.cumsum(covered[:n]) > 0
     if n:
-        gaps = ~inside
-        edges = np.flatnonzero(np.diff(np.r_[0, gaps.view(np.int8), 0]))
-        runs = edges.reshape(-1, 2)  # [lo, hi) of every uncovered run
-        if runs.shape[0] and len(g) and runs[0, 0] == 0 and runs[0, 1] <= start[0]:
+        # uncovered runs between the (sorted) spans of accepted and CRC-failed packets
+        lo_ = np.concatenate([start, fs])
+        hi_ = np.concatenate([start + length + 1, np.minimum(fs + fl + 1, n)])
+        o_ = np.argsort(lo_, kind="stable")
+        lo_, hi_ = lo_[o_], hi_[o_]
+        reach = np.maximum.accumulate(hi_) if hi_.size else hi_
+        run_lo = np.concatenate([[0], reach])
+        run_hi = np.concatenate([lo_, [n]])
+        keep = run_hi > run_lo
+        runs = np.stack([run_lo[keep], run_hi[keep]], axis=1).astype(np.int64)
+        if runs.shape[0] and npk and runs[0, 0] == 0 and runs[0, 1] <= start[0]:
             out.leading_bytes = int(runs[0, 1])
             runs = runs[1:]
-        elif runs.shape[0] and not len(g):
+        elif runs.shape[0] and not npk:
             out.leading_bytes = int(runs[0, 1] - runs[0, 0])
             runs = runs[1:]
         if runs.shape[0] and partial is not None and runs[-1, 1] == n and runs[-1, 0] <= partial:
@@ -568,7 +648,7 @@ def _unwrap16(rx_ms: np.ndarray, ms16: np.ndarray) -> np.ndarray:
     d_tick = np.diff(ms16) % 65536
     d_rx = np.diff(rx_ms)
     k = np.round((d_rx - d_tick) / 65536.0).astype(np.int64)
-    out[1:] = ms16[0] + np.cumsum(d_tick + 65536 * np.maximum(k, 0))
+    out[1:] = ms16[0] + np.cumsum(d_tick + 65536 * k)  # small backward steps allowed
     return out
 
 
@@ -629,6 +709,27 @@ def _finite_rows(fields: dict[str, np.ndarray]) -> np.ndarray:
             ok = r if ok is None else ok & r
     n = next(iter(fields.values())).shape[0] if fields else 0
     return np.ones(n, bool) if ok is None else ok
+
+
+def _sibling_hint(source: str, ids: Counter) -> str:
+    """'; <sibling folder> matches N of the packets' for definition folders next to
+    ``source`` that match the log better (at most 12 folders are tried)."""
+    folder = Path(source)
+    if not folder.is_dir() or folder.parent == folder:
+        return ""
+    best: tuple[int, str] | None = None
+    total = sum(ids.values())
+    for sib in sorted(p for p in folder.parent.iterdir() if p.is_dir() and p != folder)[:12]:
+        try:
+            other = read_uavobject_definitions(sib)
+        except DatasetError:
+            continue
+        hit = sum(c for i, c in ids.items() if (i & 0xFFFFFFFE) in other)
+        if hit and (best is None or hit > best[0]):
+            best = (hit, str(sib))
+    if best is None:
+        return ""
+    return f"; {best[1]} matches {best[0]} of the {total} packets"
 
 
 def import_opl(
@@ -737,17 +838,20 @@ def import_opl(
     kind = pk.type & 0x07
     base = pk.obj_id & np.uint32(0xFFFFFFFE)
     is_meta = (pk.obj_id & 1) == 1
-    known = np.array([int(b) in defs for b in base.tolist()], bool)
+    ub, binv = np.unique(base, return_inverse=True)
+    binv = binv.reshape(-1)
+    known = np.array([int(b) in defs for b in ub.tolist()], bool)[binv]
     n_unknown = int((~known).sum())
     unknown_ids = Counter(int(o) for o in pk.obj_id[~known].tolist())
     if not known.any():
+        hint = _sibling_hint(defs.source, unknown_ids)
         raise DatasetError(
             f"{path}: none of the {len(unknown_ids)} object ID(s) in {len(pk)} UAVTalk "
             f"packet(s) is among the {len(defs)} definitions in {defs.source} (e.g. "
             f"{', '.join(f'0x{i:08X}' for i, _ in unknown_ids.most_common(5))}): the "
             "definitions are probably from another firmware version (an object ID is a hash of "
             "its XML definition); use the shared/uavobjectdefinition folder of the firmware "
-            "that wrote the log"
+            "that wrote the log" + hint
         )
     if n_unknown:
         repair(
@@ -768,11 +872,11 @@ def import_opl(
     data = known & ~is_meta & ((kind == OBJ) | (kind == OBJ_ACK))
     objs: dict[tuple[str, int], _Obj] = {}
     counts: dict[str, Counter] = {}
-    for b, k, m in zip(
-        base[known].tolist(), kind[known].tolist(), is_meta[known].tolist(), strict=True
-    ):
-        c = counts.setdefault(defs[int(b)].name, Counter())
-        c["meta" if m and k in (OBJ, OBJ_ACK) else TYPE_NAMES[k]] += 1
+    cat = np.where(is_meta & ((kind == OBJ) | (kind == OBJ_ACK)), 5, kind)
+    cat_names = {**TYPE_NAMES, 5: "meta"}
+    keys, cnt = np.unique(binv[known] * 8 + cat[known], return_counts=True)
+    for key, c_ in zip(keys.tolist(), cnt.tolist(), strict=True):
+        counts.setdefault(defs[int(ub[key // 8])].name, Counter())[cat_names[key % 8]] += c_
     insts_seen = np.where(pk.inst_len == 2, pk.instance, 0)
     for oid in np.unique(base[data]).tolist():
         d = defs[int(oid)]
@@ -825,6 +929,10 @@ def import_opl(
                 "flight_period_ms": r[:, 1],
                 "gcs_period_ms": r[:, 2],
                 "logging_period_ms": r[:, 3],
+                # bits 4-5 / 6-7: flight / GCS telemetry update mode
+                # (0 manual, 1 periodic, 2 on change, 3 throttled)
+                "flight_update_mode": (r[:, 0] >> 4) & 3,
+                "gcs_update_mode": (r[:, 0] >> 6) & 3,
             },
         )
 
@@ -884,6 +992,7 @@ def import_opl(
     ds = Dataset(source=src)
     notes: list[str] = []
     used: dict[str, str] = {}
+    roles: dict[str, list[str]] = {}
     consumed: set[tuple[str, int]] = set()
 
     def pick(role: str) -> _Obj | None:
@@ -922,6 +1031,7 @@ def import_opl(
             )
         ds.streams[name] = Stream(name, t[ok], {k: v[ok] for k, v in fields.items()}, topic, frame)
         used[name] = o.d.name
+        roles.setdefault(o.d.name, []).append(name)
         consumed.add((o.d.name, o.instance))
 
     o = pick("attitude")
@@ -954,6 +1064,7 @@ def import_opl(
             f["gyro_temperature"] = _f64(og.values["temperature"]) + 273.15
         add("imu", og, f, f"/opl/{og.d.name}", "base_link", inside)
         used["imu"] = f"{og.d.name} + {oa.d.name} (accel linearly interpolated to gyro times)"
+        roles.setdefault(oa.d.name, []).append("imu")
         consumed.discard((og.d.name, 0))  # both also kept raw, on their own times
         notes.append(
             f"imu: {og.d.name} times ({og.t_ns.shape[0]} samples), {oa.d.name} "
@@ -1076,7 +1187,7 @@ def import_opl(
     info: dict[str, dict[str, object]] = {}
     for (name, inst), o in sorted(objs.items()):
         sname = f"uavo_{name}" if o.d.single_instance else f"uavo_{name}_{inst}"
-        stream_used = [k for k, v in used.items() if v == name or v.startswith(name + " +")]
+        stream_used = list(roles.get(name, [])) if inst == 0 else []
         if (name, inst) not in consumed:
             f = _generic_fields(o)
             ds.streams[sname] = Stream(sname, o.t_ns, f, f"/opl/{name}", "")
@@ -1125,13 +1236,9 @@ def import_opl(
                 utc0 = None
 
     # framing era from the instance-ID layout of known single-instance data packets
-    single = np.array(
-        [
-            defs[int(b)].single_instance if k else False
-            for b, k in zip(base.tolist(), known.tolist(), strict=True)
-        ],
-        bool,
-    )
+    single = np.array([int(b) in defs and defs[int(b)].single_instance for b in ub.tolist()], bool)[
+        binv
+    ]
     li = pk.inst_len[known & single & ~is_meta & ((kind == OBJ) | (kind == OBJ_ACK))]
     if li.size == 0:
         framing = "unknown"
