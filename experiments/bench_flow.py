@@ -31,6 +31,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# the shared data of this checkout (jvslam.sim._footage reads $JVSLAM_SHARED_DATA only)
+os.environ.setdefault(
+    "JVSLAM_SHARED_DATA", str(Path(__file__).resolve().parents[2] / "shared" / "data")
+)
 
 import numpy as np  # noqa: E402
 
@@ -152,7 +156,7 @@ def run_config(pair, cfg, runs: int) -> tuple[object, np.ndarray, np.ndarray, li
 
 def load_pairs(quick: bool) -> tuple[list, list[str]]:
     """The benchmark pairs that are available, and notes on the ones that are not."""
-    from jvslam.flow import _synthetic as syn
+    from jvslam.sim import _footage as syn
 
     pairs, notes = [], []
     mb = syn.middlebury_pair()
@@ -432,8 +436,8 @@ def held_out_simulator(seeds: list[int], cvm: dict, log: Callable) -> dict:
     import jax
 
     from jvslam.flow import FlowConfig, hierarchical_flow
-    from jvslam.flow import _synthetic as syn
     from jvslam.flow._flo import sample_dense, sample_valid
+    from jvslam.sim import _footage as syn
 
     errs: dict[str, dict[str, list[np.ndarray]]] = {}
     for seed in seeds:

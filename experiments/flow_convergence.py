@@ -6,7 +6,7 @@ without the failed descents (those that hit ``max_steps``):
 
     1/4 px: 8.97 / 9.58    1/8 px: 13.44 / 14.21    1/16 px: 17.59 / 18.70
 
-Input: consecutive simulator frames (:class:`jvslam.flow._synthetic.SimulatorFootage`: forward
+Input: consecutive simulator frames (:class:`jvslam.sim._footage.SimulatorFootage`: forward
 camera over fields, 15 m/s, roll/pitch/yaw rates, every other pair at 20 % contrast + noise)
 when ``jvslam.sim`` has a renderer, else a sequence of synthetic pairs
 with exact ground truth: GoPro video frames (real photos) and procedural aerial textures, each
@@ -28,6 +28,10 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# the shared data of this checkout (jvslam.sim._footage reads $JVSLAM_SHARED_DATA only)
+os.environ.setdefault(
+    "JVSLAM_SHARED_DATA", str(Path(__file__).resolve().parents[2] / "shared" / "data")
+)
 
 import numpy as np  # noqa: E402
 
@@ -37,7 +41,7 @@ THRESHOLDS = {"1/4": 0.25, "1/8": 0.125, "1/16": 0.0625}
 
 def pair_sequence(seed: int = 0):  # noqa: ANN201 - generator of FlowPair
     """Endless sequence of synthetic pairs with exact ground truth (see module docstring)."""
-    from jvslam.flow import _synthetic as syn
+    from jvslam.sim import _footage as syn
 
     rng = np.random.default_rng(seed)
     try:
@@ -92,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from jvslam.flow import FlowConfig, hierarchical_flow
     from jvslam.flow._flo import sample_dense, sample_valid
-    from jvslam.flow._plots import plot_histograms
+    from jvslam.viz import plot_histograms
 
     log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
     extra = {} if args.neighbour_levels is None else {"neighbour_levels": args.neighbour_levels}

@@ -41,8 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     from bench_flow import load_pairs, opencv_methods, run_config
 
     from jvslam.flow import FlowConfig
-    from jvslam.flow import _synthetic as syn
     from jvslam.flow._flo import sample_dense, sample_valid
+    from jvslam.sim import _footage as syn
 
     log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
     pairs, notes = load_pairs(quick=True)

@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jvslam.flow import _synthetic as syn
 from jvslam.flow._depth import (
     advect_to_grid,
     depth_filter_init,
@@ -31,6 +30,7 @@ from jvslam.flow._flo import (
     save_flow_npz,
     write_flo,
 )
+from jvslam.sim import _footage as syn
 
 K = np.array([520.0, 515.0, 319.5, 239.5])
 
@@ -370,7 +370,7 @@ def test_depth_filter_converges_on_static_scene():
 
 # --------------------------------------------------------------------------- plots
 def test_plots_write_png_files(tmp_path):
-    from jvslam.flow._plots import (
+    from jvslam.viz import (
         plot_depth,
         plot_error_surface,
         plot_flow_field,
@@ -493,7 +493,7 @@ def test_simulator_footage_supersampled_frames_keep_the_ground_truth():
     """3x3 supersampled frames (the flow benchmarks' default) come with the centre-ray ground
     truth of the 1x render (the middle sub-pixel's depth) to within 0.05 px, and are the
     box average of the fine render (close to, not equal to, the 1x frame)."""
-    from jvslam.flow import _synthetic as syn
+    from jvslam.sim import _footage as syn
 
     ss = syn.SimulatorFootage(0).next_pair()
     one = syn.SimulatorFootage(0, supersample=1).next_pair()

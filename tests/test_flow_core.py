@@ -427,8 +427,8 @@ def test_neighbour_candidates_fix_low_contrast_sky_edge():
     with the own parent only, coarse windows over the sky mislead whole blocks of children
     (errors up to ~10 px); with neighbour candidates (default) no window is off by > 1 px.
     Measured: mean EPE 0.185 -> 0.053 px."""
-    from jvslam.flow import _synthetic as syn
     from jvslam.flow._flo import sample_dense, sample_valid
+    from jvslam.sim import _footage as syn
 
     pair = syn.low_contrast(syn.procedural_pair(0), 0.2, 2.0, seed=2)
     epe = {}
@@ -446,8 +446,8 @@ def test_fine_window_larger_templates_lower_low_contrast_error():
     """Overlapping 26x19 templates on the finest level (``fine_window``) against the 20x15
     default on the procedural low-contrast pair (noise-limited): measured 0.053 -> 0.045 px.
     ``fine_window == window`` is the default itself."""
-    from jvslam.flow import _synthetic as syn
     from jvslam.flow._flo import sample_dense, sample_valid
+    from jvslam.sim import _footage as syn
 
     same = F.FlowConfig(fine_window=(20, 15))
     assert same.finest() is same

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import safe_norm
+from ._config import FlowConfig
 from ._template import Evaluation, Template, evaluate, make_template, residuals, ssd_of
 
 Array = jax.Array
@@ -355,38 +356,40 @@ def descent_path(
     img1: Array,
     center_xy: Array,
     init: Array,
-    window: tuple[int, int] = (20, 15),
+    window: tuple[int, int] | None = None,
     key: Array | None = None,
-    max_steps: int = 50,
-    stop_step: float = 0.125,
-    step0: float = 0.5,
-    penalty_factor: float = 1.0,
-    penalty_floor: float = 1e-4,
+    config: FlowConfig = FlowConfig(),
 ) -> tuple[Array, Array, Array]:
     """The hypotheses visited by :func:`descent` for one window (for plots).
 
     Args:
         img0, img1: (H, W, 3) one pyramid level of both frames.
         center_xy: (2,) window centre (px of that level). init: (3,) start ``(tx, ty, alpha)``.
+        window: template (width, height), default ``config.window``.
+        config: the descent settings (``max_steps``, ``stop_step``, ``step0``, finite-difference
+            steps, restarts) and the out-of-image penalty, as in :func:`hierarchical_flow`.
 
     Returns:
         path: (max_steps, 3) hypothesis at the start of each step; ssd: (max_steps,) its SSD;
         active: (max_steps,) bool, the step was still running (later rows repeat the end).
     """
     key = jax.random.PRNGKey(0) if key is None else key
-    tmpl = make_template(img0, center_xy, window, penalty_factor, penalty_floor)
+    window = tuple(config.window) if window is None else window
+    tmpl = make_template(
+        img0, center_xy, window, config.out_penalty_factor, config.out_penalty_floor
+    )
     _, (path, ssd, active) = _descent_scan(
         img1,
         tmpl,
         init,
         key,
-        max_steps,
-        stop_step,
-        step0,
-        1.0 / 32.0,
-        float(np.radians(1.0 / 8.0)),
-        1.5,
-        1.0,
+        config.max_steps,
+        config.stop_step,
+        config.step0,
+        config.fd_step_t,
+        config.fd_step_alpha,
+        config.worse_factor,
+        config.restart_radius,
     )
     return path, ssd, active
 

@@ -1,4 +1,5 @@
-"""Plots of flow results (matplotlib, Agg canvas; an edge module: writes PNG files).
+"""Plots of :mod:`jvslam.flow` results (matplotlib, Agg canvas; an edge module: writes PNG
+files; moved here from ``jvslam.flow._plots`` so that the flow core does no I/O).
 
 Uses ``matplotlib.figure.Figure`` with an Agg canvas directly, so it never touches pyplot's global
 state or the interactive backend.
@@ -217,9 +218,9 @@ def window_surface(
     import jax
     import jax.numpy as jnp
 
-    from ._pyramid import to_float_image
-    from ._search import descent_path, error_surface
-    from ._template import rotation_2d
+    from jvslam.flow._pyramid import to_float_image
+    from jvslam.flow._search import descent_path, error_surface
+    from jvslam.flow._template import rotation_2d
 
     p0, p1 = to_float_image(img0_rgb), to_float_image(img1_rgb)
     c = jnp.asarray(result.centers[index])
@@ -238,11 +239,9 @@ def window_surface(
         o = c - par.centers[pi]
         t = par.flow[pi] + rotation_2d(par.alpha[pi]) @ o - o
         init = jnp.array([t[0], t[1], par.alpha[pi]])
-    path, _s, active = jax.jit(
-        lambda a, b, cc, p: descent_path(
-            a, b, cc, p, config.window, max_steps=config.max_steps, stop_step=config.stop_step
-        )
-    )(p0, p1, c, init)
+    path, _s, active = jax.jit(lambda a, b, cc, p: descent_path(a, b, cc, p, config=config))(
+        p0, p1, c, init
+    )
     act = np.asarray(active, bool)
     pts = np.asarray(path)[: max(int(act.sum()), 1), :2]
     title = (

@@ -1,6 +1,7 @@
-"""Image pairs with exact ground-truth flow, for tests and benchmarks.
+"""Footage with exact ground-truth flow, for flow tests and benchmarks (moved here from
+``jvslam.flow._synthetic``: the flow package neither imports the simulator nor reads files).
 
-Three kinds of pair, all 640x480 RGB ``uint8`` by default:
+Kinds of pair, all 640x480 RGB ``uint8`` by default:
 
 - :func:`warp_pair`: any image warped by a known 3x3 homography (rotation about the image centre
   plus translation by default: 1.5 deg, (3.2, -1.7) px). Both frames are rendered from the same
@@ -9,8 +10,11 @@ Three kinds of pair, all 640x480 RGB ``uint8`` by default:
   source, which is identical in both frames).
 - :func:`procedural_aerial`: a low-contrast aerial-looking texture (green/brown fields with
   multi-scale noise, roads, a grey sky band) rendered procedurally, usable without shared data.
-- :func:`load_real_image`: a real photo from ``../shared/data`` (a GoPro video frame or the
-  Middlebury frame) resized to 640x480.
+- :func:`load_real_image`: a real photo from the shared data folder (a GoPro video frame or
+  the Middlebury frame) resized to 640x480; the folder is ``data_dir`` or
+  ``$JVSLAM_SHARED_DATA`` (:func:`shared_data_dir`), never a path relative to the checkout.
+- :class:`SimulatorFootage` / :func:`simulator_pairs`: consecutive frames rendered by
+  :mod:`jvslam.sim` with the flow from the rendered depth (:func:`flow_from_depth`).
 
 :func:`low_contrast` maps a pair to ~20 % RMS contrast and adds Gaussian noise (sigma 2 on
 0..255), like aerial footage of fields. This module does I/O (reads images); it is an edge module
@@ -26,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+#: Environment variable naming the shared data folder (``../shared/data`` of a checkout).
+DATA_ENV = "JVSLAM_SHARED_DATA"
 GOPRO_VIDEO = "video-imu/gopro-max-heromode/max-heromode.mp4"
 MIDDLEBURY_DIR = "flow/middlebury-rubberwhale"
 
@@ -49,11 +54,13 @@ class FlowPair:
     name: str = ""
 
 
-def shared_data_dir() -> Path | None:
-    """``../shared/data`` (or ``$JVSLAM_SHARED_DATA``) if present, else None."""
-    env = os.environ.get("JVSLAM_SHARED_DATA")
-    p = Path(env) if env else SHARED_DATA
-    return p if p.is_dir() else None
+def shared_data_dir(default: Path | str | None = None) -> Path | None:
+    """The shared data folder: ``$JVSLAM_SHARED_DATA``, else ``default``; None when neither
+    is an existing folder (the library assumes no checkout layout: experiments and tests pass
+    ``../shared/data`` themselves)."""
+    env = os.environ.get(DATA_ENV)
+    p = Path(env) if env else (Path(default) if default is not None else None)
+    return p if p is not None and p.is_dir() else None
 
 
 def rigid_homography(
@@ -279,10 +286,11 @@ def real_warp_pair(
     frame_index: int = 60,
     hw: tuple[int, int] = (480, 640),
     h_01: np.ndarray | None = None,
+    data_dir: Path | None = None,
 ) -> FlowPair | None:
     """A real photo (see :func:`load_real_image`) warped by ``h_01`` (default
     :func:`default_motion`); None when the shared data is absent."""
-    img = load_real_image(which, frame_index, hw)
+    img = load_real_image(which, frame_index, hw, data_dir)
     if img is None:
         return None
     h = default_motion(hw) if h_01 is None else h_01
@@ -341,7 +349,7 @@ def middlebury_pair(data_dir: Path | None = None) -> FlowPair | None:
     """The Middlebury RubberWhale pair (584x388) with its dense ground truth, None when absent."""
     import cv2
 
-    from ._flo import read_flo
+    from jvslam.flow._flo import read_flo
 
     d = data_dir or shared_data_dir()
     if d is None:
@@ -358,36 +366,6 @@ def middlebury_pair(data_dir: Path | None = None) -> FlowPair | None:
     img1 = cv2.cvtColor(cv2.imread(str(files[1])), cv2.COLOR_BGR2RGB)
     flow, valid = read_flo(files[2])
     return FlowPair(img0, img1, flow, valid, "middlebury")
-
-
-def _sim_api():  # noqa: ANN202 - module-like namespace
-    """(SimConfig, make_scene, render_frame, terrain_height, Camera, Pinhole, euler_to_rotmat,
-    rotmat_to_quat) from ``jvslam.sim`` / ``jvslam.models``; raises ImportError if missing."""
-    import importlib
-
-    sim = importlib.import_module("jvslam.sim")
-    names = ("SimConfig", "make_scene", "render_frame", "terrain_height")
-    found = {n: getattr(sim, n, None) for n in names}
-    if any(v is None for v in found.values()):
-        cfg_mod = importlib.import_module("jvslam.sim._config")
-        scene_mod = importlib.import_module("jvslam.sim._scene")
-        for n in names:
-            found[n] = found[n] or getattr(cfg_mod, n, None) or getattr(scene_mod, n, None)
-    missing = [n for n, v in found.items() if v is None]
-    if missing:
-        raise ImportError(f"jvslam.sim lacks {', '.join(missing)}")
-    from jvslam.models import Camera, Pinhole, euler_to_rotmat, rotmat_to_quat
-
-    return (
-        found["SimConfig"],
-        found["make_scene"],
-        found["render_frame"],
-        found["terrain_height"],
-        Camera,
-        Pinhole,
-        euler_to_rotmat,
-        rotmat_to_quat,
-    )
 
 
 #: Pinhole intrinsics of the simulator pairs (the simulator's default camera, no distortion).
@@ -428,18 +406,16 @@ class SimulatorFootage:
     ):
         if supersample < 1:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
-        api = _sim_api()
-        (
-            sim_config,
-            make_scene,
-            self._render,
-            self._terrain,
-            camera_cls,
-            pinhole_cls,
-            self._euler,
-            self._r2q,
-        ) = api
-        self.scene = make_scene(sim_config(seed=seed))
+        from jvslam.models import Camera as camera_cls
+        from jvslam.models import Pinhole as pinhole_cls
+        from jvslam.models import euler_to_rotmat, rotmat_to_quat
+
+        from ._config import SimConfig
+        from ._scene import make_scene, render_frame, terrain_height
+
+        self._render, self._terrain = render_frame, terrain_height
+        self._euler, self._r2q = euler_to_rotmat, rotmat_to_quat
+        self.scene = make_scene(SimConfig(seed=seed))
         fx, fy, cx, cy = (float(v) for v in SIM_K)
         self.supersample = int(supersample)
         self.camera = camera_cls(pinhole_cls(fx, fy, cx, cy, hw[1], hw[0]))
