@@ -538,3 +538,31 @@ def test_cli_table_and_errors(tum_files, tmp_path, capsys):
     assert rc == 2 and "at least 3" in err
     rc, _, err = cli(est, gt, "--rpe-delta", "1.5")
     assert rc == 2 and "integer" in err
+
+
+# ----------------------------------------------------------------------------- demo defect
+def test_demo_ground_truth_attitude_is_interpolated_not_next_sample():
+    """Regression: the demo took the attitude of the *next* ground-truth sample (up to one
+    sample period late); it must be the slerp between the neighbours, like the position."""
+    from jvslam.cli._demo_cmd import _interp_gt
+
+    class Stream:  # the two fields the demo reads from ds.streams["gt_pose"]
+        def __init__(self, t_ns, p, q):
+            self.t_ns, self._d = t_ns, {"p_ned": p, "q_ned_from_body": q}
+
+        def __getitem__(self, k):
+            return self._d[k]
+
+        def __len__(self):
+            return len(self.t_ns)
+
+    t0_ns = 1_700_000_000_000_000_000
+    t_ns = t0_ns + np.arange(0, 1_000_000_000, 5_000_000)  # 200 Hz
+    yaw = np.linspace(0.0, 2.0, t_ns.size)  # 2 rad/s
+    q = Rotation.from_euler("z", yaw[:, None]).as_quat(scalar_first=True)
+    p = np.stack([yaw, -yaw, 0 * yaw], 1)
+    t = np.array([0.0025, 0.5011, 0.9874])  # between samples (s after t0_ns)
+    gt = _interp_gt(Stream(t_ns, p, q), t0_ns, t)
+    yaw_true = np.interp(t, (t_ns - t0_ns) * 1e-9, yaw)
+    np.testing.assert_allclose(je.quat_to_euler_zyx(gt.q)[:, 2], yaw_true, atol=1e-12)
+    np.testing.assert_allclose(gt.p[:, 0], yaw_true, atol=1e-12)

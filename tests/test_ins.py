@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jvslam.eval import Trajectory, interpolate
 from jvslam.filters import (
     InsNoise,
     initial_ins_belief,
@@ -29,11 +30,10 @@ def flight():
     steps = build_replay_steps(ds)
     meas = prepare_ins_measurements(steps, ds.reference_lla)
     gt = ds.streams["gt_pose"]
-    t_ns = steps.info.t0_ns + np.round(steps.t * 1e9).astype(np.int64)
-    p_gt = np.stack([np.interp(t_ns, gt.t_ns, gt["p_ned"][:, k]) for k in range(3)], -1)
-    idx = np.clip(np.searchsorted(gt.t_ns, t_ns), 0, len(gt) - 1)
-    q_gt = gt["q_ned_from_body"][idx]
-    return ds, steps, meas, p_gt, q_gt
+    # ground truth at the step times: linear position, slerp attitude (not the next sample's)
+    gt_tr = Trajectory((gt.t_ns - steps.info.t0_ns) * 1e-9, gt["p_ned"], gt["q_ned_from_body"])
+    gt_i = interpolate(gt_tr, np.asarray(steps.t))
+    return ds, steps, meas, gt_i.p, gt_i.q
 
 
 def test_ins_beats_raw_sensors_and_is_consistent(flight):
