@@ -691,6 +691,27 @@ def test_fc_timestamps_and_timing(shared_data, d14, tmp_path):
     assert opl.opl_summary(opl.import_opl(p, d14))["same_ms_samples"] == 3
 
 
+def test_flight_time_clock_drift(shared_data, d14, tmp_path):
+    """SystemStats.FlightTime (FC uptime, ms) against the receive clock: drift and delay."""
+    lay = _lay(shared_data, "release-14.06", "SystemStats")
+    oid = d14.by_name["SystemStats"].id
+    rng = np.random.default_rng(4)
+    k = np.arange(600)
+    ft = 5000 + 1000 * k  # 1 Hz, 10 min
+    delay = rng.uniform(0, 30, k.shape[0])
+    rx = np.round(1000 * k * (1 + 100e-6) + 200 + delay).astype(int)  # GCS clock 100 ppm fast
+    recs = [
+        (int(r), packet(oid, lay.pack({"FlightTime": int(f)}), inst=0))
+        for r, f in zip(rx, ft, strict=True)
+    ]
+    p = tmp_path / "ss.opl"
+    p.write_bytes(opl_file(recs))
+    fc = opl.opl_summary(opl.import_opl(p, d14))["flight_time_clock"]
+    assert fc["samples"] == 600
+    assert fc["drift_ppm"] == pytest.approx(100.0, abs=10.0)
+    assert 10 < fc["receive_delay_ms"]["median"] < 20 and fc["receive_delay_ms"]["max"] <= 32
+
+
 def test_cli_import_opl(shared_data, d14, tmp_path, capsys):
     import argparse
 

@@ -1213,6 +1213,28 @@ def import_opl(
             del ds.streams[name]
             notes.append(f"{name}: no valid samples, dropped")
 
+    # the FC's uptime (SystemStats.FlightTime, ms) against the receive clock: drift and delay
+    flight_clock = None
+    ss = objs.get(("SystemStats", 0))
+    if ss is not None and "FlightTime" in ss.values and ss.rx_ms.shape[0] >= 3:
+        ft = _f64(ss.values["FlightTime"])
+        rx = ss.rx_ms.astype(np.float64)
+        keep = np.r_[True, np.diff(ft) > 0]  # a reboot or a repeated sample breaks the fit
+        ft, rx = ft[keep], rx[keep]
+        if ft.shape[0] >= 3 and ft[-1] > ft[0]:
+            slope, icpt = np.polyfit(ft - ft[0], rx, 1)
+            res = rx - (icpt + slope * (ft - ft[0]))
+            res -= res.min()
+            flight_clock = {
+                "samples": int(ft.shape[0]),
+                "drift_ppm": round((slope - 1.0) * 1e6, 1),
+                "receive_delay_ms": {
+                    "median": round(float(np.median(res)), 3),
+                    "p95": round(float(np.percentile(res, 95)), 3),
+                    "max": round(float(res.max()), 3),
+                },
+            }
+
     # absolute time from GPSTime (second resolution)
     utc0 = None
     gt = objs.get(("GPSTime", 0))
@@ -1277,6 +1299,7 @@ def import_opl(
         },
         "same_ms_samples": dup_total,
         "fc_clock": fc_clock or None,
+        "flight_time_clock": flight_clock,
         "utc_start": utc0,
         "home": home_info,
         "mapping": used,
@@ -1343,10 +1366,17 @@ def format_opl_summary(s: dict[str, object]) -> str:
             f"{fc['receive_delay_ms']['median']} ms, p95 {fc['receive_delay_ms']['p95']} "
             "ms (above the smallest)"
         )
+    if s.get("flight_time_clock"):
+        fc = s["flight_time_clock"]
+        lines.append(
+            f"  SystemStats.FlightTime vs receive time: {fc['samples']} samples, drift "
+            f"{fc['drift_ppm']} ppm, receive delay median {fc['receive_delay_ms']['median']} ms, "
+            f"p95 {fc['receive_delay_ms']['p95']} ms (above the smallest)"
+        )
     if s.get("utc_start"):
         lines.append(f"  log start (from GPSTime, +-1 s): {s['utc_start']}")
     lines.append(
-        f"  {'object':<28} {'id':<10} {'samples':>8} {'rate Hz':>9} {'period ms':>9} "
+        f"  {'object':<28} {'id':<10} {'samples':>8} {'rate Hz':>9} {'decl. ms':>9} "
         f"{'gaps>3x':>7} {'max gap s':>9}  stream"
     )
     for name, o in s["objects"].items():
