@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jvslam.io import Dataset, Stream, read_mcap, write_mcap
+from jvslam.io import Dataset, DatasetError, Stream, read_mcap, write_mcap
 
 T0 = 1_700_000_000_000_000_000
 
@@ -390,3 +390,130 @@ def test_truncated_ros1_bag_recovers_the_chunks_before_the_cut(tmp_path, compres
         warnings.simplefilter("ignore")
         ds = import_rosbag(tmp_path / "noindex.bag")
     assert len(ds.streams["imu"]) == 3000
+
+
+# ------------------------------------------------------------------ rosbag: what users record
+
+
+def _write_raw(path: Path, items: list) -> None:
+    """Hand-made ROS 2 MCAP: (topic, msgtype, log_time, rosbags message) in the given order."""
+    from mcap.writer import Writer
+
+    from jvslam.io import _ros2
+
+    ts = _ros2.typestore()
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        chans: dict[str, int] = {}
+        for topic, typ, lt, msg in items:
+            if topic not in chans:
+                sid = w.register_schema(typ, "ros2msg", _ros2.msgdef(typ).encode())
+                chans[topic] = w.register_channel(topic, "cdr", sid)
+            w.add_message(chans[topic], lt, bytes(ts.serialize_cdr(msg, typ)), lt)
+        w.finish()
+
+
+def _pose_msgs(n: int, rng: np.random.Generator):
+    """Random ENU/FLU poses and body twists, with the expected NED/FRD values."""
+    from jvslam.io import _ros2
+
+    T = _ros2.typestore().types
+    p = rng.normal(size=(n, 3)) * 10
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)  # (w, x, y, z) ENU <- FLU
+    v, w = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    t = T0 + np.arange(n, dtype=np.int64) * 10_000_000
+    cov = np.zeros((n, 36))
+    cov[:, 0], cov[:, 7], cov[:, 14], cov[:, 1], cov[:, 6] = 1.0, 4.0, 9.0, 0.5, 0.5
+
+    def hdr(i, frame="map"):
+        return T["std_msgs/msg/Header"](stamp=_ros2.ns_to_stamp(int(t[i])), frame_id=frame)
+
+    def pose(i):
+        return T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=p[i, 0], y=p[i, 1], z=p[i, 2]),
+            orientation=T["geometry_msgs/msg/Quaternion"](w=q[i, 0], x=q[i, 1], y=q[i, 2], z=q[i, 3]),
+        )
+
+    V3 = T["geometry_msgs/msg/Vector3"]
+    odom, pwc, tf = [], [], []
+    for i in range(n):
+        pc = T["geometry_msgs/msg/PoseWithCovariance"](pose=pose(i), covariance=cov[i])
+        tw = T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](linear=V3(x=v[i, 0], y=v[i, 1], z=v[i, 2]),
+                                               angular=V3(x=w[i, 0], y=w[i, 1], z=w[i, 2])),
+            covariance=np.zeros(36),
+        )
+        odom.append(T["nav_msgs/msg/Odometry"](header=hdr(i, "odom"), child_frame_id="base_link", pose=pc, twist=tw))
+        pwc.append(T["geometry_msgs/msg/PoseWithCovarianceStamped"](header=hdr(i), pose=pc))
+        trs = []
+        for child, k in (("camera", 1.0), ("base_link", 0.0)):  # two children per message
+            trs.append(T["geometry_msgs/msg/TransformStamped"](
+                header=hdr(i, "world"), child_frame_id=child,
+                transform=T["geometry_msgs/msg/Transform"](
+                    translation=V3(x=p[i, 0] + k, y=p[i, 1], z=p[i, 2]),
+                    rotation=T["geometry_msgs/msg/Quaternion"](w=q[i, 0], x=q[i, 1], y=q[i, 2], z=q[i, 3]))))
+        tf.append(T["tf2_msgs/msg/TFMessage"](transforms=trs))
+    want = {
+        "t": t,
+        "p_ned": _ros2.enu_to_ned(p),
+        "q_ned_from_body": _ros2.q_ned_frd_from_enu_flu(q),
+        "v_body": _ros2.flu_to_frd(v),
+        "w_body": _ros2.flu_to_frd(w),
+        "pos_cov": _ros2.cov_enu_to_ned(cov.reshape(n, 6, 6)[:, :3, :3]),
+    }
+    return odom, pwc, tf, want
+
+
+def _rot(q):
+    from jvslam._quaternion_np import quat_to_rotmat_np
+
+    return quat_to_rotmat_np(q)
+
+
+def test_rosbag_odometry_posecov_and_tf_child_frame(tmp_path):
+    from jvslam.io.importers import import_rosbag
+
+    rng = np.random.default_rng(3)
+    n = 30
+    odom, pwc, tf, want = _pose_msgs(n, rng)
+    items = []
+    for i in range(n):
+        lt = int(want["t"][i])
+        items += [("/odom", "nav_msgs/msg/Odometry", lt, odom[i]),
+                  ("/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped", lt, pwc[i]),
+                  ("/tf", "tf2_msgs/msg/TFMessage", lt, tf[i])]
+    p = tmp_path / "robot.mcap"
+    _write_raw(p, items)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = import_rosbag(p, {"gt_pose": "/odom", "fc_position": "/amcl_pose"})
+        tfd = import_rosbag(p, {"gt_pose": "/tf:base_link"})
+    gt, fc, tfp = ds.streams["gt_pose"], ds.streams["fc_position"], tfd.streams["gt_pose"]
+    for s in (gt, fc, tfp):
+        np.testing.assert_array_equal(s.t_ns, want["t"])
+        np.testing.assert_allclose(s["p_ned"], want["p_ned"], atol=1e-12)
+        # the same rotation (quaternion sign free)
+        np.testing.assert_allclose(_rot(s["q_ned_from_body"]), _rot(want["q_ned_from_body"]), atol=1e-12)
+    np.testing.assert_allclose(gt["v_body"], want["v_body"], atol=1e-12)
+    np.testing.assert_allclose(gt["w_body"], want["w_body"], atol=1e-12)
+    np.testing.assert_allclose(fc["pos_cov"], want["pos_cov"], atol=1e-12)
+    assert fc["pos_cov"][0, 0, 0] == 4.0  # ENU y (north) variance is NED x
+    assert tfp.frame_id == "world"
+    # the TF topic is listed as not imported when unused; /tf without a child frame is refused
+    assert any("/tf [tf2_msgs/msg/TFMessage, 30 msgs" in w for w in ds.warnings)
+    with pytest.raises(DatasetError, match="CHILD_FRAME_ID"):
+        import_rosbag(p, {"gt_pose": "/tf"})
+    with pytest.raises(DatasetError, match=r"no transform to child frame 'arm'.*base_link \(30\), camera \(30\)"):
+        import_rosbag(p, {"gt_pose": "/tf:arm"})
+
+
+def test_rosbag_with_nothing_supported_fails_and_lists_topics(shared_data, tmp_path, capsys):
+    from jvslam.cli import main
+
+    rc = main(["import", "rosbag", str(shared_data / "mcap/rosbag2/talker.mcap"), "--out", str(tmp_path / "o.mcap")])
+    err = capsys.readouterr().err
+    assert rc == 2 and not (tmp_path / "o.mcap").exists()
+    assert "nothing imported" in err and "/topic [std_msgs/msg/String, 10 msgs]" in err
+    assert "--topics" in err and err.count("\n") == 1

@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import sys
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 from jvslam.cli import _common
@@ -58,12 +63,26 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                 default=1.0,
                 help="seconds per payload for raw GPMF chunks (default 1)",
             )
+            p.add_argument(
+                "--imu-rate",
+                choices=("gyro", "accel"),
+                default="gyro",
+                help="when gyro and accel rates differ (HERO5: 400/200 Hz): /imu/data at the "
+                "gyro's rate with accel interpolated (default), or at the accel's",
+            )
         if kind == "px4":
             p.add_argument("--instance", type=int, default=0, help="multi-instance id")
         if kind == "euroc":
             p.add_argument("--camera", default="cam0", help="camera folder (default cam0)")
         if kind == "rosbag":
-            p.add_argument("--topic-map", help="canonical name -> topic TOML/JSON file")
+            p.add_argument(
+                "--topics",
+                "--topic-map",
+                dest="topics",
+                metavar="FILE",
+                help="topic map (TOML or JSON: canonical stream name = topic), as for info "
+                "and replay; --topic-map is the old name",
+            )
         if kind == "opl":
             p.add_argument(
                 "--uavobjects",
@@ -94,14 +113,14 @@ def _load(args: argparse.Namespace):
         return im.import_telemetry_csv(args.input, args.columns)
     if k == "gopro":
         if args.input.suffix.lower() in (".raw", ".bin", ".gpmf"):
-            return im.import_gpmf_raw(args.input, args.payload_duration)
-        return im.import_gopro(args.input, frames=not args.no_frames)
+            return im.import_gpmf_raw(args.input, args.payload_duration, args.imu_rate)
+        return im.import_gopro(args.input, frames=not args.no_frames, imu_rate=args.imu_rate)
     if k == "px4":
         return im.import_px4_ulog(args.input, args.instance)
     if k == "euroc":
         return im.import_euroc(args.input, args.camera)
     if k == "rosbag":
-        return im.import_rosbag(args.input, args.topic_map)
+        return im.import_rosbag(args.input, args.topics)
     if k == "opl":
         return im.import_opl(
             args.input,
@@ -113,14 +132,62 @@ def _load(args: argparse.Namespace):
     raise _common.CliError(f"unknown kind {k!r}")
 
 
+@contextlib.contextmanager
+def quiet_native(out: list[str]) -> Iterator[None]:
+    """Keep native libraries' stderr chatter (FFmpeg, libpng, OpenCV) and Python warnings off
+    the terminal: both are collected into ``out`` (one line each, repeats counted) for the
+    summary's warnings. Python's own ``sys.stderr`` (progress bars, errors) still reaches it."""
+    import tempfile
+
+    try:
+        fd = sys.stderr.fileno()
+        sys.stderr.flush()
+        saved = os.dup(fd)
+    except (AttributeError, OSError, ValueError):  # no real stderr (e.g. captured in tests)
+        saved = None
+    tmp = tempfile.TemporaryFile()
+    old_stderr = sys.stderr
+    if saved is not None:
+        os.dup2(tmp.fileno(), fd)
+        sys.stderr = os.fdopen(os.dup(saved), "w", buffering=1)
+    try:
+        with warnings.catch_warnings(record=True) as rec:
+            warnings.simplefilter("always")
+            yield
+    finally:
+        if saved is not None:
+            sys.stderr.flush()
+            sys.stderr.close()
+            sys.stderr = old_stderr
+            os.dup2(saved, fd)
+            os.close(saved)
+        tmp.seek(0)
+        native = tmp.read().decode("utf-8", "replace").splitlines()
+        tmp.close()
+        for w in rec:
+            text = str(w.message)
+            if "problem(s) while reading" in text:  # repeated in Dataset.warnings already
+                continue
+            out.append(f"{w.category.__name__}: {text}")
+        counts: dict[str, int] = {}
+        for line in native:
+            if line.strip():
+                counts[line.strip()] = counts.get(line.strip(), 0) + 1
+        for line, n in counts.items():
+            out.append(f"native library: {line}" + (f" (x{n})" if n > 1 else ""))
+
+
 def run(args: argparse.Namespace) -> int:
     from jvslam.io import DatasetError
     from jvslam.io.importers._summary import format_summary, summarize
 
+    extra: list[str] = []
     try:
-        ds = _load(args)
+        with quiet_native(extra):
+            ds = _load(args)
     except DatasetError as e:
         raise _common.CliError(str(e)) from e
+    ds.warnings.extend(w for w in extra if w not in ds.warnings)
     summary = summarize(ds)
     if args.kind == "opl":
         from jvslam.io.importers._opl import format_opl_summary, opl_summary
@@ -137,16 +204,22 @@ def run(args: argparse.Namespace) -> int:
             raise _common.CliError(f"MCAP writer unavailable ({e})") from e
         if args.out.suffix.lower() != ".mcap":
             raise _common.CliError(f"--out {args.out}: expected a .mcap file name")
+        late: list[str] = []
         try:
-            written = write_mcap(
-                ds,
-                args.out,
-                compression=args.compression,
-                image_format=args.image_format,
-                progress=not args.quiet,
-            )
+            with quiet_native(late):
+                written = write_mcap(
+                    ds,
+                    args.out,
+                    compression=args.compression,
+                    image_format=args.image_format,
+                    progress=not args.quiet,
+                )
         except DatasetError as e:
             raise _common.CliError(str(e)) from e
+        for w in late:
+            summary["warnings"].append(w)
+            if not args.json:
+                print(f"warning: {w}", file=sys.stderr)
         summary["out"] = str(written)
         summary["out_bytes"] = Path(written).stat().st_size
         if not args.json:

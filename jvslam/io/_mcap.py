@@ -971,6 +971,81 @@ def _decode_all(
 _BATCH = 4096
 
 
+def _pose_fields(poses: list[Any]) -> dict[str, np.ndarray]:
+    """geometry_msgs/Pose list (ENU world, FLU body) -> p_ned, q_ned_from_body."""
+    n = len(poses)
+    p, q = np.empty((n, 3)), np.empty((n, 4))
+    for i, m in enumerate(poses):
+        p[i] = (m.position.x, m.position.y, m.position.z)
+        o = m.orientation
+        q[i] = (o.w, o.x, o.y, o.z)
+    return {"p_ned": _ros2.enu_to_ned(p), "q_ned_from_body": _ros2.q_ned_frd_from_enu_flu(q)}
+
+
+def _pos_cov(covs: list[Any]) -> np.ndarray:
+    """6x6 pose covariances (x y z, rotations; parent ENU) -> (n, 3, 3) position part, NED."""
+    c = np.array([np.asarray(x, np.float64).reshape(6, 6)[:3, :3] for x in covs]).reshape(-1, 3, 3)
+    return _ros2.cov_enu_to_ned(c)
+
+
+def _parse_messages(msgtype: str, msgs: list[Any]) -> dict[str, np.ndarray]:
+    """``_ros2.parse_messages`` plus the pose types read here: nav_msgs/Odometry (pose; twist in
+    the child frame, FLU -> FRD, as ``v_body`` / ``w_body``), PoseWithCovarianceStamped."""
+    if msgtype == "geometry_msgs/msg/PoseWithCovarianceStamped":
+        out = _pose_fields([m.pose.pose for m in msgs])
+        out["pos_cov"] = _pos_cov([m.pose.covariance for m in msgs])
+        return out
+    if msgtype == "nav_msgs/msg/Odometry":
+        out = _pose_fields([m.pose.pose for m in msgs])
+        out["pos_cov"] = _pos_cov([m.pose.covariance for m in msgs])
+        lin = np.array(
+            [(m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z) for m in msgs]
+        ).reshape(-1, 3)
+        ang = np.array(
+            [
+                (m.twist.twist.angular.x, m.twist.twist.angular.y, m.twist.twist.angular.z)
+                for m in msgs
+            ]
+        ).reshape(-1, 3)
+        out["v_body"] = _ros2.flu_to_frd(lin)
+        out["w_body"] = _ros2.flu_to_frd(ang)
+        return out
+    return _ros2.parse_messages(msgtype, msgs)
+
+
+def _tf_stream(
+    col: _Collected, name: str, t: _Topic, child: str, strict: bool, warns: list[str]
+) -> Stream:
+    """The transforms of one child frame in a tf2_msgs/TFMessage topic, as a pose stream
+    (parent frame ENU world, child FLU body -> p_ned, q_ned_from_body)."""
+    msgs, _ok = _decode_all(col, t, strict, warns)
+    want = child.strip("/")
+    stamps, poses, parents = [], [], set()
+    seen: dict[str, int] = {}
+    for m in msgs:
+        for tr in m.transforms:
+            c = str(tr.child_frame_id).strip("/")
+            seen[c] = seen.get(c, 0) + 1
+            if c != want:
+                continue
+            stamps.append(_ros2.stamp_to_ns(tr.header.stamp))
+            parents.add(str(tr.header.frame_id))
+            poses.append(tr.transform)
+    where = f"{col.source}: topic {t.topic!r}"
+    if not poses:
+        have = ", ".join(f"{k} ({v})" for k, v in sorted(seen.items())) or "none"
+        raise DatasetError(f"{where}: no transform to child frame {child!r} (child frames: {have})")
+    if len(parents) > 1:
+        warns.append(f"{where}: child frame {child!r} has several parents {sorted(parents)}")
+    p = np.array([(x.translation.x, x.translation.y, x.translation.z) for x in poses])
+    q = np.array([(x.rotation.w, x.rotation.x, x.rotation.y, x.rotation.z) for x in poses])
+    fields = {"p_ned": _ros2.enu_to_ned(p), "q_ned_from_body": _ros2.q_ned_frd_from_enu_flu(q)}
+    t_ns, fields, _k = clean_stream(
+        np.asarray(stamps, np.int64), fields, where=where, strict=strict, warnings_out=warns
+    )
+    return Stream(name, t_ns, fields, t.topic, sorted(parents)[0])
+
+
 def _telemetry_stream(
     col: _Collected, name: str, t: _Topic, strict: bool, warns: list[str]
 ) -> Stream | None:
@@ -998,7 +1073,7 @@ def _telemetry_stream(
                     raise DatasetError(msg) from None
                 bad.append(msg)
         try:
-            parts.append(_ros2.parse_messages(t.msgtype, batch))
+            parts.append(_parse_messages(t.msgtype, batch))
         except DatasetError as e:
             raise DatasetError(
                 f"{col.source}: topic {t.topic!r} (batch from message {start}): {e}"
@@ -1182,6 +1257,9 @@ def _read(
     for name, topic in assigned.items():
         t = col.topics[topic]
         if t.msgtype in _IMAGE_TYPES or t.msgtype == "sensor_msgs/msg/CameraInfo":
+            continue
+        if t.msgtype == "tf2_msgs/msg/TFMessage":
+            ds.streams[name] = _tf_stream(col, name, t, user[name].split(":", 1)[1], strict, warns)
             continue
         s = _telemetry_stream(col, name, t, strict, warns)
         if s is not None:

@@ -17,6 +17,13 @@ Resolution order when reading (first match wins, each topic is used once):
    flight controller, ground truth or GPS).
 
 Topics that match nothing are listed (``jvslam.read.unmapped_topics`` metadata), not fatal.
+
+Pose streams (``gt_pose``, ``fc_position``) are also read from ``nav_msgs/Odometry`` (pose,
+plus the twist in the child frame as ``v_body`` / ``w_body``, FRD) and
+``geometry_msgs/PoseWithCovarianceStamped`` (plus ``pos_cov``), only through the user map. A
+``tf2_msgs/TFMessage`` topic gives a pose stream for one child frame: map it as
+``gt_pose = "/tf:base_link"`` (topic, a colon, the ``child_frame_id``; ROS names cannot contain
+a colon).
 """
 
 from __future__ import annotations
@@ -47,9 +54,19 @@ STREAM_TYPES: dict[str, tuple[str, ...]] = {
     "gps_geoid_sep": ("std_msgs/msg/Float64",),
     "gps_vel": ("geometry_msgs/msg/TwistStamped",),
     "fc_attitude": ("geometry_msgs/msg/QuaternionStamped", "geometry_msgs/msg/PoseStamped"),
-    "fc_position": ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PointStamped"),
+    "fc_position": (
+        "geometry_msgs/msg/PoseStamped",
+        "geometry_msgs/msg/PointStamped",
+        "geometry_msgs/msg/PoseWithCovarianceStamped",
+        "nav_msgs/msg/Odometry",
+    ),
     "fc_velocity": ("geometry_msgs/msg/TwistStamped",),
-    "gt_pose": ("geometry_msgs/msg/PoseStamped",),
+    "gt_pose": (
+        "geometry_msgs/msg/PoseStamped",
+        "geometry_msgs/msg/PoseWithCovarianceStamped",
+        "nav_msgs/msg/Odometry",
+        "tf2_msgs/msg/TFMessage",
+    ),
     "gt_velocity": ("geometry_msgs/msg/TwistStamped",),
     "camera": ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image"),
     "camera_info": ("sensor_msgs/msg/CameraInfo",),
@@ -180,6 +197,7 @@ def resolve_topics(
         return topic in types and topic not in used and (not allowed or types[topic] in allowed)
 
     for name, topic in (user_map or {}).items():
+        topic = topic.split(":", 1)[0]  # "/tf:child_frame" selects one TF child frame
         if topic not in types:
             have = ", ".join(f"{t} [{types[t]}]" for t in sorted(types)) or "none"
             raise DatasetError(
@@ -190,6 +208,11 @@ def resolve_topics(
             raise DatasetError(
                 f"topic map: {name!r} -> {topic!r} has type {types[topic]}, expected one of "
                 f"{list(canonical_types(name))}"
+            )
+        if types[topic] == "tf2_msgs/msg/TFMessage" and ":" not in user_map[name]:
+            raise DatasetError(
+                f"topic map: {name!r} -> {topic!r} is a TFMessage topic: name the child frame "
+                f'as "{topic}:CHILD_FRAME_ID"'
             )
         assigned[name] = topic
         used.add(topic)

@@ -7,6 +7,7 @@ gets a message naming what was expected, and keeps the import API uniform.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -14,6 +15,42 @@ from .._dataset import Dataset, DatasetError
 from ._summary import reference_from_first_fix, use_default_topics
 
 __all__ = ["import_rosbag"]
+
+_HINT = (
+    "map topics with --topics FILE (TOML: canonical name = topic), e.g. gt_pose = \"/odom\", "
+    "fc_position = \"/pose\", or gt_pose = \"/tf:base_link\" for one TF child frame "
+    "(docs/io.md lists the message types each stream accepts)"
+)
+
+
+def _unmapped_text(items: list[dict[str, object]]) -> str:
+    from .._topics import STREAM_TYPES
+
+    parts = []
+    for u in items:
+        names = [k for k, v in STREAM_TYPES.items() if u["type"] in v]
+        extra = f", can be {'/'.join(names)}" if names else ""
+        parts.append(f"{u['topic']} [{u['type']}, {u['count']} msgs{extra}]")
+    return ", ".join(parts)
+
+
+def _check_imported(ds: Dataset, p: Path) -> None:
+    """Nothing imported -> DatasetError listing the topics; some topics left -> a warning."""
+    from .._mcap import UNMAPPED_KEY
+
+    unm = json.loads(ds.metadata.get(UNMAPPED_KEY, "[]"))
+    n = sum(len(s) for s in ds.streams.values()) + sum(len(i) for i in ds.images.values())
+    if n == 0:
+        have = _unmapped_text(unm) if unm else "no topics with messages"
+        raise DatasetError(
+            f"{p}: nothing imported: no topic carries a stream jvslam knows (topics: {have}); "
+            + _HINT
+        )
+    if unm:
+        ds.warnings.append(
+            f"{p}: {len(unm)} topic(s) not imported (no jvslam stream for them): "
+            f"{_unmapped_text(unm)}"
+        )
 
 
 def _kind(p: Path) -> str:
@@ -64,6 +101,7 @@ def import_rosbag(
         raise
     except Exception as e:  # noqa: BLE001 - a library error becomes a message naming the file
         raise DatasetError(f"{p}: cannot read {kind} ({type(e).__name__}: {e})") from e
+    _check_imported(ds, p)
     ds.metadata.setdefault("jvslam.import.rosbag", kind)
     reference_from_first_fix(ds)  # a jvslam file's own reference (metadata) wins
     return use_default_topics(ds)
