@@ -177,7 +177,7 @@ def format_table(s: dict) -> str:
         lines.append(row(f"  |{k}| error (deg)", att[k]))
     r = s.get("rpe")
     if r:
-        unit = {"f": "frames", "m": "m", "s": "s"}[r["unit"]]
+        unit = {"f": "frame" if r["delta"] == 1 else "frames", "m": "m", "s": "s"}[r["unit"]]
         lines.append(f"  RPE over {r['delta']:g} {unit}, {r['pairs']} pairs:")
         lines.append(row("  translation (m)", r["trans_m"]))
         lines.append(row("  rotation (deg)", r["rot_deg"]))
