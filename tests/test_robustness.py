@@ -517,3 +517,69 @@ def test_rosbag_with_nothing_supported_fails_and_lists_topics(shared_data, tmp_p
     assert rc == 2 and not (tmp_path / "o.mcap").exists()
     assert "nothing imported" in err and "/topic [std_msgs/msg/String, 10 msgs]" in err
     assert "--topics" in err and err.count("\n") == 1
+
+
+# ------------------------------------------------------------------------- silent successes
+
+
+def test_info_refuses_to_merge_unrelated_mcaps(shared_data, tmp_path, capsys):
+    import shutil
+
+    from jvslam.cli import main
+
+    for f in ("talker.mcap", "cdr_test_0.mcap", "topics_and_services.mcap"):
+        shutil.copy(shared_data / "mcap/rosbag2" / f, tmp_path / f)
+    assert main(["info", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "not one recording" in err and "years" in err and "one file at a time" in err
+    # pieces of one recording (contiguous spans) are still read together
+    ds = _imu_dataset(n=2000)
+    a, b = ds.streams["imu"].between(0, T0 + 5_000_000_000), ds.streams["imu"].between(T0 + 5_000_000_000, 2**62)
+    one = tmp_path / "one"
+    one.mkdir()
+    write_mcap(Dataset({"imu": a}), one / "a_0.mcap")
+    write_mcap(Dataset({"imu": b}), one / "a_1.mcap")
+    assert len(_read_quiet(one).streams["imu"]) == 2000
+
+
+def test_irregular_camera_timing_flagged_without_nominal_rate(tmp_path, capsys):
+    from jvslam.cli import main
+    from jvslam.io import ImageStream
+
+    rng = np.random.default_rng(0)
+    frames = [np.full((24, 32, 3), k, np.uint8) for k in range(40)]
+    for cv, flagged in ((0.29, True), (0.01, False)):  # sim2-like jitter vs a steady camera
+        iv = 55e6 * (1 + cv * rng.standard_normal(39) / 1.0)
+        iv = np.clip(iv, 5e6, None)
+        t = T0 + np.concatenate([[0], np.cumsum(iv)]).astype(np.int64)
+        ds = Dataset(images={"camera": ImageStream(t, lambda i: frames[i], 32, 24, "rgb8")})
+        p = write_mcap(ds, tmp_path / f"cam{cv}.mcap", image_format="png")
+        assert main(["info", str(p), "--json"]) == 0
+        import json
+
+        s = json.loads(capsys.readouterr().out)
+        measured = np.std(np.diff(t)) / np.mean(np.diff(t))
+        assert s["cameras"]["camera"]["interval_cv"] == pytest.approx(measured, rel=1e-6)
+        assert s["cameras"]["camera"]["irregular"] is flagged
+        assert any("irregular frame timing" in w for w in s["warnings"]) is flagged
+
+
+def test_info_keeps_long_type_names_and_survives_head(tmp_path):
+    import subprocess
+    import sys
+
+    from jvslam.io import _ros2
+
+    items = [(f"/a/rather/long/topic/name/number_{k:04d}", "std_msgs/msg/Float64", T0 + k, _ros2.build_float64(1.0)) for k in range(1500)]
+    items.append(("/x", "diagnostic_msgs/msg/DiagnosticArray", T0,
+                  _ros2.typestore().types["diagnostic_msgs/msg/DiagnosticArray"](
+                      header=_ros2._header(T0, "x"), status=[])))
+    p = tmp_path / "many.mcap"
+    _write_raw(p, items)
+    cmd = f"{sys.executable} -m jvslam info {p} | head -n 3"
+    r = subprocess.run(["bash", "-c", "set -o pipefail; " + cmd], capture_output=True, text=True)
+    assert r.stderr == "" and len(r.stdout.splitlines()) == 3
+    full = subprocess.run([sys.executable, "-m", "jvslam", "info", str(p)], capture_output=True, text=True)
+    assert "diagnostic_msgs/msg/DiagnosticArray " in full.stdout  # not cut at 36 characters
+    assert "/a/rather/long/topic/name/number_1499 " in full.stdout
+    assert full.stderr == ""

@@ -28,15 +28,18 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import warnings
 
+    from jvslam.cli._import_cmd import quiet_native
     from jvslam.io import DatasetError
     from jvslam.io._summary import format_summary, summarize
 
+    extra: list[str] = []
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the warnings are part of the summary
+        with quiet_native(extra), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the reader's warnings are part of the summary
             s = summarize(args.file, args.topics)
     except DatasetError as e:
         raise _common.CliError(str(e)) from None
+    s["warnings"] += [w for w in extra if w not in s["warnings"]]
     if args.json:
         _common.emit_json(s)
     else:

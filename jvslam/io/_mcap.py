@@ -782,6 +782,36 @@ def _scan_rosbags(path: Path, acc: _Accumulator, metadata: dict[str, str], ros1:
         reader.close()
 
 
+#: Files of one folder (no rosbag2 metadata.yaml) are read as one recording only when every
+#: gap between their time spans is at most this long.
+MAX_SPLIT_GAP_NS = 60_000_000_000
+
+
+def _check_one_recording(folder: Path, spans: list[tuple[str, int, int]]) -> None:
+    """A folder of MCAPs without metadata.yaml is merged only if the files are pieces of one
+    recording (their spans chain with gaps <= MAX_SPLIT_GAP_NS); else DatasetError."""
+    if len(spans) < 2:
+        return
+    sp = sorted(spans, key=lambda x: x[1])
+    end = sp[0][2]
+    gaps = []
+    for name, a, b in sp[1:]:
+        if a - end > MAX_SPLIT_GAP_NS:
+            gaps.append((name, (a - end) * 1e-9))
+        end = max(end, b)
+    if not gaps:
+        return
+    total = (max(x[2] for x in sp) - sp[0][1]) * 1e-9
+    years = f" ({total / 3.15576e7:.1f} years)" if total > 3.15576e7 else ""
+    listing = "; ".join(f"{n}: {a * 1e-9:.3f} .. {b * 1e-9:.3f} s" for n, a, b in sp[:8])
+    raise DatasetError(
+        f"{folder}: the {len(sp)} MCAP files in this folder are not one recording: merged they "
+        f"would span {total:.0f} s{years}, with a gap of {gaps[0][1]:.0f} s before "
+        f"{gaps[0][0]} (times: {listing}); read one file at a time (jvslam info FILE), or put "
+        "the pieces of one bag in a rosbag2 folder with its metadata.yaml"
+    )
+
+
 def _collect(path: str | Path, lazy_images: bool) -> _Collected:
     p = Path(path)
     if not p.exists():
@@ -804,11 +834,19 @@ def _collect(path: str | Path, lazy_images: bool) -> _Collected:
         else:
             if info.get("compression_mode") == "FILE":
                 raise DatasetError(f"{p}: file-compressed rosbag2 bags are not supported")
+            spans = []
             for i, f in enumerate(files):
                 if not f.exists():
                     acc.warnings.append(f"{p}: listed file {f.name} is missing")
                     continue
+                before = {k: len(t.log_time) for k, t in acc.topics.items()}
                 _scan_mcap(f, i, acc, metadata)
+                new = [t.log_time[before.get(k, 0) :] for k, t in acc.topics.items()]
+                new = [x for x in new if x]
+                if new:
+                    spans.append((f.name, min(min(x) for x in new), max(max(x) for x in new)))
+            if not meta.exists():
+                _check_one_recording(p, spans)
     else:
         files = [p]
         with open(p, "rb") as fh:

@@ -10,12 +10,38 @@ import numpy as np
 
 from ._dataset import Dataset
 
-__all__ = ["summarize", "format_summary", "NOMINAL_FPS_KEYS", "GAP_FACTOR"]
+__all__ = [
+    "summarize",
+    "format_summary",
+    "NOMINAL_FPS_KEYS",
+    "GAP_FACTOR",
+    "IRREGULAR_CV",
+    "irregular_timing",
+]
 
 #: Metadata keys that may state the camera's nominal (claimed) frame rate, in frames/s.
 NOMINAL_FPS_KEYS = ("jvslam.camera.nominal_fps", "camera.nominal_fps", "camera.fps")
 #: An interval longer than GAP_FACTOR x the median interval counts as a gap.
 GAP_FACTOR = 3.0
+#: Frame timing is flagged irregular when the interval std exceeds this fraction of the mean
+#: (a steady camera is ~1 %; the jittery 18 fps UAV camera of the simulator's sim2 is ~29 %).
+IRREGULAR_CV = 0.2
+
+
+def irregular_timing(t_ns: np.ndarray, what: str) -> str | None:
+    """A warning line when frame intervals alone show irregular timing (std > IRREGULAR_CV x
+    mean, at least 5 frames), else None; needs no nominal rate."""
+    d = np.diff(np.asarray(t_ns, np.int64)) * 1e-6
+    if d.size < 4 or d.mean() <= 0:
+        return None
+    cv = float(d.std() / d.mean())
+    if cv <= IRREGULAR_CV:
+        return None
+    return (
+        f"{what}: irregular frame timing: interval std {cv * 100:.0f} % of the mean "
+        f"{d.mean():.1f} ms (p5 {np.percentile(d, 5):.1f}, p95 {np.percentile(d, 95):.1f}, "
+        f"max {d.max():.1f} ms): use the per-frame timestamps, not a nominal rate"
+    )
 
 
 def _timing(t_ns: np.ndarray) -> dict[str, Any]:
@@ -59,6 +85,8 @@ def _camera(t_ns: np.ndarray, nominal: float | None) -> dict[str, Any]:
         }
     else:
         out["rate_hz"] = 0.0
+    out["interval_cv"] = float(d.std() / d.mean()) if d.size and d.mean() > 0 else 0.0
+    out["irregular"] = bool(d.size >= 4 and out["interval_cv"] > IRREGULAR_CV)
     out["nominal_fps"] = nominal
     if nominal and out["rate_hz"]:
         out["rate_mismatch"] = float(out["rate_hz"] / nominal - 1.0)
@@ -125,6 +153,9 @@ def summarize(
             {"topic": im.topic, "width": im.width, "height": im.height, "encoding": im.encoding}
         )
         cams[name] = c
+        w = irregular_timing(im.t_ns, f"camera {name!r} ({im.topic})")
+        if w is not None and w not in ds.warnings:
+            ds.warnings.append(w)
     firsts = [r["first_ns"] for r in rows if r["count"]]
     lasts = [r["last_ns"] for r in rows if r["count"]]
     start = min(firsts) if firsts else None
@@ -156,8 +187,12 @@ def format_summary(s: dict[str, Any]) -> str:
     if s.get("reference_lla_deg"):
         la, lo, h = s["reference_lla_deg"]
         lines.append(f"  reference {la:.7f} deg, {lo:.7f} deg, {h:.2f} m")
+    # columns as wide as the longest topic / type / stream name (never cut)
+    wt = max([32] + [len(r["topic"]) for r in s["topics"]])
+    wy = max([36] + [len(r["type"]) for r in s["topics"]])
+    ws = max([16] + [len(str(r["stream"] or "-")) for r in s["topics"]])
     hdr = (
-        f"  {'topic':<32} {'type':<36} {'stream':<16} {'count':>7} {'rate Hz':>8} "
+        f"  {'topic':<{wt}} {'type':<{wy}} {'stream':<{ws}} {'count':>7} {'rate Hz':>8} "
         f"{'dur s':>8} {'first s':>9} {'gaps>3x':>7} {'max gap s':>9}"
     )
     lines += ["", hdr, "  " + "-" * (len(hdr) - 2)]
@@ -166,7 +201,7 @@ def format_summary(s: dict[str, Any]) -> str:
         first = f"{(r['first_ns'] - t0) * 1e-9:9.3f}" if r["count"] else f"{'-':>9}"
         g = r["gaps"]
         lines.append(
-            f"  {r['topic'][:32]:<32} {r['type'][:36]:<36} {str(r['stream'] or '-'):<16} "
+            f"  {r['topic']:<{wt}} {r['type']:<{wy}} {str(r['stream'] or '-'):<{ws}} "
             f"{r['count']:>7} {r['rate_hz']:>8.2f} {r['duration_s']:>8.2f} {first} "
             f"{g['count']:>7} {g['largest_s']:>9.3f}"
         )

@@ -34,7 +34,12 @@ def summarize(ds: Dataset) -> dict[str, object]:
             "t1_ns": int(s.t_ns[-1]) if len(s) else None,
             "fields": {k: list(v.shape[1:]) for k, v in s.fields.items()},
         }
+    from .._summary import irregular_timing
+
     for name, im in ds.images.items():
+        w = irregular_timing(im.t_ns, f"{ds.source}: images {name!r}")
+        if w is not None and w not in ds.warnings:
+            ds.warnings.append(w)
         out["images"][name] = {
             "frames": len(im),
             "rate_hz": round(im.rate_hz, 3),
