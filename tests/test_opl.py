@@ -691,6 +691,36 @@ def test_fc_timestamps_and_timing(shared_data, d14, tmp_path):
     assert opl.opl_summary(opl.import_opl(p, d14))["same_ms_samples"] == 3
 
 
+def test_object_timestamp_field(tmp_path):
+    """An object with its own timestamp field (a custom definition) is timed by it."""
+    (tmp_path / "defs").mkdir()
+    xml = """<xml><object name="TestSensor" singleinstance="true" settings="false">
+        <description>test</description>
+        <field name="Value" units="" type="float" elements="1"/>
+        <field name="Timestamp" units="us" type="uint32" elements="1"/>
+        <access gcs="readwrite" flight="readwrite"/>
+        <telemetrygcs acked="false" updatemode="manual" period="0"/>
+        <telemetryflight acked="false" updatemode="periodic" period="10"/>
+        <logging updatemode="manual" period="0"/></object></xml>"""
+    (tmp_path / "defs" / "testsensor.xml").write_text(xml)
+    defs = read_uavobject_definitions(tmp_path / "defs")
+    lay = Layout(tmp_path / "defs" / "testsensor.xml")
+    oid = defs.by_name["TestSensor"].id
+    t_us = 2_000_000 + 10_000 * np.arange(100)  # 100 Hz on the FC, µs
+    rx = 50 + (t_us - t_us[0]) // 1000 + (np.arange(100) % 7) * 4  # 0-24 ms receive jitter
+    rx = np.maximum.accumulate(rx)  # the GCS clock is monotonic
+    recs = [
+        (int(r), packet(oid, lay.pack({"Value": float(i), "Timestamp": int(t)}), inst=0))
+        for i, (r, t) in enumerate(zip(rx, t_us, strict=True))
+    ]
+    p = tmp_path / "tsf.opl"
+    p.write_bytes(opl_file(recs))
+    s = opl.import_opl(p, defs).streams["uavo_TestSensor"]
+    np.testing.assert_array_equal(np.diff(s.t_ns), 10_000_000)  # the FC's spacing, no jitter
+    assert s.t_ns[0] == 50 * 1_000_000  # mapped with the smallest receive delay
+    np.testing.assert_allclose(s["t_fc_s"], t_us * 1e-6)
+
+
 def test_flight_time_clock_drift(shared_data, d14, tmp_path):
     """SystemStats.FlightTime (FC uptime, ms) against the receive clock: drift and delay."""
     lay = _lay(shared_data, "release-14.06", "SystemStats")
