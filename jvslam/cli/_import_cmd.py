@@ -179,7 +179,7 @@ def quiet_native(out: list[str]) -> Iterator[None]:
 
 def run(args: argparse.Namespace) -> int:
     from jvslam.io import DatasetError
-    from jvslam.io.importers._summary import format_summary, summarize
+    from jvslam.io.importers import format_summary, summarize
 
     extra: list[str] = []
     try:
@@ -199,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
             print(format_opl_summary(summary["opl"]))
     if args.out is not None:
         try:
-            from jvslam.io._mcap import write_mcap
+            from jvslam.io import write_mcap
         except ImportError as e:  # pragma: no cover - the writer ships with jvslam.io
             raise _common.CliError(f"MCAP writer unavailable ({e})") from e
         if args.out.suffix.lower() != ".mcap":

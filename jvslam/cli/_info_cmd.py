@@ -29,8 +29,7 @@ def run(args: argparse.Namespace) -> int:
     import warnings
 
     from jvslam.cli._import_cmd import quiet_native
-    from jvslam.io import DatasetError
-    from jvslam.io._summary import format_summary, summarize
+    from jvslam.io import DatasetError, format_summary, summarize
 
     extra: list[str] = []
     try:

@@ -90,12 +90,8 @@ def _load(args: argparse.Namespace):  # noqa: ANN202 - Dataset
     import warnings
     from pathlib import Path
 
-    from jvslam.io import DatasetError
+    from jvslam.io import DatasetError, read_mcap
 
-    try:
-        from jvslam.io import read_mcap
-    except ImportError:
-        from jvslam.io._mcap import read_mcap
     if not Path(args.file).exists():
         raise _common.CliError(f"file not found: {args.file}")
     try:
