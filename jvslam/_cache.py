@@ -312,6 +312,7 @@ def compile_cached(
         holder["skeleton"] = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), out)
         return jax.tree.leaves(out)
 
+    flat_fn.__name__ = flat_fn.__qualname__ = name  # XLA module "jit_<name>" in logs
     abstract = [
         jax.ShapeDtypeStruct(s[1], s[2]) if s[0] == "a" else x
         for s, x in zip(specs, leaves, strict=True)
