@@ -583,3 +583,69 @@ def test_info_keeps_long_type_names_and_survives_head(tmp_path):
     assert "diagnostic_msgs/msg/DiagnosticArray " in full.stdout  # not cut at 36 characters
     assert "/a/rather/long/topic/name/number_1499 " in full.stdout
     assert full.stderr == ""
+
+
+# ------------------------------------------------------------------------------- EuRoC input
+
+
+def _euroc_copy(shared_data: Path, dst: Path) -> Path:
+    """A writable mav0 copy: CSVs and YAMLs copied, image files linked."""
+    import shutil
+
+    src = shared_data / "euroc-v101-micro/mav0"
+    root = dst / "mav0"
+    for sub in ("imu0", "cam0"):
+        (root / sub).mkdir(parents=True)
+        for f in ("data.csv", "sensor.yaml"):
+            shutil.copy(src / sub / f, root / sub / f)
+    (root / "cam0/data").symlink_to(src / "cam0/data")
+    return root
+
+
+def test_euroc_bad_rows_are_counted_warnings_or_strict_errors(shared_data, tmp_path, capsys):
+    from jvslam.cli import main
+    from jvslam.io.importers import import_euroc
+
+    root = _euroc_copy(shared_data, tmp_path)
+    ref = import_euroc(root)
+    imu_csv = root / "imu0/data.csv"
+    lines = imu_csv.read_bytes().split(b"\n")
+    hdr, rows = lines[0], [x for x in lines[1:] if x]
+    n = len(rows)
+    t = [int(r.split(b",")[0]) for r in rows]
+    bad = list(rows)
+    bad[10] = bad[10].replace(bad[10].split(b",")[3], b"nan")  # NaN gyro
+    bad[20] = bad[19]  # duplicate stamp (and values)
+    bad[30] = str(t[30] - 4_000_000_000).encode() + bad[30][len(str(t[30])) :]  # 4 s back
+    bad[40] = bad[40].replace(b",", b",1.2.3,", 1)[: len(bad[40])]  # malformed cell
+    bad[50] = b"\xff\xfe\x00garbage"  # not text
+    bad[-1] = bad[-1][:25]  # truncated last line, no newline
+    imu_csv.write_bytes(b"\n".join([hdr, *bad]))
+    cam_csv = root / "cam0/data.csv"
+    cl = cam_csv.read_text().splitlines()
+    cl.insert(5, cl[4])  # a duplicated frame line
+    cam_csv.write_text("\n".join(cl) + "\n")
+
+    ds = import_euroc(root)
+    imu = ds.streams["imu"]
+    w = "\n".join(ds.warnings)
+    assert "3 malformed row(s)" in w and "truncated last line" in w and str(imu_csv) in w
+    assert "NaN/Inf in 'gyro' (first at line 12)" in w and "duplicate timestamp (first at line 22" in w
+    assert "go back by up to 3.99" in w and "first at line 32" in w
+    assert len(imu) == n - 3 - 1 - 1  # 3 malformed, 1 NaN, 1 duplicate; the jump is sorted
+    assert np.all(np.isfinite(imu["gyro"])) and np.all(np.diff(imu.t_ns) > 0)
+    cam = ds.images["camera"]
+    assert len(cam) == len(ref.images["camera"]) and np.all(np.diff(cam.t_ns) > 0)
+    assert any(str(cam_csv) in x and "duplicate" in x for x in ds.warnings)
+    # no NaN reaches the replay
+    from jvslam.io import build_replay_steps
+
+    steps = build_replay_steps(ds)
+    leaves = [np.asarray(x) for x in __import__("jax").tree_util.tree_leaves(steps)]
+    assert all(np.all(np.isfinite(x)) for x in leaves if x.dtype.kind == "f")
+    with pytest.raises(DatasetError, match=r"imu0/data.csv: 3 malformed row\(s\) \(first: line 42"):
+        import_euroc(root, strict=True)
+    # the CLI: exit 0, counted warnings, no traceback
+    assert main(["import", "euroc", str(root), "--json"]) == 0
+    out = capsys.readouterr()
+    assert "Traceback" not in out.err and "malformed row" in out.out

@@ -74,6 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
             p.add_argument("--instance", type=int, default=0, help="multi-instance id")
         if kind == "euroc":
             p.add_argument("--camera", default="cam0", help="camera folder (default cam0)")
+            p.add_argument(
+                "--strict", action="store_true", help="fail on bad rows instead of dropping them"
+            )
         if kind == "rosbag":
             p.add_argument(
                 "--topics",
@@ -118,7 +121,7 @@ def _load(args: argparse.Namespace):
     if k == "px4":
         return im.import_px4_ulog(args.input, args.instance)
     if k == "euroc":
-        return im.import_euroc(args.input, args.camera)
+        return im.import_euroc(args.input, args.camera, strict=args.strict)
     if k == "rosbag":
         return im.import_rosbag(args.input, args.topics)
     if k == "opl":

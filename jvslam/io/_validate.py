@@ -37,6 +37,7 @@ def clean_stream(
     warnings_out: list[str],
     check_finite: tuple[str, ...] | None = None,
     message_index: np.ndarray | None = None,
+    index_name: str = "message index",
 ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
     """Drop non-finite samples, sort by time, drop exact duplicate stamps.
 
@@ -49,6 +50,7 @@ def clean_stream(
         check_finite: fields to check (default: all floating fields).
         message_index: (N,) index of each sample in the file's message order, for messages
             (default: 0..N-1).
+        index_name: what ``message_index`` counts, for messages ("line" for a CSV).
 
     Returns:
         (t_ns, fields, kept) where ``kept`` are the original message indices that survived, in
@@ -68,7 +70,7 @@ def clean_stream(
             idx = np.flatnonzero(bad)
             msg = (
                 f"{where}: {idx.size} message(s) with NaN/Inf in {k!r} "
-                f"(first at message index {_first(mi[idx])})"
+                f"(first at {index_name} {_first(mi[idx])})"
             )
             if strict:
                 raise DatasetError(msg)
@@ -86,7 +88,7 @@ def clean_stream(
             if worst > REORDER_WINDOW_NS:
                 msg = (
                     f"{where}: timestamps go back by up to {worst * 1e-9:.3f} s "
-                    f"({int((d < 0).sum())} decrease(s), first at message index {first})"
+                    f"({int((d < 0).sum())} decrease(s), first at {index_name} {first})"
                 )
                 if strict:
                     raise DatasetError(msg)
@@ -97,7 +99,7 @@ def clean_stream(
         if dup.size:
             msg = (
                 f"{where}: {dup.size} message(s) with a duplicate timestamp "
-                f"(first at message index {int(mi[idx[dup[0]]])}, t = {int(t[dup[0]])} ns)"
+                f"(first at {index_name} {int(mi[idx[dup[0]]])}, t = {int(t[dup[0]])} ns)"
             )
             if strict:
                 raise DatasetError(msg)

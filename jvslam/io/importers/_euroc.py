@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .._dataset import CameraInfo, Dataset, DatasetError, ImageStream, Stream
+from .._validate import clean_stream
 from ._summary import use_default_topics
 
 __all__ = ["import_euroc", "read_euroc_sensor_yaml"]
@@ -69,23 +70,69 @@ def read_euroc_sensor_yaml(path: str | Path) -> dict[str, object]:
     return out
 
 
-def _read_csv(path: Path, min_cols: int) -> np.ndarray:
+def _read_csv(
+    path: Path, min_cols: int, strict: bool, warns: list[str], text_col: int | None = None
+) -> tuple[np.ndarray, list[list[str]], np.ndarray]:
+    """Rows of an ASL ``data.csv``: (int64 timestamps, the other cells as strings, line
+    numbers).
+
+    Bad input follows the MCAP reader's policy: a malformed row (unreadable bytes, too few
+    cells, a timestamp that is not an integer, a number that does not parse) is dropped with
+    a counted warning naming the file and line; a truncated last line likewise; ``strict``
+    raises DatasetError instead. NaN cells pass here and are dropped by ``clean_stream``.
+    ``text_col``: index (after the timestamp) of a cell that is text (the image file name).
+    """
     if not path.is_file():
         have = sorted(p.name for p in path.parent.iterdir()) if path.parent.is_dir() else []
         raise DatasetError(f"{path}: missing (found in {path.parent}: {have})")
-    rows = []
-    with open(path) as f:
-        for ln, line in enumerate(f, 1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = [p.strip() for p in line.split(",")]
-            if len(parts) < min_cols:
-                raise DatasetError(f"{path}: line {ln}: {len(parts)} columns, need {min_cols}")
-            rows.append(parts)
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read ({e.strerror})") from None
+    t: list[int] = []
+    rows: list[list[str]] = []
+    line_no: list[int] = []
+    bad: list[str] = []
+    lines = raw.split(b"\n")
+    last = max((i for i, x in enumerate(lines) if x.strip()), default=-1)
+    for i, b in enumerate(lines):
+        ln = i + 1
+        try:
+            line = b.decode("utf-8").strip()
+        except UnicodeDecodeError:
+            bad.append(f"line {ln}: not text")
+            continue
+        if not line or line.startswith("#"):
+            continue
+        parts = [p.strip() for p in line.split(",")]
+        if len(parts) < min_cols:
+            what = "truncated last line" if i == last and not raw.endswith(b"\n") else "row"
+            bad.append(f"line {ln}: {what} with {len(parts)} cells, need {min_cols}")
+            continue
+        try:
+            ts = int(parts[0])
+            for k, c in enumerate(parts[1:min_cols]):
+                if k != text_col:
+                    float(c)
+        except ValueError as e:
+            bad.append(f"line {ln}: {e}")
+            continue
+        t.append(ts)
+        rows.append(parts[1:])
+        line_no.append(ln)
+    if bad:
+        more = f"; ... {len(bad) - 3} more" if len(bad) > 3 else ""
+        msg = f"{path}: {len(bad)} malformed row(s) (first: {'; '.join(bad[:3])}{more})"
+        if strict:
+            raise DatasetError(msg)
+        warns.append(msg + "; dropped")
     if not rows:
         raise DatasetError(f"{path}: no data rows")
-    return np.array(rows, dtype=object)
+    return np.asarray(t, np.int64), rows, np.asarray(line_no, np.int64)
+
+
+def _numeric(rows: list[list[str]], n: int) -> np.ndarray:
+    return np.array([[float(c) for c in r[:n]] for r in rows], np.float64).reshape(-1, n)
 
 
 def _png_loader(files: list[Path]):
@@ -104,8 +151,13 @@ def _png_loader(files: list[Path]):
     return load
 
 
-def import_euroc(path: str | Path, camera: str = "cam0") -> Dataset:
-    """Import an ASL/EuRoC ``mav0`` folder (or its parent) into a Dataset (see module doc)."""
+def import_euroc(path: str | Path, camera: str = "cam0", strict: bool = False) -> Dataset:
+    """Import an ASL/EuRoC ``mav0`` folder (or its parent) into a Dataset (see module doc).
+
+    Every CSV is validated (``_read_csv`` and ``jvslam.io._validate.clean_stream``): malformed
+    or truncated rows, NaN samples, duplicate stamps and stamps going back are dropped or
+    sorted with counted warnings in ``Dataset.warnings``; ``strict=True`` raises DatasetError.
+    """
     root = Path(path)
     if (root / "mav0").is_dir():
         root = root / "mav0"
@@ -118,13 +170,21 @@ def import_euroc(path: str | Path, camera: str = "cam0") -> Dataset:
         )
     ds = Dataset(source=str(root))
     imu_dir = root / "imu0"
+    warns = ds.warnings
     if imu_dir.is_dir():
-        rows = _read_csv(imu_dir / "data.csv", 7)
-        t = np.array([int(x) for x in rows[:, 0]], np.int64)
-        v = rows[:, 1:7].astype(np.float64)
-        ds.streams["imu"] = Stream(
-            "imu", t, {"gyro": v[:, 0:3], "accel": v[:, 3:6]}, "/imu0", "imu0"
+        f = imu_dir / "data.csv"
+        t, rows, lines = _read_csv(f, 7, strict, warns)
+        v = _numeric(rows, 6)
+        t, fields, _k = clean_stream(
+            t,
+            {"gyro": v[:, 0:3], "accel": v[:, 3:6]},
+            where=str(f),
+            strict=strict,
+            warnings_out=warns,
+            message_index=lines,
+            index_name="line",
         )
+        ds.streams["imu"] = Stream("imu", t, fields, "/imu0", "imu0")
         if (imu_dir / "sensor.yaml").is_file():
             y = read_euroc_sensor_yaml(imu_dir / "sensor.yaml")
             noise = {
@@ -143,9 +203,18 @@ def import_euroc(path: str | Path, camera: str = "cam0") -> Dataset:
         ds.warnings.append(f"{root}: no imu0/ folder")
     cam_dir = root / camera
     if cam_dir.is_dir():
-        rows = _read_csv(cam_dir / "data.csv", 2)
-        t = np.array([int(x) for x in rows[:, 0]], np.int64)
-        files = [cam_dir / "data" / str(f) for f in rows[:, 1]]
+        f = cam_dir / "data.csv"
+        t, rows, lines = _read_csv(f, 2, strict, warns, text_col=0)
+        t, _f, kept = clean_stream(
+            t,
+            {},
+            where=str(f),
+            strict=strict,
+            warnings_out=warns,
+            message_index=lines,
+            index_name="line",
+        )
+        files = [cam_dir / "data" / rows[int(k)][0] for k in kept]
         missing = [f.name for f in files if not f.is_file()]
         if missing:
             raise DatasetError(
@@ -199,10 +268,32 @@ def import_euroc(path: str | Path, camera: str = "cam0") -> Dataset:
         ds.warnings.append(f"{root}: no {camera}/ folder")
     gt_dir = root / "state_groundtruth_estimate0"
     if (gt_dir / "data.csv").is_file():
-        rows = _read_csv(gt_dir / "data.csv", 11)
-        t = np.array([int(x) for x in rows[:, 0]], np.int64)
-        v = rows[:, 1:].astype(np.float64)
-        q_w = v[:, 3:7] / np.linalg.norm(v[:, 3:7], axis=1, keepdims=True)
+        f = gt_dir / "data.csv"
+        t, rows, lines = _read_csv(f, 11, strict, warns)
+        v = _numeric(rows, 10)
+        try:  # the bias columns are informative only: used when every row has them
+            v = np.concatenate([v, _numeric([r[10:16] for r in rows], 6)], axis=1)
+        except ValueError:
+            pass
+        t, vf, _k = clean_stream(
+            t,
+            {"v": v},
+            where=str(f),
+            strict=strict,
+            warnings_out=warns,
+            message_index=lines,
+            index_name="line",
+        )
+        v = vf["v"]
+        nq = np.linalg.norm(v[:, 3:7], axis=1, keepdims=True)
+        if np.any(nq < 0.5):
+            msg = f"{f}: {int(np.sum(nq < 0.5))} row(s) with a quaternion of norm < 0.5"
+            if strict:
+                raise DatasetError(msg)
+            warns.append(msg + "; dropped")
+            ok = nq[:, 0] >= 0.5
+            t, v, nq = t[ok], v[ok], nq[ok]
+        q_w = v[:, 3:7] / nq
         # EuRoC world R (z up) -> NED-like: 180 deg about x, R_ned_from_world = diag(1, -1, -1);
         # q_ned_from_body = q_x(pi) * q_world_from_body with q_x(pi) = (0, 1, 0, 0).
         flip = np.array([1.0, -1.0, -1.0])
