@@ -638,6 +638,46 @@ def test_wrong_definitions_and_partial_match(shared_data, d14, d12, tmp_path):
         opl.import_opl(p, d12, strict=True)
 
 
+def test_random_damage_never_crashes(shared_data, d14, d12, tmp_path):
+    """Bit flips, deletions, insertions and cuts: a Dataset with ordered, unique times, or a
+    DatasetError; never another exception."""
+    import warnings
+
+    recs, _ = _flight_records(shared_data, d14, "14", n=40)
+    base = opl_file(recs)
+    rng = np.random.default_rng(7)
+    p = tmp_path / "fuzz.opl"
+    outcomes = {"dataset": 0, "error": 0}
+    for _ in range(30):
+        b = bytearray(base)
+        for _ in range(int(rng.integers(1, 12))):
+            i = int(rng.integers(0, len(b)))
+            op = int(rng.integers(0, 4))
+            if op == 0:
+                b[i] ^= 1 << int(rng.integers(0, 8))
+            elif op == 1:
+                del b[i : i + int(rng.integers(1, 30))]
+            elif op == 2:
+                b[i:i] = rng.integers(0, 256, int(rng.integers(1, 30)), dtype=np.uint8).tobytes()
+            else:
+                b[i] = 0x3C
+        if rng.random() < 0.2:
+            b = b[: int(rng.integers(0, len(b)))]
+        p.write_bytes(bytes(b))
+        for defs in (d14, d12):
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    ds = opl.import_opl(p, defs)
+            except DatasetError:
+                outcomes["error"] += 1
+                continue
+            outcomes["dataset"] += 1
+            for name, st in ds.streams.items():
+                assert np.all(np.diff(st.t_ns) > 0) and np.all(st.t_ns >= 0), name
+    assert outcomes["dataset"] > 15 and outcomes["error"] > 15  # d12 never matches
+
+
 def test_not_an_opl(d14, tmp_path):
     p = tmp_path / "x.opl"
     with pytest.raises(DatasetError, match="no such file"):

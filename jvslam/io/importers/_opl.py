@@ -35,6 +35,7 @@ Mapping to jvslam streams (SI, NED / FRD; see docs/importers.md for the table):
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import struct
@@ -346,19 +347,16 @@ def _scan(
     hi: int,
     sizes: dict[int, int],
     max_len: int,
-    check_crc: bool,
     out: list[tuple[int, int, int, int]],
     fails: list[tuple[int, int]],
-    tick: Callable[[int], None] | None = None,
 ) -> int | None:
-    """Scan [lo, hi) for packets; appends (start, length, type, obj_id) to ``out``; with
-    ``check_crc`` failures go to ``fails`` and scanning resumes one byte later. Returns the
-    offset of a header-valid packet that runs past ``hi`` (the stream's end), if any."""
+    """Scan [lo, hi) byte by byte for CRC-valid packets, appending (start, length, type,
+    obj_id) to ``out``; a CRC failure goes to ``fails`` and scanning resumes one byte later.
+    Returns the offset of a header that runs past the end of the stream, if any."""
     n = len(stream)
     pos = lo
     find = stream.find
     crc_t = _CRC_LIST
-    k = 0
     partial = None
     while True:
         pos = find(b"<", pos, hi)
@@ -376,19 +374,15 @@ def _scan(
                 partial = pos
             pos += 1
             continue
-        if check_crc:
-            c = 0
-            for b in stream[pos : pos + ln]:
-                c = crc_t[c ^ b]
-            if c != stream[pos + ln]:
-                fails.append((pos, oid))
-                pos += 1
-                continue
+        c = 0
+        for b in stream[pos : pos + ln]:
+            c = crc_t[c ^ b]
+        if c != stream[pos + ln]:
+            fails.append((pos, oid))
+            pos += 1
+            continue
         out.append((pos, ln, t, oid))
         pos += ln + 1
-        k += 1
-        if tick is not None and (k & 0x3FFF) == 0:
-            tick(pos)
     return partial
 
 
@@ -464,7 +458,7 @@ def parse_uavtalk(
     """
     n = len(stream)
     sizes = _known_sizes(defs)
-    max_len = 12 + max(defs.largest, 255)
+    max_len = 12 + max(defs.largest, 512)  # unknown objects may be larger
     a = np.frombuffer(stream, np.uint8)
     hp, hl, ht, ho = _header_candidates(a, sizes, max_len)
     end = hp + hl + 1
@@ -513,7 +507,7 @@ def parse_uavtalk(
                 merged.append([lo, hi])
         extra: list[tuple[int, int, int, int]] = []
         for lo, hi in merged:
-            p2 = _scan(stream, lo, hi, sizes, max_len, True, extra, fails)
+            p2 = _scan(stream, lo, hi, sizes, max_len, extra, fails)
             if p2 is not None and (partial is None or p2 > partial):
                 partial = p2
         if extra:
@@ -711,6 +705,11 @@ def _finite_rows(fields: dict[str, np.ndarray]) -> np.ndarray:
     return np.ones(n, bool) if ok is None else ok
 
 
+@functools.lru_cache(maxsize=16)
+def _cached_definitions(folder: str, _mtime_ns: int) -> UAVObjectSet:
+    return read_uavobject_definitions(folder)
+
+
 def _sibling_hint(source: str, ids: Counter) -> str:
     """'; <sibling folder> matches N of the packets' for definition folders next to
     ``source`` that match the log better (at most 12 folders are tried)."""
@@ -721,8 +720,8 @@ def _sibling_hint(source: str, ids: Counter) -> str:
     total = sum(ids.values())
     for sib in sorted(p for p in folder.parent.iterdir() if p.is_dir() and p != folder)[:12]:
         try:
-            other = read_uavobject_definitions(sib)
-        except DatasetError:
+            other = _cached_definitions(str(sib), sib.stat().st_mtime_ns)
+        except (DatasetError, OSError):
             continue
         hit = sum(c for i, c in ids.items() if (i & 0xFFFFFFFE) in other)
         if hit and (best is None or hit > best[0]):
