@@ -328,6 +328,37 @@ def test_roundtrip_every_field_type(shared_data, d14, tmp_path):
     assert meta["GPSPositionSensor"]["fields"]["Latitude"]["units"] == "degrees x 10^-7"
 
 
+def test_roundtrip_2012_framing(shared_data, d12, tmp_path):
+    """2012 wire layout: no instance ID for single-instance objects, one for multi-instance
+    ones; a timestamped single-instance packet has its FC time right after the object ID."""
+    rng = np.random.default_rng(2)
+    ss, acc = (_lay(shared_data, "opencvslam-2012", n) for n in ("SystemStats", "AccessoryDesired"))
+    gt = _lay(shared_data, "opencvslam-2012", "GPSTime")
+    sent_ss, sent_acc = [], {0: [], 1: []}
+    recs = []
+    for i in range(20):
+        v = ss.random(rng)
+        sent_ss.append(v)
+        buf = packet(d12.by_name["SystemStats"].id, ss.pack(v))  # no instance ID
+        w = acc.random(rng)
+        sent_acc[i % 2].append(w)
+        buf += packet(d12.by_name["AccessoryDesired"].id, acc.pack(w), inst=i % 2)
+        g = {"Year": 2012, "Month": 5, "Day": 1, "Hour": 10, "Minute": 0, "Second": i}
+        buf += packet(d12.by_name["GPSTime"].id, gt.pack(g), ts=1000 * i + 7)
+        recs.append((100 + 1000 * i + 3 * (i % 3), buf))
+    p = tmp_path / "f2012.opl"
+    p.write_bytes(opl_file(recs))
+    ds = opl.import_opl(p, d12, strict=True)
+    _check_values(ds.streams["uavo_SystemStats"], sent_ss, ss)
+    for inst, vals in sent_acc.items():
+        _check_values(ds.streams[f"uavo_AccessoryDesired_{inst}"], vals, acc)
+    g = ds.streams["uavo_GPSTime"]
+    assert g["Second"].tolist() == list(range(20))
+    np.testing.assert_array_equal(np.diff(g.t_ns), 1_000_000_000)  # FC time, not receive jitter
+    s = opl.opl_summary(ds)
+    assert s["framing"].startswith("2012") and s["packets"]["timestamped"] == 20
+
+
 def _flight_records(shared_data, defs, era: str, n: int = 200):
     """A synthetic flight with the sensor/state objects of one definition version."""
     from scipy.spatial.transform import Rotation
