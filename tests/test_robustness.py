@@ -649,3 +649,33 @@ def test_euroc_bad_rows_are_counted_warnings_or_strict_errors(shared_data, tmp_p
     assert main(["import", "euroc", str(root), "--json"]) == 0
     out = capsys.readouterr()
     assert "Traceback" not in out.err and "malformed row" in out.out
+
+
+# ------------------------------------------------------------------------------------- video
+
+
+def test_video_telemetry_clocks_must_overlap_and_png_is_not_a_video(shared_data, tmp_path):
+    import re
+
+    from test_importers import _fc_csv, _write_video
+
+    from jvslam.io.importers import import_video
+
+    v = tmp_path / "v.mp4"
+    _write_video(v, 10, 30.0, "mp4v")
+    csvp = tmp_path / "tel.csv"
+    _fc_csv(csvp, seconds=1.0)  # stamps from 1.234567 s (µs since boot)
+    with pytest.raises(DatasetError, match=r"clocks do not overlap.*--time-offset 1\.235") as e:
+        import_video(v, csvp, time_offset_s=-5.0)
+    off = float(re.search(r"--time-offset (-?[\d.]+)", str(e.value)).group(1))
+    ds = import_video(v, csvp, time_offset_s=off)  # the suggested offset lines up the starts
+    t0 = min(s.t_ns[0] for s in ds.streams.values())
+    assert abs(ds.images["camera"].t_ns[0] - t0) < 1_000_000
+    # Unix-time telemetry against a video starting at 0: refused, not a 44-year flight
+    with pytest.raises(DatasetError, match="do not overlap"):
+        csv2 = tmp_path / "unix.csv"
+        csv2.write_text(csvp.read_text().replace("\n1", "\n170000000"))  # ~1.7e9 s
+        import_video(v, csv2)
+    png = shared_data / "euroc-v101-micro/mav0/cam0/data/1403715273262142976.png"
+    with pytest.raises(DatasetError, match=r"1403715273262142976\.png: this is a PNG image, not a video"):
+        import_video(png)

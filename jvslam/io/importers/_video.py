@@ -91,6 +91,16 @@ class VideoInfo:
         }
 
 
+_IMAGE_MAGIC = (
+    (b"\x89PNG\r\n\x1a\n", "PNG"),
+    (b"\xff\xd8\xff", "JPEG"),
+    (b"GIF8", "GIF"),
+    (b"BM", "BMP"),
+    (b"II*\x00", "TIFF"),
+    (b"MM\x00*", "TIFF"),
+)
+
+
 def _open(path: Path):
     import cv2
 
@@ -131,6 +141,15 @@ def probe_video(path: str | Path, cross_check: bool | None = None) -> VideoInfo:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        head = f.read(16)
+    webp = head.startswith(b"RIFF") and head[8:12] == b"WEBP"  # (AVI is RIFF....AVI)
+    for magic, kind in (*_IMAGE_MAGIC, (head[:4] if webp else b"-", "WebP")):
+        if head.startswith(magic):
+            raise DatasetError(
+                f"{path}: this is a {kind} image, not a video (for a folder of frames with "
+                "timestamps use the EuRoC/ASL layout: jvslam import euroc)"
+            )
     cap = _open(path)
     header_fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
     width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
@@ -171,6 +190,11 @@ def probe_video(path: str | Path, cross_check: bool | None = None) -> VideoInfo:
             )
     if t_ns is None or len(t_ns) == 0:
         raise DatasetError(f"{path}: no decodable video frames")
+    if len(t_ns) < 2:
+        raise DatasetError(
+            f"{path}: only one decodable frame: a still image, not a video (header fps "
+            f"{header_fps:g})"
+        )
     t_ns = t_ns - t_ns[0]
     if np.any(np.diff(t_ns) <= 0):
         bad = int(np.sum(np.diff(t_ns) <= 0))
@@ -267,9 +291,33 @@ def import_video(
         from ._csv import import_telemetry_csv
 
         tel = import_telemetry_csv(telemetry, columns)
+        _check_overlap(cam.t_ns, tel, Path(path), Path(telemetry), time_offset_s)
         ds.streams.update(tel.streams)
         ds.warnings.extend(tel.warnings)
         ds.metadata.update(tel.metadata)
         ds.reference_lla = tel.reference_lla
         ds.source = f"{path} + {telemetry}"
     return use_default_topics(ds)
+
+
+def _check_overlap(
+    t_cam: np.ndarray, tel: Dataset, video: Path, telemetry: Path, offset_s: float
+) -> None:
+    """The video (after ``time_offset_s``) must overlap the telemetry's time span: frames at
+    0..60 s against telemetry at 1.4e18 ns (Unix time) share no clock, and a merged Dataset
+    would "last" decades. DatasetError saying which offset would line up the starts."""
+    try:
+        t0, t1 = tel.time_range_ns()
+    except DatasetError:
+        return
+    v0, v1 = int(t_cam[0]), int(t_cam[-1])
+    overlap = min(v1, t1) - max(v0, t0)
+    if overlap > 0:
+        return
+    need = (t0 - v0) * 1e-9 + offset_s
+    raise DatasetError(
+        f"{video} + {telemetry}: the clocks do not overlap: frames span {v0 * 1e-9:.3f} .. "
+        f"{v1 * 1e-9:.3f} s (time offset {offset_s:g} s), telemetry {t0 * 1e-9:.3f} .. "
+        f"{t1 * 1e-9:.3f} s; pass --time-offset {need:.3f} (time_offset_s) to start the video "
+        "with the telemetry, then refine the offset by calibration, or import them one at a time"
+    )
