@@ -411,6 +411,64 @@ def test_steps_at_offset_gradient_matches_finite_differences(steps):
     assert float(g) == pytest.approx(float(fd), rel=1e-6, abs=1e-9)
 
 
+@pytest.mark.parametrize("stamp", ["start", "center", "end"])
+def test_imu_stamp_conventions_partition_and_segments(ds, stamp):
+    st = build_replay_steps(ds, OFFSET_S, imu_stamp=stamp)
+    assert st.info.imu_stamp == stamp
+    np.testing.assert_allclose(st.imu_dt.sum(1), st.dt_frame, atol=1e-12)
+    s = _rel(ds.streams["imu"].t_ns, st.info.t0_ns)
+    hold = st.info.imu_max_hold_s
+    med = np.median(np.diff(s))
+    g = np.minimum(np.diff(s), hold)
+    g_prev, g_next = np.r_[min(med, hold), g], np.r_[g, min(med, hold)]
+    alpha = {"start": 0.0, "center": 0.5, "end": 1.0}[stamp]
+    i = st.imu_index[st.imu_mask]
+    np.testing.assert_allclose(st.imu_t_start[st.imu_mask], s[i] - alpha * g_prev[i], atol=1e-12)
+    np.testing.assert_allclose(
+        st.imu_t_end[st.imu_mask], s[i] + (1 - alpha) * g_next[i], atol=1e-12
+    )
+    with pytest.raises(ValueError, match="imu_stamp"):
+        build_replay_steps(ds, OFFSET_S, imu_stamp="middle")
+
+
+def test_imu_stamp_center_gyro_integration_matches_truth():
+    # Regression: the simulator stamps each averaged IMU sample at the centre of its window but
+    # the replay held it from its stamp forward (2.5 ms late at 200 Hz). The simulator now
+    # declares its convention and the replay uses it by default.
+    import json
+
+    from helpers import small_sim_config
+
+    from jvslam._quaternion_np import quat_exp_np, quat_log_np, quat_multiply_np
+    from jvslam.io import IMU_STAMP_KEY, imu_stamp_of
+    from jvslam.sim import Simulation
+    from jvslam.sim._flight import TRUTH_KEY
+
+    cfg = small_sim_config(duration_s=6.0).noise_free()
+    sim = Simulation(cfg)
+    sds = sim.dataset()
+    assert sds.metadata[IMU_STAMP_KEY] == "center" == imu_stamp_of(sds)
+    assert json.loads(sds.metadata[TRUTH_KEY])["imu_stamp"] == "center"
+
+    def max_error_deg(st):
+        t_sim = (st.info.t0_ns - round(cfg.telemetry_start_s * 1e9)) * 1e-9 + st.t
+        _, _, q_gt = sim.trajectory.state_at(t_sim)
+        q, err = q_gt[0], []
+        for k in range(1, len(st)):
+            for j in range(int(st.imu_count[k])):
+                q = quat_multiply_np(q, quat_exp_np(st.imu_gyro[k, j] * st.imu_dt[k, j]))
+            dq = quat_multiply_np(q_gt[k] * np.array([1, -1, -1, -1]), q)
+            err.append(np.degrees(np.linalg.norm(quat_log_np(dq))))
+        return max(err)
+
+    default = build_replay_steps(sds, cfg.t_offset_cam_to_imu)
+    assert default.info.imu_stamp == "center"
+    e_center = max_error_deg(default)
+    e_start = max_error_deg(build_replay_steps(sds, cfg.t_offset_cam_to_imu, imu_stamp="start"))
+    assert e_center < 1e-3  # measured 1.1e-4 deg over this 6 s flight
+    assert e_start > 20 * e_center  # measured 0.026 deg: the 2.5 ms lag
+
+
 def test_chunks_and_frames(ds, steps):
     chunks = list(iter_replay_chunks(steps, chunk=32))
     assert all(len(c.steps) == 32 for c in chunks)

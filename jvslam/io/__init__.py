@@ -24,6 +24,9 @@ from ._topics import load_topic_map as load_topic_map
 
 _LAZY = {
     "AUX_STREAMS": "_replay",
+    "IMU_STAMP_KEY": "_replay",
+    "IMU_STAMPS": "_replay",
+    "imu_stamp_of": "_replay",
     "STREAM_PRIORITY": "_replay",
     "AuxSamples": "_replay",
     "MergedOrder": "_replay",
@@ -52,6 +55,8 @@ if TYPE_CHECKING:
     from ._paced import lateness_stats as lateness_stats
     from ._paced import replay_window_ns as replay_window_ns
     from ._replay import AUX_STREAMS as AUX_STREAMS
+    from ._replay import IMU_STAMP_KEY as IMU_STAMP_KEY
+    from ._replay import IMU_STAMPS as IMU_STAMPS
     from ._replay import STREAM_PRIORITY as STREAM_PRIORITY
     from ._replay import AuxSamples as AuxSamples
     from ._replay import MergedOrder as MergedOrder
@@ -63,6 +68,7 @@ if TYPE_CHECKING:
     from ._replay import build_replay_events as build_replay_events
     from ._replay import build_replay_steps as build_replay_steps
     from ._replay import imu_dt_at_offset as imu_dt_at_offset
+    from ._replay import imu_stamp_of as imu_stamp_of
     from ._replay import iter_messages as iter_messages
     from ._replay import iter_replay_chunks as iter_replay_chunks
     from ._replay import load_frames as load_frames

@@ -48,6 +48,9 @@ __all__ = [
     "load_frames",
     "imu_dt_at_offset",
     "steps_at_offset",
+    "IMU_STAMP_KEY",
+    "IMU_STAMPS",
+    "imu_stamp_of",
 ]
 
 #: Tie-break order for samples with equal (offset-applied) timestamps: IMU first (propagate
@@ -67,6 +70,20 @@ STREAM_PRIORITY: tuple[str, ...] = (
     "gps_vel",
     "camera",
 )
+
+#: Dataset metadata key naming the IMU stamp convention of the file: what interval of time each
+#: logged IMU sample stands for relative to its stamp (see :data:`IMU_STAMPS`). Importers and the
+#: simulator that know their logger set it; :func:`build_replay_steps` uses it by default.
+IMU_STAMP_KEY = "jvslam.imu_stamp"
+
+#: IMU stamp conventions, with T_prev / T_next the intervals to the neighbouring stamps:
+#: ``"start"``: a sample holds from its stamp to the next one, ``[s_i, s_i + T_next)`` (a
+#: sample-and-hold driver that stamps when it reads); ``"center"``: ``[s_i - T_prev / 2,
+#: s_i + T_next / 2)`` (an integrating/averaging logger stamping the middle of its window, e.g.
+#: the jvslam simulator); ``"end"``: ``[s_i - T_prev, s_i)`` (a logger that stamps when an
+#: accumulation window closes).
+IMU_STAMPS: tuple[str, ...] = ("start", "center", "end")
+_IMU_STAMP_FRACTION = {"start": 0.0, "center": 0.5, "end": 1.0}
 
 #: Auxiliary streams that :func:`build_replay_steps` carries by default (those present).
 AUX_STREAMS: tuple[str, ...] = ("gps", "gps_vel", "fc_attitude", "baro", "mag", "fc_position")
@@ -255,6 +272,7 @@ class ReplayInfo:
         k_computed: True if K was computed from the data.
         aux_streams: names of the auxiliary streams carried, in order.
         imu_max_hold_s: how long one IMU sample is held at most (longer gaps are gaps).
+        imu_stamp: the IMU stamp convention used (:data:`IMU_STAMPS`).
         n_frames_total: frames in the image stream.
         n_dropped_before_imu: frames dropped because they come before the first IMU sample.
         n_dropped_after_imu: frames dropped because they come after IMU coverage ends.
@@ -272,6 +290,7 @@ class ReplayInfo:
     k_computed: bool = True
     aux_streams: tuple[str, ...] = ()
     imu_max_hold_s: float = 0.0
+    imu_stamp: str = "start"
     n_frames_total: int = 0
     n_dropped_before_imu: int = 0
     n_dropped_after_imu: int = 0
@@ -320,13 +339,14 @@ class ReplaySteps(eqx.Module):
     A PyTree: ``jax.tree.map(jnp.asarray, steps)`` converts it and ``jax.lax.scan(f, carry,
     steps)`` scans over frames. Times are seconds since ``info.t0_ns`` on the telemetry clock.
 
-    IMU integration model: IMU sample i (stamp ``s_i``) is held constant on
-    ``[s_i, min(s_{i+1}, s_i + imu_max_hold_s))``. Step k covers ``[t[k-1], t[k])`` and carries
-    every sample whose hold segment overlaps it, with ``imu_dt`` the overlap length: the sample
-    straddling ``t[k-1]`` comes first with a partial dt (a *continuation*,
-    ``imu_t_start < t[k-1]``), the one straddling ``t[k]`` last with its dt cut at the frame
-    time, so ``sum(imu_dt[k]) == dt_frame[k]`` unless the step has an IMU gap. Step 0 is the
-    initialisation step: ``dt_frame = 0``, no IMU samples.
+    IMU integration model: IMU sample i is held constant on its segment ``[a_i, b_i)``, the
+    interval it stands for under ``info.imu_stamp`` (:data:`IMU_STAMPS`; for ``"start"``
+    ``[s_i, min(s_{i+1}, s_i + imu_max_hold_s))`` with ``s_i`` its stamp). Step k covers
+    ``[t[k-1], t[k])`` and carries every sample whose hold segment overlaps it, with ``imu_dt``
+    the overlap length: the sample straddling ``t[k-1]`` comes first with a partial dt (a
+    *continuation*, ``imu_t_start < t[k-1]``), the one straddling ``t[k]`` last with its dt cut
+    at the frame time, so ``sum(imu_dt[k]) == dt_frame[k]`` unless the step has an IMU gap.
+    Step 0 is the initialisation step: ``dt_frame = 0``, no IMU samples.
 
     Attributes:
         frame_index: (S,) int32 index into ``dataset.images[info.camera]``.
@@ -338,8 +358,9 @@ class ReplaySteps(eqx.Module):
         imu_gyro: (S, K, 3) rad/s, body FRD; 0 in padded slots.
         imu_dt: (S, K) seconds each slot is integrated over; 0 in padded slots.
         imu_mask: (S, K) bool, True for real slots (a prefix of each row).
-        imu_t_start: (S, K) the sample's stamp ``s_i``; ``imu_t_end``: (S, K) end of its hold
-            segment. With these, :func:`imu_dt_at_offset` recomputes ``imu_dt`` for a traced
+        imu_t_start: (S, K) start ``a_i`` of the sample's hold segment (its stamp for
+            ``imu_stamp="start"``); ``imu_t_end``: (S, K) its end ``b_i``. With these,
+            :func:`imu_dt_at_offset` / :func:`steps_at_offset` recompute ``imu_dt`` for a traced
             offset (differentiable time offset).
         imu_index: (S, K) int32 index into ``dataset.streams["imu"]``; -1 in padded slots.
         imu_count: (S,) int32 real slots per step.
@@ -489,6 +510,21 @@ def steps_at_offset(steps: ReplaySteps, t_offset_cam_to_imu: Any) -> ReplaySteps
     return eqx.tree_at(lambda z: (z.t, z.imu_dt, z.aux), steps, (t_k, imu_dt, aux))
 
 
+def imu_stamp_of(dataset: Dataset) -> str:
+    """The IMU stamp convention a dataset declares (``metadata[IMU_STAMP_KEY]``), else
+    ``"start"``. DatasetError (naming the file) for a value not in :data:`IMU_STAMPS`."""
+    v = dataset.metadata.get(IMU_STAMP_KEY)
+    if v is None:
+        return "start"
+    v = str(v).strip()
+    if v not in _IMU_STAMP_FRACTION:
+        raise DatasetError(
+            f"{dataset.source or 'dataset'}: metadata {IMU_STAMP_KEY!r} = {v!r} is not one of "
+            f"{IMU_STAMPS}"
+        )
+    return v
+
+
 def _rel_s(t_ns: np.ndarray, t0_ns: int) -> np.ndarray:
     return (np.asarray(t_ns, np.int64) - np.int64(t0_ns)).astype(np.float64) * 1e-9
 
@@ -529,6 +565,7 @@ def build_replay_steps(
     t0_ns: int | None = None,
     imu_max_hold_s: float | None = None,
     window_ns: tuple[int | None, int | None] | None = None,
+    imu_stamp: str | None = None,
 ) -> ReplaySteps:
     """Fixed-shape per-frame steps for jit-compiled filters (see :class:`ReplaySteps`).
 
@@ -545,6 +582,11 @@ def build_replay_steps(
             interval. Longer gaps leave part of a frame interval uncovered (``imu_gap``).
         window_ns: optional (start, stop) on the telemetry clock: keep frames in
             ``start <= t < stop``.
+        imu_stamp: what interval an IMU stamp stands for, ``"start"``, ``"center"`` or
+            ``"end"`` (:data:`IMU_STAMPS`); None: the file's own convention
+            (:func:`imu_stamp_of`, e.g. ``"center"`` for jvslam-simulated flights), else
+            ``"start"``. A wrong convention shifts the IMU by half a sample interval (2.5 ms at
+            200 Hz) against the frames: a systematic bias of any time-offset estimate.
 
     Frames before the first IMU stamp or after the end of IMU coverage are dropped; the counts
     are in ``info`` and a ``UserWarning`` is issued.
@@ -571,8 +613,18 @@ def build_replay_steps(
     if med <= 0:
         med = 0.005
     hold = 4.0 * med if imu_max_hold_s is None else float(imu_max_hold_s)
-    s_next = np.append(s[1:], s[-1] + min(med, hold))
-    end = np.minimum(s_next, s + hold)
+    stamp = imu_stamp_of(dataset) if imu_stamp is None else imu_stamp
+    if stamp not in _IMU_STAMP_FRACTION:
+        raise ValueError(f"imu_stamp must be one of {IMU_STAMPS}, got {stamp!r}")
+    # Hold segment [a_i, b_i) of sample i: a fraction alpha of the (hold-limited) interval to
+    # the previous stamp before it and the rest of the interval to the next stamp after it.
+    alpha = _IMU_STAMP_FRACTION[stamp]
+    edge = min(med, hold)
+    gaps = np.minimum(np.diff(s), hold)
+    g_prev = np.concatenate([[edge], gaps])
+    g_next = np.concatenate([gaps, [edge]])
+    start = s - alpha * g_prev
+    end = s + (1.0 - alpha) * g_next
 
     # Frames on the telemetry clock; keep those inside IMU coverage [s_0, end_last].
     t_cam_all = _rel_s(cam.t_ns, t0)
@@ -584,7 +636,7 @@ def build_replay_steps(
             keep &= t_all >= (int(w0) - t0) * 1e-9
         if w1 is not None:
             keep &= t_all < (int(w1) - t0) * 1e-9
-    before = keep & (t_all < s[0])
+    before = keep & (t_all < start[0])
     after = keep & (t_all > end[-1])
     keep &= ~before & ~after
     n_before, n_after = int(before.sum()), int(after.sum())
@@ -603,10 +655,10 @@ def build_replay_steps(
     t_prev = np.concatenate([t_k[:1], t_k[:-1]])
 
     # IMU slots: samples whose hold segment [s_i, end_i) overlaps [t_prev, t_k).
-    lo = np.searchsorted(s, t_prev, side="right") - 1
+    lo = np.searchsorted(start, t_prev, side="right") - 1
     lo = np.maximum(lo, 0)
     lo = np.where(end[lo] <= t_prev, lo + 1, lo)
-    hi = np.searchsorted(s, t_k, side="left")
+    hi = np.searchsorted(start, t_k, side="left")
     zero_len = t_k <= t_prev
     cnt = np.where(zero_len, 0, np.maximum(hi - lo, 0))
     k_needed = int(cnt.max()) if n else 0
@@ -627,7 +679,7 @@ def build_replay_steps(
     idx = lo[:, None] + j[None, :]
     mask = j[None, :] < cnt[:, None]
     idx_c = np.clip(idx, 0, m - 1)
-    st = np.where(mask, s[idx_c], 0.0)
+    st = np.where(mask, start[idx_c], 0.0)
     en = np.where(mask, end[idx_c], 0.0)
     dt = np.where(mask, np.minimum(en, t_k[:, None]) - np.maximum(st, t_prev[:, None]), 0.0)
     dt = np.maximum(dt, 0.0)
@@ -664,7 +716,7 @@ def build_replay_steps(
             index=np.where(valid, src_idx, -1).astype(np.int32),
             count=count,
         )
-    n_imu_before = int(np.searchsorted(s, t_k[0], side="left"))
+    n_imu_before = int(np.searchsorted(start, t_k[0], side="left"))
     info = ReplayInfo(
         t0_ns=t0,
         t_offset_cam_to_imu=off,
@@ -673,6 +725,7 @@ def build_replay_steps(
         k_computed=k_computed,
         aux_streams=tuple(aux),
         imu_max_hold_s=hold,
+        imu_stamp=stamp,
         n_frames_total=len(cam),
         n_dropped_before_imu=n_before,
         n_dropped_after_imu=n_after,

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..io._dataset import CameraInfo, Dataset, ImageStream, Stream
+from ..io._replay import IMU_STAMP_KEY
 from ._config import SimConfig
 from ._scene import Scene, camera_rays, make_scene, prepare_renderer, render_exposure
 from ._sensors import (
@@ -61,6 +62,10 @@ log = logging.getLogger(__name__)
 TRUTH_KEY = "jvslam.sim.truth"
 _PREFETCH = 4  # frames rendered ahead of a sequential reader
 CONFIG_KEY = "jvslam.sim.config"
+IMU_STAMP = "center"
+"""The simulator's IMU stamp convention (``jvslam.io.IMU_STAMPS``): each logged sample is the mean
+of the 1 kHz samples of its log interval, stamped at the interval's centre. Recorded in the truth
+metadata (``"imu_stamp"``) and as ``metadata[jvslam.io.IMU_STAMP_KEY]``, which the replay reads."""
 
 
 @jax.jit
@@ -389,6 +394,7 @@ class Simulation:
                     "imu_log_rate_hz": cfg.imu_log_rate_hz,
                     "log": "mean of the 1 kHz samples of each log interval, stamped at its centre",
                 },
+                "imu_stamp": IMU_STAMP,
                 "mag_hard_iron_t": hard.tolist(),
                 "mag_field_ned_t": list(cfg.mag_field_ned_t),
                 "baro_qnh_pa": cfg.baro_qnh_pa,
@@ -405,7 +411,11 @@ class Simulation:
             streams=streams,
             images=images,
             camera_info=camera_info,
-            metadata={TRUTH_KEY: json.dumps(truth), CONFIG_KEY: cfg.to_json()},
+            metadata={
+                TRUTH_KEY: json.dumps(truth),
+                CONFIG_KEY: cfg.to_json(),
+                IMU_STAMP_KEY: IMU_STAMP,
+            },
             reference_lla=ref,
             source="simulator",
         )
