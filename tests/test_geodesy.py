@@ -263,3 +263,40 @@ def test_vmap_jit_float32():
     np.testing.assert_allclose(np.asarray(back), lla, atol=1e-6)
     assert p32.dtype == lla_back32.dtype == ned32.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(p32), np.asarray(batch[0]), rtol=1e-6)
+
+
+def test_pressure_altitude_sim_filter_round_trip_exact():
+    # Regression: the simulator's barometer had its own ISA formula (R = 8.314462618, vs the
+    # 8.31432 of jvslam.models), 3 mm off at 187 m and 5 cm at 3 km. One formula now: a
+    # simulated pressure converts back to the true MSL height to rounding.
+    import dataclasses
+
+    from helpers import small_sim_config
+
+    from jvslam.filters import prepare_ins_measurements
+    from jvslam.io import build_replay_steps
+    from jvslam.sim import Simulation
+    from jvslam.sim._sensors import baro_samples
+
+    cfg = small_sim_config(duration_s=3.0).noise_free()
+    h = np.linspace(-300.0, 4000.0, 200)
+    t = np.arange(h.shape[0]) * 0.02
+    p, _, w = baro_samples(cfg, np.random.default_rng(0), t, h)
+    assert np.all(w == 0.0)
+    back = np.asarray(M.pressure_to_altitude(jnp.asarray(p), cfg.baro_qnh_pa))
+    np.testing.assert_allclose(back, h, rtol=0, atol=1e-9)
+
+    # End to end: simulated flight -> replay -> the INS baro measurement (standard pressure
+    # altitude, p0 = 101325 Pa, so fly in a standard atmosphere) == true MSL height.
+    cfg = dataclasses.replace(cfg, baro_qnh_pa=101325.0)
+    sim = Simulation(cfg)
+    ds = sim.dataset()
+    steps = build_replay_steps(ds, cfg.t_offset_cam_to_imu, streams=("baro",))
+    meas = prepare_ins_measurements(steps, ds.reference_lla)
+    ok = np.asarray(meas.baro_valid)
+    assert ok.sum() > 10
+    t_b = ds.streams["baro"].t_ns[np.asarray(steps.aux["baro"].index)[ok]] * 1e-9
+    p_ned, _, _ = sim.trajectory.state_at(t_b - cfg.telemetry_start_s)
+    lla = jax.vmap(M.ned_to_geodetic, (0, None))(jnp.asarray(p_ned), jnp.asarray(ds.reference_lla))
+    h_msl = np.asarray(lla)[:, 2] - cfg.geoid_sep_m
+    np.testing.assert_allclose(np.asarray(meas.baro_alt)[ok], h_msl, rtol=0, atol=1e-6)

@@ -33,6 +33,7 @@ __all__ = [
     "WGS84_GM",
     "WGS84_OMEGA",
     "STANDARD_GRAVITY",
+    "ISA_LAPSE_K_PER_M",
     "geodetic_to_ecef",
     "ecef_to_geodetic",
     "R_ned_from_ecef",
@@ -64,6 +65,7 @@ _WGS84_M = 0.00344978650684  # omega^2 a^2 b / GM
 
 # ISA troposphere (ICAO Doc 7488, valid below 11 km)
 _ISA_LAPSE = 0.0065  # K/m
+ISA_LAPSE_K_PER_M = _ISA_LAPSE  #: ISA temperature lapse rate (K/m), troposphere
 _ISA_R = 8.31432  # J/(mol K), the value the ISA / US Standard Atmosphere 1976 tables use
 _ISA_M = 0.0289644  # kg/mol
 _ISA_EXP = _ISA_R * _ISA_LAPSE / (STANDARD_GRAVITY * _ISA_M)  # 0.190263...
@@ -187,6 +189,9 @@ def pressure_to_altitude(
     atmosphere). ``p0`` (Pa) and ``T0`` (K) are the pressure and temperature at h = 0: the
     defaults give standard pressure altitude; use the QNH or the take-off pressure for height
     above sea level or above take-off. Pressures <= 0 are clamped (finite result).
+
+    The only ISA formula in jvslam: the simulator's barometer (``jvslam.sim``) uses
+    :func:`altitude_to_pressure`, so a simulated pressure converts back to its height exactly.
     """
     p = jnp.asarray(p_pa)
     ratio = jnp.maximum(p / p0, 1e-6)

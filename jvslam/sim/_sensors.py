@@ -26,7 +26,6 @@ import numpy as np
 
 from ._config import SimConfig
 from ._trajectory import (
-    GRAVITY,
     Trajectory,
     quat_exp_np,
     quat_multiply_np,
@@ -104,19 +103,27 @@ def mag_samples(traj: Trajectory, cfg: SimConfig, rng: np.random.Generator, t: n
     return field, hard
 
 
-# ISA troposphere (ICAO Doc 7488)
-_L = 0.0065
-_T0 = 288.15
-_EXP = 8.31446261815324 * _L / (GRAVITY * 0.0289644)
-
-
 def isa_pressure(h_msl: np.ndarray, p0: np.ndarray | float) -> np.ndarray:
-    """ISA static pressure (Pa) at MSL height h (m) for sea-level pressure p0 (Pa)."""
-    return p0 * np.maximum(1.0 - _L * np.asarray(h_msl) / _T0, 1e-6) ** (1.0 / _EXP)
+    """ISA static pressure (Pa) at MSL height h (m) for sea-level pressure p0 (Pa).
+
+    The one implementation the filters invert too (:func:`jvslam.models.altitude_to_pressure`,
+    float64), so ``pressure_to_altitude(p, p0)`` recovers h exactly."""
+    import jax
+    import jax.numpy as jnp
+
+    from ..models._geodesy import altitude_to_pressure
+
+    with jax.enable_x64(True):
+        p = altitude_to_pressure(
+            jnp.asarray(h_msl, jnp.float64), jnp.asarray(p0, jnp.float64), 288.15
+        )
+        return np.asarray(p, np.float64)
 
 
 def baro_samples(cfg: SimConfig, rng: np.random.Generator, t: np.ndarray, h_msl: np.ndarray):
     """(pressure (K,) Pa, temperature (K,) K, weather offset (K,) Pa) at times t (s)."""
+    from ..models._geodesy import ISA_LAPSE_K_PER_M
+
     dt = float(t[1] - t[0]) if t.shape[0] > 1 else 1.0
     if cfg.baro_weather_sigma_pa > 0:
         w = gauss_markov(rng, t.shape[0], dt, cfg.baro_weather_tau_s, cfg.baro_weather_sigma_pa)[
@@ -128,7 +135,7 @@ def baro_samples(cfg: SimConfig, rng: np.random.Generator, t: np.ndarray, h_msl:
     p = p + rng.standard_normal(t.shape[0]) * cfg.baro_noise_pa
     temp = (
         cfg.baro_temperature_k
-        - _L * (h_msl - cfg.ref_h_msl_m)
+        - ISA_LAPSE_K_PER_M * (h_msl - cfg.ref_h_msl_m)
         + 0.05 * rng.standard_normal(t.shape[0])
     )
     return p, temp, w
