@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -65,9 +64,11 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def cache_dir() -> Path:
-    """Where the default flight is cached."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "jvslam"
+    """Where the default flight is cached: the jvslam cache folder ($JVSLAM_CACHE_DIR, else
+    $XDG_CACHE_HOME/jvslam, else ~/.cache/jvslam; see ``jvslam cache``)."""
+    from jvslam._cache import cache_dir as _dir
+
+    return _dir()
 
 
 def _default_flight(
@@ -129,11 +130,15 @@ def _run_ins(ds, steps, quiet: bool) -> tuple[dict, dict]:
     if ds.reference_lla is None:
         raise CliError(f"{ds.source}: no reference position (reference_lla) for the NED frame")
     meas = prepare_ins_measurements(steps, ds.reference_lla)
+    if not quiet:
+        info(f"INS EKF over {len(steps)} steps (compiles on first use, then cached)...")
     t = time.perf_counter()
     out = run_ins(steps, meas)
+    jax_block(out)
     t_first = time.perf_counter() - t
     t = time.perf_counter()
     out = run_ins(steps, meas)
+    jax_block(out)
     t_run = time.perf_counter() - t
     from jvslam.eval import Trajectory, ape_rotation, ate
 
@@ -151,7 +156,8 @@ def _run_ins(ds, steps, quiet: bool) -> tuple[dict, dict]:
     gps = Trajectory(t_s[gps_ok], np.asarray(meas.gps_ned)[gps_ok], gt_i.q[gps_ok], "GPS")
     gps_ate = ate(gps, gt_i.subset(gps_ok)).stats["rmse"]
     fc = Trajectory(t_s[att_ok], p_gt[att_ok], np.asarray(meas.q_attitude)[att_ok], "FC")
-    fc_att = ape_rotation(fc, gt_i.subset(att_ok)).stats["rmse"]
+    fc_ape = ape_rotation(fc, gt_i.subset(att_ok))
+    fc_att = fc_ape.stats["rmse"]
     if np.all(np.isfinite(np.asarray(out.mean))):
         est = Trajectory(t_s, out.mean[:, 0:3], out.mean[:, 3:7], "INS EKF")
         ang = ape_rotation(est, gt_i).values
@@ -185,8 +191,17 @@ def _run_ins(ds, steps, quiet: bool) -> tuple[dict, dict]:
         "gps_ok": gps_ok,
         "sd": sd,
         "att_err": ang,
+        "att_err_fc": np.asarray(fc_ape.values),
+        "att_ok": att_ok,
     }
     return res, tracks
+
+
+def jax_block(tree) -> None:  # noqa: ANN001
+    """Wait for every array of ``tree`` (JAX dispatches asynchronously)."""
+    import jax
+
+    jax.block_until_ready(tree)
 
 
 def _true_flow_at(sim, i: int, uv0):
@@ -220,7 +235,8 @@ def _run_flow(ds, cfg, n_pairs: int, quiet: bool):
     import cv2
     import numpy as np
 
-    from jvslam.flow import FlowConfig, hierarchical_flow
+    from jvslam.cli._flow_cmd import compiled_flow
+    from jvslam.flow import FlowConfig
     from jvslam.sim import Simulation
 
     cam = ds.images["camera"]
@@ -236,21 +252,19 @@ def _run_flow(ds, cfg, n_pairs: int, quiet: bool):
     start = int(cand[0]) if cand.size else max(0, n - 1 - n_pairs)
     idx = list(range(start, min(n - 1, start + n_pairs)))
     fc = FlowConfig()
+    flow_fn = compiled_flow(fc, (cam.height, cam.width), quiet=quiet)
     rows = []
     last = None
-    compile_s = None
+    first = True
     for i in progress(idx, total=len(idx), desc="flow", disable=quiet):
         img0, img1 = cam[i], cam[i + 1]
+        if first:  # the first call also allocates; time the second
+            flow_fn(img0, img1).flow.block_until_ready()
+            first = False
         t = time.perf_counter()
-        res = hierarchical_flow(img0, img1, fc)
+        res = flow_fn(img0, img1)
         res.flow.block_until_ready()
         dt = time.perf_counter() - t
-        if compile_s is None:
-            compile_s = dt
-            t = time.perf_counter()
-            res = hierarchical_flow(img0, img1, fc)
-            res.flow.block_until_ready()
-            dt = time.perf_counter() - t
         c = np.asarray(res.centers)
         g, valid = _true_flow_at(sim, i, c)
         ok = valid & np.asarray(res.determinable)
@@ -267,7 +281,8 @@ def _run_flow(ds, cfg, n_pairs: int, quiet: bool):
         rows.append(
             {
                 "frame": i,
-                "windows": int(ok.sum()),
+                "windows": int(ok.sum()),  # windows with ground truth (not sky) and determinable
+                "windows_lk": int(lk_ok.sum()),
                 "epe_mean": float(epe.mean()),
                 "epe_gt1_frac": float(np.mean(epe > 1.0)),
                 "ms": dt * 1e3,
@@ -275,12 +290,15 @@ def _run_flow(ds, cfg, n_pairs: int, quiet: bool):
                 "lk_ms": dt_lk * 1e3,
             }
         )
-        last = (img0, res, i)
+        last = (img0, res, i, g, ok)
     sim.close()
     agg = {
         "pairs": len(rows),
         "windows_per_pair": int(np.asarray(last[1].centers).shape[0]),
-        "compile_s": compile_s,
+        "windows_with_gt": int(sum(r["windows"] for r in rows)),
+        "windows_with_gt_per_pair": [r["windows"] for r in rows],
+        "compile_s": flow_fn.seconds,
+        "compile_source": flow_fn.source,
         "epe_mean_px": float(np.mean([r["epe_mean"] for r in rows])),
         "epe_gt1_frac": float(np.mean([r["epe_gt1_frac"] for r in rows])),
         "ms_per_pair_median": float(np.median([r["ms"] for r in rows])),
@@ -291,77 +309,148 @@ def _run_flow(ds, cfg, n_pairs: int, quiet: bool):
     return agg, last
 
 
+# Colours that stand out against green / brown terrain and against each other.
+_INS, _GPS, _FC, _GT = "#1f4fd8", "#ff7f0e", "#d62728", "black"
+_AXES = ("#d62728", "#2ca02c", "#1f4fd8")  # N, E, D
+_ARROW, _FAILED = "#ff00ff", "#00ffff"  # magenta arrows, cyan crosses
+
+
 def _plots(out: Path, tracks: dict, flow_last) -> list[str]:
+    """ins.png (trajectory, INS vs GPS position error, INS error with 3-sigma bands, INS vs
+    flight-controller attitude error) and flow.png (arrows over the frame, error against
+    the exact ground truth per window)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.patches import Patch
 
     written = []
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    ax = axes[0]
+    t = tracks["t"]
     ok = tracks["gps_ok"]
-    ax.plot(tracks["p_gt"][:, 1], tracks["p_gt"][:, 0], "k-", lw=2, label="ground truth")
-    ax.plot(
-        tracks["p_gps"][ok, 1], tracks["p_gps"][ok, 0], ".", ms=2, color="tab:orange", label="GPS"
-    )
-    ax.plot(
-        tracks["p_ins"][:, 1], tracks["p_ins"][:, 0], "-", lw=1, color="tab:blue", label="INS EKF"
-    )
+    fig, axes = plt.subplots(2, 2, figsize=(13, 9))
+    ax = axes[0, 0]
+    ax.plot(tracks["p_gt"][:, 1], tracks["p_gt"][:, 0], "-", color=_GT, lw=2, label="ground truth")
+    ax.plot(tracks["p_gps"][ok, 1], tracks["p_gps"][ok, 0], ".", ms=2, color=_GPS, label="GPS")
+    ax.plot(tracks["p_ins"][:, 1], tracks["p_ins"][:, 0], "-", lw=1, color=_INS, label="INS EKF")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="best", fontsize=8)
     ax.set_title("trajectory (NED, top view)")
-    ax = axes[1]
-    err = tracks["p_ins"] - tracks["p_gt"]
-    for k, (name, col) in enumerate(zip("NED", ("tab:red", "tab:green", "tab:blue"), strict=True)):
-        ax.plot(tracks["t"], err[:, k], color=col, lw=1, label=f"{name} error")
-        ax.fill_between(
-            tracks["t"], -3 * tracks["sd"][:, k], 3 * tracks["sd"][:, k], color=col, alpha=0.12
-        )
+
+    ax = axes[0, 1]
+    e_ins = np.linalg.norm(tracks["p_ins"] - tracks["p_gt"], axis=1)
+    e_gps = np.linalg.norm(tracks["p_gps"][ok] - tracks["p_gt"][ok], axis=1)
+    ax.plot(t[ok], e_gps, ".", ms=2, color=_GPS, label="GPS alone")
+    ax.plot(t, e_ins, "-", lw=1.2, color=_INS, label="INS EKF (GPS + IMU + attitude + baro)")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("m")
-    ax.set_title("INS position error and 3-sigma bounds")
+    ax.set_title("3-D position error against ground truth")
     ax.legend(fontsize=8)
-    ax = axes[2]
-    ax.plot(tracks["t"], tracks["att_err"], lw=1)
+
+    ax = axes[1, 0]
+    err = tracks["p_ins"] - tracks["p_gt"]
+    handles = []
+    for k, (name, col) in enumerate(zip("NED", _AXES, strict=True)):
+        (h,) = ax.plot(t, err[:, k], color=col, lw=1, label=f"{name} error")
+        ax.fill_between(t, -3 * tracks["sd"][:, k], 3 * tracks["sd"][:, k], color=col, alpha=0.12)
+        handles.append(h)
+    handles.append(
+        Patch(color="grey", alpha=0.3, label="shaded: the filter's +-3 sigma (axis colour)")
+    )
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("m")
+    ax.set_title("INS position error per axis and its 3-sigma bounds")
+    ax.legend(handles=handles, fontsize=8)
+
+    ax = axes[1, 1]
+    att_ok = tracks["att_ok"]
+    ax.plot(
+        t[att_ok], tracks["att_err_fc"], "-", lw=0.8, color=_FC, label="flight controller's EKF"
+    )
+    ax.plot(t, tracks["att_err"], "-", lw=1.2, color=_INS, label="INS EKF")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("deg")
-    ax.set_title("INS attitude error")
+    ax.set_title("attitude error against ground truth")
+    ax.legend(fontsize=8)
     fig.tight_layout()
     p = out / "ins.png"
-    fig.savefig(p, dpi=110)
+    fig.savefig(p, dpi=100)
     plt.close(fig)
     written.append(str(p))
     if flow_last is not None:
-        img0, res, i = flow_last
         try:
-            from jvslam.viz import plot_flow_field
-
-            p = out / "flow.png"
-            plot_flow_field(
-                p,
-                img0,
-                np.asarray(res.centers),
-                np.asarray(res.flow),
-                quality=np.asarray(res.quality),
-                failed=np.asarray(res.failed),
-                title=f"frame {i} -> {i + 1}",
-            )
-            written.append(str(p))
+            written.append(str(_flow_plot(out / "flow.png", *flow_last)))
         except Exception as e:  # noqa: BLE001 - a plot must never fail the run
             info(f"flow plot skipped: {type(e).__name__}: {e}")
     return written
 
 
+def _flow_plot(path: Path, img0, res, i: int, g, has_gt, scale: float = 3.0) -> Path:  # noqa: ANN001
+    """Arrows (``scale`` x flow) over frame ``i`` and the end-point error per window."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.lines import Line2D
+
+    c = np.asarray(res.centers)
+    f = np.asarray(res.flow)
+    bad = np.asarray(res.failed, bool)
+    epe = np.linalg.norm(f - g, axis=1)
+    fig, axes = plt.subplots(1, 2, figsize=(15, 5.8))
+    ax = axes[0]
+    ax.imshow(img0)
+    good = ~bad
+    ax.quiver(
+        c[good, 0], c[good, 1], scale * f[good, 0], scale * f[good, 1],
+        angles="xy", scale_units="xy", scale=1, color=_ARROW, width=0.0025,
+        edgecolor="black", linewidth=0.3,
+    )  # fmt: skip
+    ax.plot(c[bad, 0], c[bad, 1], "x", color=_FAILED, ms=5, mew=1.2)
+    ax.legend(
+        handles=[
+            Line2D([], [], color=_ARROW, lw=2, label=f"flow, arrows {scale:g}x the displacement"),
+            Line2D(
+                [], [], color=_FAILED, marker="x", ls="", label="failed window (FlowResult.failed)"
+            ),
+        ],
+        loc="lower left",
+        fontsize=8,
+    )
+    ax.set_title(f"jvslam flow, frame {i} -> {i + 1} ({len(c)} windows)")
+    ax.set_axis_off()
+    ax = axes[1]
+    ax.imshow(np.asarray(img0) // 2 + 64)
+    sc = ax.scatter(
+        c[has_gt, 0], c[has_gt, 1], c=np.clip(epe[has_gt], 0, 2.0), cmap="magma", s=18,
+        marker="s", vmin=0.0, vmax=2.0,
+    )  # fmt: skip
+    ax.plot(c[~has_gt, 0], c[~has_gt, 1], ".", color="white", ms=2)
+    fig.colorbar(sc, ax=ax, fraction=0.035, pad=0.02, label="end-point error (px, clipped at 2)")
+    ax.set_title(
+        f"end-point error against the exact ground truth: mean {epe[has_gt].mean():.2f} px\n"
+        f"over the {int(has_gt.sum())} windows with ground truth (white dots: none, e.g. sky)",
+        fontsize=10,
+    )
+    ax.set_axis_off()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from jvslam._cache import enable_compilation_cache, report_compiles
     from jvslam.io import build_replay_steps, read_mcap, summarize
 
     t_all = time.perf_counter()
+    if args.flow_pairs < 1:
+        raise CliError(f"--flow-pairs must be >= 1, got {args.flow_pairs}")
+    if args.out.exists() and not args.out.is_dir():
+        raise CliError(f"--out {args.out} exists and is not a folder")
     if args.flight is not None:
         if not args.flight.exists():
             raise CliError(f"{args.flight}: no such file")
@@ -370,19 +459,30 @@ def run(args: argparse.Namespace) -> int:
         if args.duration < 5.0:
             raise CliError("--duration must be at least 5 s")
         path, sim_s = _default_flight(args.duration, args.seed, args.regenerate, args.quiet)
+    enable_compilation_cache()
     ds = read_mcap(path)
     cfg = _sim_config_from(ds)
     summ = summarize(ds)
     steps = build_replay_steps(ds)  # offset 0: the true camera offset is for calibration to find
     info(f"flight {path}: {len(steps)} replay steps, K = {steps.imu_accel.shape[1]} IMU slots")
-    ins, tracks = _run_ins(ds, steps, args.quiet)
-    flow, flow_last = _run_flow(ds, cfg, max(1, args.flow_pairs), args.quiet)
+    # every XLA compilation of >= 0.5 s is printed as it finishes (with its source: compiled
+    # or loaded from the cache); the rest are counted in the summary
+    with report_compiles(lambda m: None if args.quiet else info("  " + m)) as compiles:
+        ins, tracks = _run_ins(ds, steps, args.quiet)
+        flow, flow_last = _run_flow(ds, cfg, args.flow_pairs, args.quiet)
+    if not args.quiet:
+        info(
+            f"  {compiles['n']} XLA compilations ({compiles['n_cached']} from the cache) took "
+            f"{compiles['seconds']:.1f} s; {compiles['n_small']} under 0.5 s not listed"
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     plots = [] if args.no_plots else _plots(args.out, tracks, flow_last)
     summary = {
         "flight": str(path),
         "simulate_s": sim_s,
         "camera": summ.get("cameras", {}).get("camera", {}),
+        "topics": summ,  # what `jvslam info` reports: every stream, its topic, count and rate
+        "compilations": dict(compiles),
         "ins": ins,
         "flow": flow,
         "plots": plots,
@@ -415,10 +515,14 @@ def run(args: argparse.Namespace) -> int:
         f"{ins['attitude_rmse_deg']['ins']:.2f} deg "
         f"(flight controller {ins['attitude_rmse_deg']['flight_controller']:.2f} deg)"
     )
+    per = flow["windows_with_gt_per_pair"]
     pr(
         f"  optical flow on {flow['pairs']} pairs x {flow['windows_per_pair']} windows: mean EPE "
-        f"{flow['epe_mean_px']:.3f} px in {flow['ms_per_pair_median']:.1f} ms/pair "
-        f"(OpenCV LK {flow['lk_epe_mean_px']:.3f} px in {flow['lk_ms_per_pair_median']:.1f} ms)"
+        f"{flow['epe_mean_px']:.3f} px over the {flow['windows_with_gt']} windows with ground "
+        f"truth ({min(per)}-{max(per)} per pair; sky has none) in "
+        f"{flow['ms_per_pair_median']:.1f} ms/pair "
+        f"(OpenCV LK on the same windows {flow['lk_epe_mean_px']:.3f} px in "
+        f"{flow['lk_ms_per_pair_median']:.1f} ms)"
     )
     pr(f"  outputs: {args.out}/summary.json" + "".join(f", {p}" for p in plots))
     _ = np
