@@ -326,6 +326,15 @@ def test_roundtrip_every_field_type(shared_data, d14, tmp_path):
         "Fix3D",
     ]
     assert meta["GPSPositionSensor"]["fields"]["Latitude"]["units"] == "degrees x 10^-7"
+    # generic streams (arrays, enums, instances) come back from the MCAP unchanged
+    from jvslam.io import read_mcap, write_mcap
+
+    back = read_mcap(write_mcap(ds, tmp_path / "rt.mcap"))
+    assert back.warnings == []
+    for name, st in ds.streams.items():
+        np.testing.assert_array_equal(back.streams[name].t_ns, st.t_ns)
+        for k, v in st.fields.items():
+            np.testing.assert_array_equal(back.streams[name][k], v, err_msg=f"{name}.{k}")
 
 
 def test_roundtrip_2012_framing(shared_data, d12, tmp_path):
