@@ -665,16 +665,19 @@ def test_video_telemetry_clocks_must_overlap_and_png_is_not_a_video(shared_data,
     _write_video(v, 10, 30.0, "mp4v")
     csvp = tmp_path / "tel.csv"
     _fc_csv(csvp, seconds=1.0)  # stamps from 1.234567 s (µs since boot)
-    with pytest.raises(DatasetError, match=r"clocks do not overlap.*--time-offset 1\.235") as e:
-        import_video(v, csvp, time_offset_s=-5.0)
-    off = float(re.search(r"--time-offset (-?[\d.]+)", str(e.value)).group(1))
+    near = import_video(v, csvp, time_offset_s=-5.0)  # apart by seconds: a warning
+    w = [x for x in near.warnings if "clocks do not overlap" in x]
+    assert w and "--time-offset 1.235" in w[0]
+    off = float(re.search(r"--time-offset (-?[\d.]+)", w[0]).group(1))
     ds = import_video(v, csvp, time_offset_s=off)  # the suggested offset lines up the starts
     t0 = min(s.t_ns[0] for s in ds.streams.values())
     assert abs(ds.images["camera"].t_ns[0] - t0) < 1_000_000
     # Unix-time telemetry against a video starting at 0: refused, not a 44-year flight
     with pytest.raises(DatasetError, match="do not overlap"):
         csv2 = tmp_path / "unix.csv"
-        csv2.write_text(csvp.read_text().replace("\n1", "\n170000000"))  # ~1.7e9 s
+        head, *rows = csvp.read_text().splitlines()
+        shift = [f"{int(r.split(',', 1)[0]) + 1_700_000_000_000_000},{r.split(',', 1)[1]}" for r in rows]
+        csv2.write_text("\n".join([head, *shift]) + "\n")  # µs of Unix time, ~1.7e9 s
         import_video(v, csv2)
     png = shared_data / "euroc-v101-micro/mav0/cam0/data/1403715273262142976.png"
     with pytest.raises(DatasetError, match=r"1403715273262142976\.png: this is a PNG image, not a video"):

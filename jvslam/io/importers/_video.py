@@ -303,9 +303,10 @@ def import_video(
 def _check_overlap(
     t_cam: np.ndarray, tel: Dataset, video: Path, telemetry: Path, offset_s: float
 ) -> None:
-    """The video (after ``time_offset_s``) must overlap the telemetry's time span: frames at
+    """The video (after ``time_offset_s``) should overlap the telemetry's time span: frames at
     0..60 s against telemetry at 1.4e18 ns (Unix time) share no clock, and a merged Dataset
-    would "last" decades. DatasetError saying which offset would line up the starts."""
+    would "last" decades. Saying which offset would line up the starts: a warning (in the
+    telemetry's warnings) when they are apart by up to an hour, DatasetError beyond."""
     try:
         t0, t1 = tel.time_range_ns()
     except DatasetError:
@@ -315,9 +316,16 @@ def _check_overlap(
     if overlap > 0:
         return
     need = (t0 - v0) * 1e-9 + offset_s
-    raise DatasetError(
+    msg = (
         f"{video} + {telemetry}: the clocks do not overlap: frames span {v0 * 1e-9:.3f} .. "
         f"{v1 * 1e-9:.3f} s (time offset {offset_s:g} s), telemetry {t0 * 1e-9:.3f} .. "
         f"{t1 * 1e-9:.3f} s; pass --time-offset {need:.3f} (time_offset_s) to start the video "
         "with the telemetry, then refine the offset by calibration, or import them one at a time"
     )
+    if -overlap > MAX_CLOCK_GAP_NS:  # different clocks (Unix time vs time since boot / 0)
+        raise DatasetError(msg)
+    tel.warnings.append(msg)
+
+
+#: Video and telemetry further apart than this (no overlap) are refused: different clocks.
+MAX_CLOCK_GAP_NS = 3600 * 1_000_000_000
