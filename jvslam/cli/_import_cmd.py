@@ -193,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
     ds.warnings.extend(w for w in extra if w not in ds.warnings)
     summary = summarize(ds)
     if args.kind == "opl":
-        from jvslam.io.importers._opl import format_opl_summary, opl_summary
+        from jvslam.io.importers import format_opl_summary, opl_summary
 
         summary["opl"] = opl_summary(ds)
     if not args.json:

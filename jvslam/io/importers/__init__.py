@@ -28,7 +28,9 @@ from ._gpmf import mp4_track_samples as mp4_track_samples
 from ._gpmf import parse_gpmf_payload as parse_gpmf_payload
 from ._gpmf import stream_times_ns as stream_times_ns
 from ._gpmf import walk_gpmf as walk_gpmf
+from ._opl import format_opl_summary as format_opl_summary
 from ._opl import import_opl as import_opl
+from ._opl import opl_summary as opl_summary
 from ._opl import parse_uavtalk as parse_uavtalk
 from ._opl import read_opl_records as read_opl_records
 from ._px4 import import_px4_ulog as import_px4_ulog
