@@ -682,3 +682,31 @@ def test_video_telemetry_clocks_must_overlap_and_png_is_not_a_video(shared_data,
     png = shared_data / "euroc-v101-micro/mav0/cam0/data/1403715273262142976.png"
     with pytest.raises(DatasetError, match=r"1403715273262142976\.png: this is a PNG image, not a video"):
         import_video(png)
+
+
+def test_library_chatter_stays_off_stderr(shared_data, tmp_path):
+    """FFmpeg's decoder errors on a damaged clip and Python warnings: summary warnings, not
+    stray stderr lines; stdout stays valid JSON."""
+    import json
+    import subprocess
+    import sys
+
+    from jvslam.io.importers._gpmf import mp4_track_samples
+
+    src = shared_data / GOPRO
+    v = next(t for t in mp4_track_samples(src) if t.handler == "vide")
+    buf = bytearray(src.read_bytes())
+    rng = np.random.default_rng(1)
+    for k in range(40, 300, 10):  # garble the middle of 26 frames
+        o = int(v.offsets[k] + v.sizes[k] // 2)
+        buf[o : o + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+    bad = tmp_path / "garbled.mp4"
+    bad.write_bytes(bytes(buf))
+    r = subprocess.run(
+        [sys.executable, "-m", "jvslam", "import", "gopro", str(bad), "--json"],
+        capture_output=True, text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == ""
+    s = json.loads(r.stdout)
+    assert any(w.startswith("library message: [h264") for w in s["warnings"])

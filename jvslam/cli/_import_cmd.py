@@ -137,9 +137,10 @@ def _load(args: argparse.Namespace):
 
 @contextlib.contextmanager
 def quiet_native(out: list[str]) -> Iterator[None]:
-    """Keep native libraries' stderr chatter (FFmpeg, libpng, OpenCV) and Python warnings off
-    the terminal: both are collected into ``out`` (one line each, repeats counted) for the
-    summary's warnings. Python's own ``sys.stderr`` (progress bars, errors) still reaches it."""
+    """Keep native libraries' stderr chatter (FFmpeg, libpng, OpenCV), libraries' print()s and
+    Python warnings off the terminal: all are collected into ``out`` (one line each, repeats
+    counted) for the summary's warnings. Python's own ``sys.stderr`` (progress bars, errors)
+    still reaches it."""
     import tempfile
 
     try:
@@ -153,8 +154,11 @@ def quiet_native(out: list[str]) -> Iterator[None]:
     if saved is not None:
         os.dup2(tmp.fileno(), fd)
         sys.stderr = os.fdopen(os.dup(saved), "w", buffering=1)
+    import io
+
+    printed = io.StringIO()  # libraries that print() (pyulog) would corrupt --json on stdout
     try:
-        with warnings.catch_warnings(record=True) as rec:
+        with warnings.catch_warnings(record=True) as rec, contextlib.redirect_stdout(printed):
             warnings.simplefilter("always")
             yield
     finally:
@@ -166,6 +170,7 @@ def quiet_native(out: list[str]) -> Iterator[None]:
             os.close(saved)
         tmp.seek(0)
         native = tmp.read().decode("utf-8", "replace").splitlines()
+        native += printed.getvalue().splitlines()
         tmp.close()
         for w in rec:
             text = str(w.message)
@@ -177,7 +182,7 @@ def quiet_native(out: list[str]) -> Iterator[None]:
             if line.strip():
                 counts[line.strip()] = counts.get(line.strip(), 0) + 1
         for line, n in counts.items():
-            out.append(f"native library: {line}" + (f" (x{n})" if n > 1 else ""))
+            out.append(f"library message: {line}" + (f" (x{n})" if n > 1 else ""))
 
 
 def run(args: argparse.Namespace) -> int:
