@@ -179,6 +179,19 @@ def test_gopro_one_per_frame_stream_on_the_frames(gopro_short_last):
     assert abs(acc["rate_hz"] / acc["stmp_rate_hz"] - 1) < 1e-3
 
 
+def test_gopro_short_last_payload_matches_telemetry_parser(gopro_short_last, tmp_path, shared_data):
+    """telemetry-parser (Gyroflow's parser) times the patched clip as the original: so do we."""
+    tp = pytest.importorskip("telemetry_parser")
+    p = tmp_path / "last1001.mp4"
+    _gpmd_stts_last(shared_data / GOPRO, p, 1001)
+    n = tp.Parser(str(p)).normalized_imu()
+    ref_t = np.array([x["timestamp_ms"] for x in n]) * 1e6
+    imu = gopro_short_last[1].streams["imu"]
+    k = len(ref_t) - len(imu)
+    assert 0 <= k <= 3
+    assert np.abs(imu.t_ns - ref_t[k:]).max() < 3e6  # was 124 ms with the stretched fit
+
+
 def test_gopro_multirow_samples_are_one_sample(gopro_short_last):
     """MAX SCEN (6 class rows per sample) and HUES (3 rows) are sampled like YAVG (~9.25 Hz)."""
     ds = gopro_short_last[0]
