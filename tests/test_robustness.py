@@ -723,3 +723,73 @@ def test_library_chatter_stays_off_stderr(shared_data, tmp_path):
     assert r.stderr == ""
     s = json.loads(r.stdout)
     assert any(w.startswith("library message: [h264") for w in s["warnings"])
+
+
+# ------------------------------------------------------------- camera telemetry (telemetry-parser)
+
+
+def test_import_camera_gopro_equals_own_gpmf_decoder(shared_data):
+    pytest.importorskip("telemetry_parser")
+    from jvslam.io.importers import import_camera, import_gopro
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a = import_camera(shared_data / GOPRO, frames=True)
+        b = import_gopro(shared_data / GOPRO, frames=False)
+    ia, ib = a.streams["imu"], b.streams["imu"]
+    k = len(ia) - len(ib)
+    assert 0 <= k <= 3
+    np.testing.assert_allclose(ia["gyro"][k:], ib["gyro"], atol=1e-12)
+    np.testing.assert_allclose(ia["accel"][k:], ib["accel"], atol=1e-12)
+    assert np.abs(ia.t_ns[k:] - ib.t_ns).max() < 3e6
+    assert len(a.images["camera"]) == 315
+    assert not any("verified on GoPro only" in w for w in a.warnings)
+
+
+def test_import_camera_gyroflow_gcsv(tmp_path):
+    """A Gyroflow .gcsv log (the format any logger can write): scales, the orientation line
+    and the normalized -> FRD rotation, against values computed here from the raw columns."""
+    pytest.importorskip("telemetry_parser")
+    from jvslam.io.importers import import_camera
+
+    n, dt_ms = 400, 2.5
+    rng = np.random.default_rng(0)
+    g_raw = rng.integers(-2000, 2000, size=(n, 3))
+    a_raw = rng.integers(-3000, 3000, size=(n, 3))
+    gscale, ascale = 0.00122173047, 0.00048828125  # rad/s and g per count
+    head = [
+        "GYROFLOW IMU LOG", "version,1.3", "id,jvslam_test", "orientation,YxZ",
+        "tscale,0.001", f"gscale,{gscale}", f"ascale,{ascale}", "t,gx,gy,gz,ax,ay,az",
+    ]
+    body = [
+        f"{round(i * dt_ms)},{g[0]},{g[1]},{g[2]},{a[0]},{a[1]},{a[2]}"  # t in ms (tscale)
+        for i, (g, a) in enumerate(zip(g_raw, a_raw, strict=True))
+    ]
+    p = tmp_path / "log.gcsv"
+    p.write_text("\n".join(head + body) + "\n")
+    ds = import_camera(p)
+    imu = ds.streams["imu"]
+    # orientation YxZ: normalized = (Y, -X, Z) of the stored axes; FRD = (-z_n, -y_n, -x_n)
+    def frd(v):
+        nrm = np.stack([v[:, 1], -v[:, 0], v[:, 2]], 1)
+        return np.stack([-nrm[:, 2], -nrm[:, 1], -nrm[:, 0]], 1)
+
+    np.testing.assert_allclose(imu["gyro"], frd(g_raw * gscale), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(imu["accel"], frd(a_raw * ascale * 9.80665), rtol=1e-6)
+    np.testing.assert_array_equal(imu.t_ns, np.round(np.arange(n) * dt_ms) * 1_000_000)
+    assert any("verified on GoPro only" in w for w in ds.warnings)
+    # imu_orientation remaps the normalized axes first
+    r = import_camera(p, imu_orientation="yXZ")
+    nrm = np.stack([-imu["gyro"][:, 2], -imu["gyro"][:, 1], -imu["gyro"][:, 0]], 1)
+    re = np.stack([-nrm[:, 1], nrm[:, 0], nrm[:, 2]], 1)
+    np.testing.assert_allclose(r.streams["imu"]["gyro"], np.stack([-re[:, 2], -re[:, 1], -re[:, 0]], 1), atol=1e-12)
+    with pytest.raises(DatasetError, match="imu_orientation"):
+        import_camera(p, imu_orientation="XXZ")
+
+
+def test_import_camera_unsupported_file_names_it(shared_data):
+    pytest.importorskip("telemetry_parser")
+    from jvslam.io.importers import import_camera
+
+    with pytest.raises(DatasetError, match=r"sample\.ulg: telemetry-parser cannot read this file"):
+        import_camera(shared_data / "px4-ulog/sample.ulg")

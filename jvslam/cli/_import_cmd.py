@@ -1,4 +1,4 @@
-"""``jvslam import {video,telemetry,gopro,px4,euroc,rosbag,opl} INPUT --out FILE.mcap``."""
+"""``jvslam import {video,telemetry,gopro,px4,euroc,rosbag,camera,opl} INPUT --out FILE.mcap``."""
 
 from __future__ import annotations
 
@@ -20,6 +20,8 @@ _KINDS = {
     "px4": "a PX4 ULog (.ulg)",
     "euroc": "an EuRoC / ASL mav0 folder",
     "rosbag": "a ROS 2 .mcap, a rosbag2 folder or a ROS 1 .bag",
+    "camera": "the IMU (and frames) of any camera / logger file telemetry-parser reads (Sony, "
+    "Insta360, DJI, GoPro, Betaflight blackbox, Gyroflow .gcsv, ...)",
     "opl": "an OpenPilot / LibrePilot ground-station log (.opl, UAVTalk) with the firmware's "
     "UAVObject XML definitions",
 }
@@ -70,6 +72,14 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                 help="when gyro and accel rates differ (HERO5: 400/200 Hz): /imu/data at the "
                 "gyro's rate with accel interpolated (default), or at the accel's",
             )
+        if kind == "camera":
+            p.add_argument("--no-frames", action="store_true", help="telemetry only")
+            p.add_argument(
+                "--imu-orientation",
+                metavar="XYZ",
+                help="remap telemetry-parser's normalized IMU axes first (Gyroflow's IMU "
+                "orientation string, lower case = negated, e.g. yXZ)",
+            )
         if kind == "px4":
             p.add_argument("--instance", type=int, default=0, help="multi-instance id")
         if kind == "euroc":
@@ -118,6 +128,10 @@ def _load(args: argparse.Namespace):
         if args.input.suffix.lower() in (".raw", ".bin", ".gpmf"):
             return im.import_gpmf_raw(args.input, args.payload_duration, args.imu_rate)
         return im.import_gopro(args.input, frames=not args.no_frames, imu_rate=args.imu_rate)
+    if k == "camera":
+        return im.import_camera(
+            args.input, frames=not args.no_frames, imu_orientation=args.imu_orientation
+        )
     if k == "px4":
         return im.import_px4_ulog(args.input, args.instance)
     if k == "euroc":

@@ -6,11 +6,14 @@
 - :func:`import_px4_ulog` - PX4 ULog via pyulog
 - :func:`import_euroc` - EuRoC / ASL ``mav0`` folders
 - :func:`import_rosbag` - ROS 2 MCAP, rosbag2 folders, ROS 1 bags (via ``read_mcap``)
+- :func:`import_camera` - camera / logger IMU of any format telemetry-parser reads
 - :func:`import_opl` - OpenPilot / LibrePilot GCS logs (.opl, UAVTalk) + UAVObject XMLs
 
 See docs/importers.md.
 """
 
+from ._camera import R_FRD_FROM_NORMALIZED as R_FRD_FROM_NORMALIZED
+from ._camera import import_camera as import_camera
 from ._csv import DEFAULT_COLUMNS as DEFAULT_COLUMNS
 from ._csv import UNITS as UNITS
 from ._csv import import_telemetry_csv as import_telemetry_csv
