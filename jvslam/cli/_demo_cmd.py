@@ -465,15 +465,16 @@ def run(args: argparse.Namespace) -> int:
     summ = summarize(ds)
     steps = build_replay_steps(ds)  # offset 0: the true camera offset is for calibration to find
     info(f"flight {path}: {len(steps)} replay steps, K = {steps.imu_accel.shape[1]} IMU slots")
-    # every XLA compilation of >= 0.5 s is printed as it finishes (with its source: compiled
+    # every XLA compilation of >= 2 s is printed as it finishes (with its source: compiled
     # or loaded from the cache); the rest are counted in the summary
-    with report_compiles(lambda m: None if args.quiet else info("  " + m)) as compiles:
+    say = (lambda m: None) if args.quiet else (lambda m: info("  " + m))
+    with report_compiles(say, min_s=2.0) as compiles:
         ins, tracks = _run_ins(ds, steps, args.quiet)
         flow, flow_last = _run_flow(ds, cfg, args.flow_pairs, args.quiet)
     if not args.quiet:
         info(
             f"  {compiles['n']} XLA compilations ({compiles['n_cached']} from the cache) took "
-            f"{compiles['seconds']:.1f} s; {compiles['n_small']} under 0.5 s not listed"
+            f"{compiles['seconds']:.1f} s; {compiles['n_small']} under 2 s not listed"
         )
     args.out.mkdir(parents=True, exist_ok=True)
     plots = [] if args.no_plots else _plots(args.out, tracks, flow_last)
