@@ -298,3 +298,49 @@ def test_numpy_quaternion_helpers_match_the_models():
     np.testing.assert_allclose(Q.quat_exp_np(phi), M.quat_exp(jnp.asarray(phi)), atol=1e-12)
     np.testing.assert_allclose(Q.quat_log_np(Q.quat_exp_np(phi)), phi, atol=1e-9)
     assert np.all(Q.quat_canonical_np(-q1)[:, 0] >= 0)
+
+
+def _jr_reference(phi: np.ndarray) -> np.ndarray:
+    """Jr in float64: 20-term Taylor series of a, b below t = 0.5, closed form above."""
+    import math
+
+    out = []
+    for p in np.asarray(phi, np.float64):
+        t = float(np.linalg.norm(p))
+        if t < 0.5:
+            a = sum((-1) ** k * t ** (2 * k) / math.factorial(2 * k + 2) for k in range(20))
+            b = sum((-1) ** k * t ** (2 * k) / math.factorial(2 * k + 3) for k in range(20))
+        else:
+            a, b = (1 - math.cos(t)) / t**2, (t - math.sin(t)) / t**3
+        S = np.array([[0, -p[2], p[1]], [p[2], 0, -p[0]], [-p[1], p[0], 0]])
+        out.append(np.eye(3) - a * S + b * S @ S)
+    return np.array(out)
+
+
+def test_so3_right_jacobian_float32_accuracy_above_taylor_switch():
+    # Regression: in float32, (1 - cos t) / t^2 just above the old Taylor switch (t = 1e-3) had
+    # ~4 % relative error in J - I. Measured bound (elementwise, beyond 2 float32 ulps of J):
+    # was 3.6e-2 at t = 1.0e-3, now 6.6e-8.
+    rng = np.random.default_rng(4)
+    ang = np.concatenate([np.geomspace(1e-8, np.pi, 1500), np.linspace(5e-4, 3e-3, 300)])
+    ax = rng.normal(size=(ang.size, 3))
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    phi32 = jnp.asarray(ax * ang[:, None], jnp.float32)
+    J = np.asarray(jax.jit(jax.vmap(M.so3_right_jacobian))(phi32), np.float64)
+    assert J.dtype == np.float64 and np.asarray(M.so3_right_jacobian(phi32[0])).dtype == np.float32
+    R = _jr_reference(np.asarray(phi32, np.float64))  # reference at the float32 input itself
+    ulp = np.spacing(np.abs(R).astype(np.float32)).astype(np.float64)
+    scale = np.linalg.norm(R - np.eye(3), axis=(1, 2))[:, None, None]
+    excess = np.maximum(np.abs(J - R) - 2 * ulp, 0.0) / scale
+    assert excess.max() < 1e-6, (excess.max(), ang[np.argmax(excess.max(axis=(1, 2)))])
+    # float64 stays at rounding level
+    J64 = np.asarray(jax.vmap(M.so3_right_jacobian)(jnp.asarray(ax * ang[:, None])))
+    R64 = _jr_reference(ax * ang[:, None])
+    rel64 = np.linalg.norm(J64 - R64, axis=(1, 2)) / np.linalg.norm(R64 - np.eye(3), axis=(1, 2))
+    assert rel64.max() < 1e-13
+    # finite gradients through the series at and near 0, in both dtypes
+    for dt in (jnp.float32, jnp.float64):
+        for x in (0.0, 1e-4, 1.4, 1.6):
+            v = jnp.asarray([x, 0.3 * x, -0.2 * x], dt)
+            g = jax.jacfwd(M.so3_right_jacobian)(v)
+            assert np.all(np.isfinite(np.asarray(g)))
