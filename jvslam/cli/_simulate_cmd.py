@@ -64,9 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from jvslam.sim import SimConfig
-    from jvslam.sim._flight import _write_flight, frame_count
-    from jvslam.sim._parallel import choose_mode
+    from jvslam.sim import SimConfig, frame_count
+    from jvslam.sim._flight import _write_flight  # also returns the Dataset (for the summary)
+    from jvslam.sim._parallel import choose_mode  # validates $JVSLAM_SIM_WORKERS up front
 
     if args.duration <= 0 or args.duration > 1800:
         # the 1 kHz truth and IMU arrays take ~0.4 GB per 1000 s of flight

@@ -9,6 +9,7 @@ docs/simulator.md.
 from ._config import SimConfig as SimConfig
 from ._flight import R_BODY_FROM_CAM_FORWARD as R_BODY_FROM_CAM_FORWARD
 from ._flight import Simulation as Simulation
+from ._flight import frame_count as frame_count
 from ._flight import make_camera as make_camera
 from ._flight import simulate_flight as simulate_flight
 from ._flight import write_simulated_flight as write_simulated_flight
