@@ -692,6 +692,12 @@ def test_video_telemetry_clocks_must_overlap_and_png_is_not_a_video(shared_data,
         shift = [f"{int(r.split(',', 1)[0]) + 1_700_000_000_000_000},{r.split(',', 1)[1]}" for r in rows]
         csv2.write_text("\n".join([head, *shift]) + "\n")  # µs of Unix time, ~1.7e9 s
         import_video(v, csv2)
+    # a camera file with embedded IMU telemetry says which importer reads it
+    assert not any("IMU telemetry" in w for w in ds.warnings)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        g = import_video(shared_data / GOPRO)
+    assert any("IMU telemetry (2082 samples)" in w and "jvslam import gopro" in w for w in g.warnings)
     png = shared_data / "euroc-v101-micro/mav0/cam0/data/1403715273262142976.png"
     with pytest.raises(DatasetError, match=r"1403715273262142976\.png: this is a PNG image, not a video"):
         import_video(png)

@@ -287,6 +287,9 @@ def import_video(
     import json
 
     ds.metadata["jvslam.import.video"] = json.dumps(info.summary())
+    hint = _embedded_telemetry_hint(Path(path))
+    if hint:
+        ds.warnings.append(hint)
     if telemetry is not None:
         from ._csv import import_telemetry_csv
 
@@ -329,3 +332,21 @@ def _check_overlap(
 
 #: Video and telemetry further apart than this (no overlap) are refused: different clocks.
 MAX_CLOCK_GAP_NS = 3600 * 1_000_000_000
+
+
+def _embedded_telemetry_hint(path: Path) -> str | None:
+    """A warning when the video carries camera IMU telemetry that ``import video`` ignores."""
+    try:
+        import telemetry_parser
+
+        p = telemetry_parser.Parser(str(path))
+        n = sum(1 for x in p.normalized_imu() if x.get("gyro") is not None)
+    except Exception:  # noqa: BLE001 - most videos have none: telemetry-parser says so by raising
+        return None
+    if not n:
+        return None
+    cmd = "import gopro" if str(p.camera).lower() == "gopro" else "import camera"
+    return (
+        f"{path}: the file carries {p.camera} {p.model} IMU telemetry ({n} samples) that "
+        f"'import video' does not read: jvslam {cmd} imports it with the frames"
+    )
