@@ -265,3 +265,34 @@ def test_radtan_to_radial_quantifies_large_tangential():
     assert rep["dropped_tangential"]["max_px"] > 2.0
     assert rep["radial_fit"]["rms_px"] <= rep["dropped_tangential"]["rms_px"]
     assert rep["radial_refit_intrinsics"]["rms_px"] < 0.8 * rep["dropped_tangential"]["rms_px"]
+
+
+def test_distortion_fit_checks_optimistix_result_code():
+    # Regression: optimistix ran with throw=False and only finiteness was checked, so an
+    # unconverged Levenberg-Marquardt refit (e.g. max_steps reached) was returned silently.
+    from jvslam.models._distortion_fit import DistortionFitError
+
+    intr = Pinhole(535.9, 535.9, 342.3, 235.6, 640, 480)
+    dist = RadialPolynomial(jnp.array([-0.12, 0.02]))
+    with pytest.raises(Exception, match="did not converge"):
+        jax.block_until_ready(fit_correction(dist, intr, order=4, n_samples=256, max_steps=1))
+    linear = fit_correction(dist, intr, order=4, n_samples=256, refine=False)
+    fallback = fit_correction(dist, intr, order=4, n_samples=256, max_steps=1, on_failure="linear")
+    np.testing.assert_array_equal(np.asarray(fallback.correction), np.asarray(linear.correction))
+    good = fit_correction(dist, intr, order=4, n_samples=256)  # converges: no error
+    assert not np.array_equal(np.asarray(good.correction), np.asarray(linear.correction))
+    with pytest.raises(ValueError, match="on_failure"):
+        fit_correction(dist, intr, on_failure="ignore")
+
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    cam = Camera.from_opencv(K, np.array([-0.2, 0.05, 0.004, -0.003, 0.0]), 640, 480)
+    kw = dict(n_coeffs=3, n_samples=256, refit_intrinsics=True)
+    with pytest.raises(DistortionFitError, match="did not converge after 1 steps"):
+        radtan_to_radial(cam, max_steps=1, **kw)
+    best, rep = radtan_to_radial(cam, max_steps=1, on_failure="linear", **kw)
+    st_ = rep["radial_refit_intrinsics"]
+    assert st_["converged"] is False and "maximum number of steps" in st_["result"]
+    assert st_["rms_px"] == pytest.approx(rep["radial_fit"]["rms_px"])  # the linear fit kept
+    _, rep_ok = radtan_to_radial(cam, **kw)
+    assert rep_ok["radial_refit_intrinsics"]["converged"] is True
+    assert rep_ok["radial_refit_intrinsics"]["steps"] > 1

@@ -10,6 +10,7 @@ from ._distortion import Equidistant as Equidistant
 from ._distortion import NoDistortion as NoDistortion
 from ._distortion import RadialPolynomial as RadialPolynomial
 from ._distortion import RadTan as RadTan
+from ._distortion_fit import DistortionFitError as DistortionFitError
 from ._distortion_fit import correction_report as correction_report
 from ._distortion_fit import fit_correction as fit_correction
 from ._distortion_fit import image_grid as image_grid

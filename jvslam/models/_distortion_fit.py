@@ -10,6 +10,12 @@
 
 The fits are pure jnp (jit-able given static sizes, differentiable through ``lstsq``); the
 ``*_report`` dictionaries hold Python floats and are meant for printing at the edge.
+
+Levenberg-Marquardt refits (optimistix, ``throw=False``) are checked for
+``sol.result == optx.RESULTS.successful``: a refit that did not converge raises
+:class:`DistortionFitError` (``on_failure="raise"``, the default; inside jit an
+``equinox`` runtime error with the same message) or falls back to the linear least-squares fit
+(``on_failure="linear"``, recorded in the report), never silently returns an unconverged value.
 """
 
 from __future__ import annotations
@@ -26,6 +32,22 @@ from ._camera import Camera, Pinhole
 from ._distortion import RadialPolynomial, RadTan, _poly
 
 Array = jax.Array
+
+_ON_FAILURE = ("raise", "linear")
+
+
+class DistortionFitError(RuntimeError):
+    """A Levenberg-Marquardt refit did not converge (the message names the optimistix result)."""
+
+
+def _check_on_failure(on_failure: str) -> None:
+    if on_failure not in _ON_FAILURE:
+        raise ValueError(f"on_failure must be one of {_ON_FAILURE}, got {on_failure!r}")
+
+
+def _converged(sol) -> Array:
+    """Scalar bool: optimistix reports success and the solution is finite."""
+    return (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
 
 
 def image_grid(intrinsics: Pinhole, n_samples: int, dtype=None) -> Array:
@@ -60,6 +82,8 @@ def fit_correction(
     order: int = 3,
     n_samples: int = 4096,
     refine: bool = True,
+    max_steps: int = 100,
+    on_failure: str = "raise",
 ) -> RadialPolynomial:
     """Fit the correction polynomial (``order`` coefficients) of ``distortion`` over the image.
 
@@ -68,10 +92,17 @@ def fit_correction(
     ``sum |f * (xy_n - xy_d (1 + sum_i c_i rd^2i))|^2`` (pixel-weighted, linear). Points beyond
     the fold of the forward model are left out. With ``refine`` (default) that linear fit
     starts a Levenberg-Marquardt refit of the distorted pixel error
-    ``f * (distort(correct(xy_d)) - xy_d)``. Returns a copy with ``correction`` set.
+    ``f * (distort(correct(xy_d)) - xy_d)`` (at most ``max_steps``). Returns a copy with
+    ``correction`` set.
+
+    If the refit does not converge (optimistix result not ``successful``, or non-finite):
+    ``on_failure="raise"`` raises an ``equinox`` runtime error naming the problem (the function
+    is jit-compiled, so it cannot raise a Python exception from inside); ``"linear"`` returns
+    the linear fit instead.
     """
     if order < 1:
         raise ValueError("order must be >= 1")
+    _check_on_failure(on_failure)
     k = distortion.k
     fwd = RadialPolynomial(k, None, iters=distortion.iters)
     uv = image_grid(intrinsics, n_samples)
@@ -104,10 +135,21 @@ def fit_correction(
             residuals,
             optx.LevenbergMarquardt(rtol=tol, atol=tol),
             c_scaled,
-            max_steps=100,
+            max_steps=max_steps,
             throw=False,
         )
-        c_scaled = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, c_scaled)
+        ok = _converged(sol)
+        if on_failure == "raise":
+            c_scaled = eqx.error_if(
+                sol.value,
+                ~ok,
+                "fit_correction: the Levenberg-Marquardt refit of the correction polynomial did "
+                "not converge (optimistix result not 'successful', e.g. max_steps reached); "
+                "raise max_steps, pass refine=False for the linear fit, or on_failure='linear' "
+                "to fall back to it",
+            )
+        else:
+            c_scaled = jnp.where(ok, sol.value, c_scaled)
     c = c_scaled / scale ** jnp.arange(1, order + 1, dtype=xy_d.dtype)
     return RadialPolynomial(k, c.astype(jnp.result_type(k, jnp.float32)), iters=distortion.iters)
 
@@ -173,9 +215,17 @@ def _fit_radial_fixed_intrinsics(intr: Pinhole, uv: Array, xy_n: Array, ok: Arra
 
 @eqx.filter_jit
 def _refit_intrinsics(
-    intr: Pinhole, k: Array, uv: Array, xy_n: Array, ok: Array, z_min_rel: float
-) -> Camera:
-    """Levenberg-Marquardt on (fx, fy, cx, cy, k) for the pixel reprojection error."""
+    intr: Pinhole,
+    k: Array,
+    uv: Array,
+    xy_n: Array,
+    ok: Array,
+    z_min_rel: float,
+    max_steps: int = 200,
+) -> tuple[Camera, Array, Array, Array]:
+    """Levenberg-Marquardt on (fx, fy, cx, cy, k) for the pixel reprojection error.
+
+    Returns (camera, converged (bool), optimistix result, steps taken)."""
     n_coeffs = k.shape[0]
     dt = xy_n.dtype
     w = ok.astype(dt)[:, None]
@@ -198,10 +248,11 @@ def _refit_intrinsics(
         residuals,
         optx.LevenbergMarquardt(rtol=tol, atol=tol),
         theta0,
-        max_steps=200,
+        max_steps=max_steps,
         throw=False,
     )
-    th = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, theta0)
+    converged = _converged(sol)
+    th = jnp.where(converged, sol.value, theta0)
     pdt = jnp.result_type(intr.fx, jnp.float32)
     intr2 = Pinhole(
         th[0].astype(pdt),
@@ -211,7 +262,8 @@ def _refit_intrinsics(
         intr.width,
         intr.height,
     )
-    return Camera(intr2, RadialPolynomial((th[4:] / kscale).astype(pdt)), z_min_rel)
+    cam = Camera(intr2, RadialPolynomial((th[4:] / kscale).astype(pdt)), z_min_rel)
+    return cam, converged, sol.result, sol.stats["num_steps"]
 
 
 def radtan_to_radial(
@@ -220,6 +272,8 @@ def radtan_to_radial(
     n_samples: int = 4096,
     refit_intrinsics: bool = False,
     correction_order: int | None = None,
+    max_steps: int = 200,
+    on_failure: str = "raise",
 ) -> tuple[Camera, dict]:
     """Best radial-only (``RadialPolynomial`` with ``n_coeffs`` terms) model of a RadTan camera.
 
@@ -228,7 +282,10 @@ def radtan_to_radial(
     least-squares problem for fixed intrinsics). With ``refit_intrinsics`` the focal lengths
     and principal point are refined too (Levenberg-Marquardt, optimistix), which absorbs most
     of the decentering (tangential) effect. ``correction_order``: also fit the unprojection
-    correction polynomial.
+    correction polynomial. ``max_steps`` bounds the refit; if it does not converge
+    (optimistix result not ``successful``) ``on_failure="raise"`` raises
+    :class:`DistortionFitError` naming the result, ``"linear"`` keeps the fixed-intrinsics fit
+    (``report["radial_refit_intrinsics"]`` then has ``converged`` False and the message).
 
     Returns ``(camera_radial, report)``; report (Python floats, pixels):
     ``dropped_tangential`` (k1, k2, k3 kept, p1 = p2 = 0: what RT-SLAM did), ``radial_fit``
@@ -240,6 +297,7 @@ def radtan_to_radial(
         raise ValueError(f"radtan_to_radial needs a RadTan camera, got {type(dist).__name__}")
     if n_coeffs < 1:
         raise ValueError("n_coeffs must be >= 1")
+    _check_on_failure(on_failure)
     intr = camera_radtan.intrinsics
     uv, xy_n, ok = _true_rays(camera_radtan, n_samples)
     report: dict = {}
@@ -257,8 +315,27 @@ def radtan_to_radial(
     report["radial_fit"] = _stats(_pixel_error(best, uv, xy_n), ok)
 
     if refit_intrinsics:
-        cam2 = _refit_intrinsics(intr, k, uv, xy_n, ok, camera_radtan.z_min_rel)
-        report["radial_refit_intrinsics"] = _stats(_pixel_error(cam2, uv, xy_n), ok)
+        cam2, converged, result, steps = _refit_intrinsics(
+            intr, k, uv, xy_n, ok, camera_radtan.z_min_rel, max_steps
+        )
+        status = {
+            "converged": bool(converged),
+            "result": optx.RESULTS[result] if not bool(converged) else "successful",
+            "steps": int(steps),
+        }
+        if not status["converged"]:
+            if on_failure == "raise":
+                raise DistortionFitError(
+                    "radtan_to_radial: the Levenberg-Marquardt refit of the intrinsics did not "
+                    f"converge after {status['steps']} steps (optimistix: {status['result']}); "
+                    "raise max_steps, pass refit_intrinsics=False, or on_failure='linear' to "
+                    "keep the fixed-intrinsics fit"
+                )
+            cam2 = best
+        report["radial_refit_intrinsics"] = {
+            **_stats(_pixel_error(cam2, uv, xy_n), ok),
+            **status,
+        }
         best = cam2
 
     if correction_order is not None:
