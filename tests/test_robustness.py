@@ -799,3 +799,27 @@ def test_import_camera_unsupported_file_names_it(shared_data):
 
     with pytest.raises(DatasetError, match=r"sample\.ulg: telemetry-parser cannot read this file"):
         import_camera(shared_data / "px4-ulog/sample.ulg")
+
+
+def test_damaged_chunk_length_resumes_at_the_next_indexed_chunk(tmp_path):
+    """A flipped byte in a chunk record's length: streaming alone loses the rest of the file;
+    the summary's chunk index says where the next chunk starts."""
+    ds = _imu_dataset()
+    p = write_mcap(ds, tmp_path / "x.mcap", chunk_size=16384)
+    ci = _chunks(p)
+    full = _read_quiet(p)
+    n_all = sum(len(s) for s in full.streams.values())
+    for k, (byte, val) in enumerate(((7, 0x40), (1, 0x00))):  # length x 2^56 (huge), or shorter
+        data = bytearray(p.read_bytes())
+        c = ci[3]
+        data[c.chunk_start_offset + 1 + byte] = val
+        bad = tmp_path / f"len{k}.mcap"
+        bad.write_bytes(bytes(data))
+        r = _read_quiet(bad)
+        got = sum(len(s) for s in r.streams.values())
+        lost = sum(
+            int(np.sum((s.t_ns >= c.message_start_time) & (s.t_ns <= c.message_end_time)))
+            for s in full.streams.values()
+        )
+        assert got == n_all - lost, (k, got, n_all, lost)
+        assert any("statistics record" in w for w in r.warnings)

@@ -44,7 +44,7 @@ UNMAPPED_KEY = "jvslam.read.unmapped_topics"
 _IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
-_OP_STATISTICS, _OP_METADATA, _OP_DATA_END = 0x0B, 0x0C, 0x0F
+_OP_CHUNK_INDEX, _OP_STATISTICS, _OP_METADATA, _OP_DATA_END = 0x08, 0x0B, 0x0C, 0x0F
 
 
 # --------------------------------------------------------------------------- collection
@@ -325,11 +325,10 @@ def _parse_channel(body: bytes | memoryview) -> tuple[int, int, str, str]:
     return cid, sid, r.string(), r.string()
 
 
-def _read_summary(
-    f: Any, size: int
-) -> tuple[dict[int, tuple[str, str, str]], list[tuple[int, int, str, str]], dict[int, int]] | None:
-    """Schemas, channels and per-channel message counts from the summary section, or None
-    when the file has no (intact) footer / summary. Checked with the footer's summary CRC."""
+def _read_summary(f: Any, size: int) -> tuple[Any, ...] | None:
+    """(schemas, channels, per-channel message counts, chunk start offsets) from the summary
+    section, or None when the file has no (intact) footer / summary. Checked with the footer's
+    summary CRC."""
     foot = 9 + 20
     if size < 8 + foot + 8:
         return None
@@ -349,6 +348,7 @@ def _read_summary(
     schemas: dict[int, tuple[str, str, str]] = {}
     channels: list[tuple[int, int, str, str]] = []
     counts: dict[int, int] = {}
+    chunk_starts: list[int] = []
     pos, n = 0, end - summary_start
     try:
         while pos + 9 <= n:
@@ -361,6 +361,8 @@ def _read_summary(
                 schemas[sid] = (name, enc, data.decode("utf-8", "replace"))
             elif op == _OP_CHANNEL:
                 channels.append(_parse_channel(body))
+            elif op == _OP_CHUNK_INDEX:
+                chunk_starts.append(struct.unpack_from("<Q", body, 16)[0])
             elif op == _OP_STATISTICS:
                 r = _Rec(body, 8 + 2 + 4 + 4 + 4 + 4 + 8 + 8)
                 stop = r.u32() + r.p
@@ -370,7 +372,7 @@ def _read_summary(
             pos += 9 + ln
     except (ValueError, UnicodeDecodeError, struct.error):
         return None
-    return schemas, channels, counts
+    return schemas, channels, counts, sorted(chunk_starts)
 
 
 def _scan_mcap(path: Path, file_idx: int, acc: _Accumulator, metadata: dict[str, str]) -> None:
@@ -425,8 +427,9 @@ def _scan_mcap_file(
         summary = _read_summary(f, size)
     except (OSError, ValueError, struct.error):
         summary = None
+    chunk_starts: list[int] = []
     if summary is not None:
-        s_schemas, s_channels, expected = summary
+        s_schemas, s_channels, expected, chunk_starts = summary
         for sid, v in s_schemas.items():
             schemas.setdefault(sid, v)
         for cid, sid, topic, enc in s_channels:
@@ -469,105 +472,128 @@ def _scan_mcap_file(
     pos = 8
     in_summary = False
     ended = False
+    resumed: list[str] = []
     f.seek(8)
-    try:
-        while True:
-            head = f.read(9)
-            if not head or (in_summary and len(head) < 9):
-                break
-            if len(head) < 9:
-                raise EOFError(f"record header cut off at byte {pos}")
-            op, ln = struct.unpack("<BQ", head)
-            if op == 0:
-                raise DatasetError(f"invalid record opcode 0 at byte {pos}")
-            if ln > size - pos - 9:
-                if in_summary:  # a cut-off summary: every message was read already
+    while True:
+        try:
+            while True:
+                head = f.read(9)
+                if not head or (in_summary and len(head) < 9):
                     break
-                raise EOFError(f"record at byte {pos} needs {ln} bytes, {size - pos - 9} left")
-            body = f.read(ln)
-            start, pos = pos, pos + 9 + ln
-            if op == _OP_FOOTER:
-                ended = True
-                break
-            if in_summary:  # schemas/channels only (already taken when the footer is intact)
-                try:
-                    if op == _OP_SCHEMA:
-                        on_schema(*_parse_schema(body))
-                    elif op == _OP_CHANNEL:
-                        cid, sid, topic, enc = _parse_channel(body)
-                        on_channel(cid, topic, enc, sid)
-                except (ValueError, UnicodeDecodeError, struct.error):
-                    break  # channels without messages are listed there; not essential
-                last_ok = pos
-                continue
-            if op == _OP_CHUNK:
-                try:
-                    r = _Rec(body)
-                    r.u64(), r.u64()
-                    usize, ucrc = r.u64(), r.u32()
-                    comp = r.string()
-                    dlen = r.u64()
-                    if r.p + dlen != len(body):
-                        raise ValueError("records length does not match the chunk length")
-                    buf = _decompress(comp, bytes(body[r.p :]), usize)
-                    if len(buf) != usize:
-                        raise ValueError(f"{len(buf)} bytes decompressed, header says {usize}")
-                    if ucrc and zlib.crc32(buf) != ucrc:
-                        raise DatasetError("CRC mismatch")
-                except Exception as e:  # noqa: BLE001 - a damaged chunk is skipped, not fatal
-                    acc.warnings.append(
-                        f"{path}: chunk at byte {start} is corrupt ({e}); its messages skipped"
-                    )
+                if len(head) < 9:
+                    raise EOFError(f"record header cut off at byte {pos}")
+                op, ln = struct.unpack("<BQ", head)
+                if op == 0:
+                    raise DatasetError(f"invalid record opcode 0 at byte {pos}")
+                if ln > size - pos - 9:
+                    if in_summary:  # a cut-off summary: every message was read already
+                        break
+                    raise EOFError(f"record at byte {pos} needs {ln} bytes, {size - pos - 9} left")
+                body = f.read(ln)
+                start, pos = pos, pos + 9 + ln
+                if op == _OP_FOOTER:
+                    ended = True
+                    break
+                if in_summary:  # schemas/channels only (already taken when the footer is intact)
+                    try:
+                        if op == _OP_SCHEMA:
+                            on_schema(*_parse_schema(body))
+                        elif op == _OP_CHANNEL:
+                            cid, sid, topic, enc = _parse_channel(body)
+                            on_channel(cid, topic, enc, sid)
+                    except (ValueError, UnicodeDecodeError, struct.error):
+                        break  # channels without messages are listed there; not essential
                     last_ok = pos
                     continue
-                try:
-                    inner(buf, start)
-                except (DatasetError, struct.error, ValueError, UnicodeDecodeError) as e:
-                    acc.warnings.append(
-                        f"{path}: chunk at byte {start} has damaged records ({e}); "
-                        "the rest of it skipped"
+                if op == _OP_CHUNK:
+                    try:
+                        r = _Rec(body)
+                        r.u64(), r.u64()
+                        usize, ucrc = r.u64(), r.u32()
+                        comp = r.string()
+                        dlen = r.u64()
+                        if r.p + dlen != len(body):
+                            raise ValueError("records length does not match the chunk length")
+                        buf = _decompress(comp, bytes(body[r.p :]), usize)
+                        if len(buf) != usize:
+                            raise ValueError(f"{len(buf)} bytes decompressed, header says {usize}")
+                        if ucrc and zlib.crc32(buf) != ucrc:
+                            raise DatasetError("CRC mismatch")
+                    except Exception as e:  # noqa: BLE001 - a damaged chunk is skipped, not fatal
+                        acc.warnings.append(
+                            f"{path}: chunk at byte {start} is corrupt ({e}); its messages skipped"
+                        )
+                        # a damaged length field would put ``pos`` inside the data: go on at
+                        # the next chunk the summary's chunk index lists
+                        nxt = next((c for c in chunk_starts if c > start), None)
+                        if nxt is not None and nxt != pos:
+                            pos = nxt
+                            f.seek(nxt)
+                        last_ok = pos
+                        continue
+                    try:
+                        inner(buf, start)
+                    except (DatasetError, struct.error, ValueError, UnicodeDecodeError) as e:
+                        acc.warnings.append(
+                            f"{path}: chunk at byte {start} has damaged records ({e}); "
+                            "the rest of it skipped"
+                        )
+                elif op == _OP_MESSAGE:
+                    if ln < 22:
+                        raise DatasetError(f"message record of {ln} bytes at byte {start}")
+                    cid, _seq, lt, _pt = struct.unpack_from("<HIQQ", body, 0)
+                    acc.add_message(
+                        file_idx, cid, lt, body[22:], (file_idx, -1, start + 31, ln - 22)
                     )
-            elif op == _OP_MESSAGE:
-                if ln < 22:
-                    raise DatasetError(f"message record of {ln} bytes at byte {start}")
-                cid, _seq, lt, _pt = struct.unpack_from("<HIQQ", body, 0)
-                acc.add_message(file_idx, cid, lt, body[22:], (file_idx, -1, start + 31, ln - 22))
-            elif op == _OP_SCHEMA:
-                on_schema(*_parse_schema(body))
-            elif op == _OP_CHANNEL:
-                cid, sid, topic, enc = _parse_channel(body)
-                on_channel(cid, topic, enc, sid)
-            elif op == _OP_METADATA:
-                r = _Rec(body)
-                name = r.string()
-                _merge_metadata(name, r.str_map(), metadata)
-            elif op == _OP_DATA_END:
-                in_summary = True
-            last_ok = pos
-        if not ended and not in_summary:
-            raise EOFError("file ends without a data-end record")
-    except (
-        DatasetError,
-        struct.error,
-        EOFError,
-        ValueError,
-        UnicodeDecodeError,
-        MemoryError,
-        OverflowError,
-    ) as e:
-        salvaged = 0
-        if not in_summary:
-            try:
-                salvaged = _salvage_chunk(path, last_ok, inner)
-            except Exception:  # noqa: BLE001 - salvage is best effort
-                salvaged = 0
-        kept = acc.count - n_before
-        extra = f", {salvaged} of them from the cut-off chunk" if salvaged else ""
+                elif op == _OP_SCHEMA:
+                    on_schema(*_parse_schema(body))
+                elif op == _OP_CHANNEL:
+                    cid, sid, topic, enc = _parse_channel(body)
+                    on_channel(cid, topic, enc, sid)
+                elif op == _OP_METADATA:
+                    r = _Rec(body)
+                    name = r.string()
+                    _merge_metadata(name, r.str_map(), metadata)
+                elif op == _OP_DATA_END:
+                    in_summary = True
+                last_ok = pos
+            if not ended and not in_summary:
+                raise EOFError("file ends without a data-end record")
+            break
+        except (
+            DatasetError,
+            struct.error,
+            EOFError,
+            ValueError,
+            UnicodeDecodeError,
+            MemoryError,
+            OverflowError,
+        ) as e:
+            nxt = next((c for c in chunk_starts if c > last_ok), None) if not in_summary else None
+            if nxt is not None:  # the summary's chunk index says where the next chunk starts
+                resumed.append(f"{last_ok} -> {nxt} ({type(e).__name__}: {e})")
+                pos = last_ok = nxt
+                f.seek(nxt)
+                continue
+            salvaged = 0
+            if not in_summary:
+                try:
+                    salvaged = _salvage_chunk(path, last_ok, inner)
+                except Exception:  # noqa: BLE001 - salvage is best effort
+                    salvaged = 0
+            kept = acc.count - n_before
+            extra = f", {salvaged} of them from the cut-off chunk" if salvaged else ""
+            acc.warnings.append(
+                f"{path}: file is truncated or corrupt after byte {last_ok} "
+                f"({type(e).__name__}: {str(e) or 'unexpected end of file'}); kept the {kept} "
+                "message(s) "
+                f"before it{extra}"
+            )
+        break
+    if resumed:
         acc.warnings.append(
-            f"{path}: file is truncated or corrupt after byte {last_ok} "
-            f"({type(e).__name__}: {str(e) or 'unexpected end of file'}); kept the {kept} "
-            "message(s) "
-            f"before it{extra}"
+            f"{path}: damaged record framing; skipped to the next chunk listed in the "
+            f"summary's chunk index {len(resumed)} time(s) (bytes {'; '.join(resumed[:3])})"
         )
     dropped = acc.dropped_unknown - dropped_before
     if dropped:
