@@ -343,6 +343,13 @@ def test_reference_lla_gopro_and_karma_gps_accuracy(shared_data):
     sig = np.sqrt(g["pos_cov"][:, 0, 0])
     np.testing.assert_allclose(sig, np.maximum(g["hdop"], 0.5) * 2.0)
     assert sig.min() >= 1.0  # not the 0.25 m a metre reading would give
+    # the drone's own clock against the fitted one (the chunk's assumed 1 s payload): 1.3 %
+    import json
+
+    dev = json.loads(k.metadata["jvslam.import.gpmf"])["device_clock_s_per_s"]
+    assert abs(dev["fc_attitude"] - 1) < 0.02
+    t, td = k.streams["fc_attitude"].t_ns * 1e-9, k.streams["fc_attitude"]["t_device_s"]
+    assert dev["fc_attitude"] == pytest.approx((td[-1] - td[0]) / (t[-1] - t[0]), rel=1e-3)
 
 
 # ------------------------------------------------------------------------------ ROS 1 bags

@@ -1064,6 +1064,16 @@ def _gpmf_to_dataset(
             f"more than 1 %: {', '.join(off)}"
         )
     reference_from_first_fix(ds)
+    # the drone's own clock (t_device_s) against the fitted camera clock: a check of the fit
+    dev_clock = {}
+    for name, st in ds.streams.items():
+        if "t_device_s" in st.fields and len(st) >= 2 and np.ptp(st.t_ns) > 0:
+            dev_clock[name] = float(np.polyfit(st.t_ns * 1e-9, st["t_device_s"], 1)[0])
+            if len(st) >= 10 and abs(dev_clock[name] - 1) > 0.02:
+                ds.warnings.append(
+                    f"{source}: {name}: the device's own clock runs {dev_clock[name]:.4f} s per "
+                    "fitted second: the telemetry clock fit (or the device clock) is off"
+                )
     devices = sorted({c.device for c in groups.values()})
     ds.metadata["jvslam.import.gpmf"] = _json(
         {
@@ -1079,6 +1089,7 @@ def _gpmf_to_dataset(
                 for c in groups.values()
             },
             "R_frd_from_gopro": R_FRD_FROM_GOPRO.tolist(),
+            "device_clock_s_per_s": dev_clock,
         }
     )
     return ds
