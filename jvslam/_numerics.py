@@ -33,13 +33,25 @@ def safe_norm(x: Array, axis: int = -1, keepdims: bool = False) -> Array:
 
 
 def safe_sqrt(x: Array) -> Array:
-    """sqrt(max(x, 0)) with a finite gradient at and below 0."""
+    """``sqrt(max(x, 0))``: 0 at and below 0, with gradient 0 there (not +inf / NaN).
+
+    The one safe square root in jvslam. Above 0 it is ``jnp.sqrt`` exactly (values and
+    gradients); at ``x <= 0`` (rounding below zero of a quantity that is >= 0 in exact
+    arithmetic, or an unused ``where`` branch) it returns 0 and a zero gradient.
+    """
     pos = x > 0.0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, jnp.ones_like(x))), jnp.zeros_like(x))
 
 
 def safe_div(num: Array, den: Array, eps: float | None = None) -> Array:
-    """num / den, with |den| clamped away from zero (sign kept; 0 counts as positive)."""
+    """``num / den`` with ``|den|`` clamped to at least ``eps`` (sign kept; 0 counts as +).
+
+    The one safe division in jvslam. ``eps`` defaults to sqrt(machine epsilon) of ``den``'s
+    floating dtype (1.5e-8 float64, 3.5e-4 float32; integer ``den``: float32's); pass the
+    scale-appropriate clamp for quantities of unknown size. Where ``|den| >= eps`` it is the
+    plain quotient (values and gradients); inside the clamp the value is ``num / (+-eps)``,
+    finite, with gradient ``1 / (+-eps)`` w.r.t. ``num`` and 0 w.r.t. ``den``.
+    """
     e = eps_for(den) if eps is None else eps
     sign = jnp.where(den < 0.0, -1.0, 1.0).astype(jnp.result_type(den))
     den_safe = jnp.where(jnp.abs(den) < e, sign * e, den)

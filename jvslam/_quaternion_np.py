@@ -1,8 +1,11 @@
 """Numpy float64 quaternion helpers (Hamilton, w-first ``[w, x, y, z]``, active rotations).
 
-For the imperative edges that must not load JAX (the simulator's trajectory and sensors, the
-ROS 2 message conversions of ``jvslam.io``); the jit-compiled models use
-:mod:`jvslam.models._rotation`, which the tests check these against.
+The one numpy implementation in jvslam, for the imperative edges that must not load JAX (the
+simulator's trajectory and sensors, the ROS 2 message conversions and importers of
+``jvslam.io``); the jit-compiled models use :mod:`jvslam.models._rotation`, which the tests check
+these against (tests/test_rotation.py). Euler angles are [roll, pitch, yaw] (rad) with
+``R = Rz(yaw) Ry(pitch) Rx(roll)`` (docs/conventions.md). All functions broadcast over leading
+axes.
 """
 
 from __future__ import annotations
@@ -117,3 +120,43 @@ def quat_canonical_np(q: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     q = q / np.where(n > 0, n, 1.0)
     return np.where(q[..., :1] < 0, -q, q)
+
+
+def quat_conjugate_np(q: np.ndarray) -> np.ndarray:
+    """[w, -x, -y, -z] (the inverse of a unit quaternion)."""
+    return np.asarray(q, np.float64) * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def euler_to_rotmat_np(rpy: np.ndarray) -> np.ndarray:
+    """[roll, pitch, yaw] (rad) (..., 3) -> Rz(yaw) Ry(pitch) Rx(roll) (..., 3, 3)."""
+    e = np.asarray(rpy, np.float64)
+    cr, sr = np.cos(e[..., 0]), np.sin(e[..., 0])
+    cp, sp = np.cos(e[..., 1]), np.sin(e[..., 1])
+    cy, sy = np.cos(e[..., 2]), np.sin(e[..., 2])
+    return np.stack(
+        [
+            np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+            np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+            np.stack([-sp, cp * sr, cp * cr], -1),
+        ],
+        -2,
+    )
+
+
+def euler_to_quat_np(rpy: np.ndarray) -> np.ndarray:
+    """[roll, pitch, yaw] (rad) (..., 3) -> unit q_ned_from_body (..., 4), w >= 0 not enforced
+    (``qz(yaw) qy(pitch) qx(roll)``, the same as ``euler_to_rotmat_np``)."""
+    e = 0.5 * np.asarray(rpy, np.float64)
+    cr, sr = np.cos(e[..., 0]), np.sin(e[..., 0])
+    cp, sp = np.cos(e[..., 1]), np.sin(e[..., 1])
+    cy, sy = np.cos(e[..., 2]), np.sin(e[..., 2])
+    q = np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        -1,
+    )
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)

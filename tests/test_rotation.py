@@ -344,3 +344,32 @@ def test_so3_right_jacobian_float32_accuracy_above_taylor_switch():
             v = jnp.asarray([x, 0.3 * x, -0.2 * x], dt)
             g = jax.jacfwd(M.so3_right_jacobian)(v)
             assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_numpy_euler_and_conjugate_helpers_match_the_models():
+    # One numpy quaternion module (jvslam._quaternion_np): the Euler and conjugate helpers the
+    # simulator and the importers use agree with the jit-compiled models.
+    from jvslam import _quaternion_np as Q
+    from jvslam.sim._trajectory import euler_zyx_to_rotmat_np
+
+    rng = np.random.default_rng(5)
+    rpy = rng.uniform([-3.1, -1.5, -3.1], [3.1, 1.5, 3.1], (300, 3))
+    R = Q.euler_to_rotmat_np(rpy)
+    np.testing.assert_allclose(R, M.euler_to_rotmat(jnp.asarray(rpy)), atol=1e-12)
+    np.testing.assert_allclose(euler_zyx_to_rotmat_np(rpy[7]), R[7], atol=0)
+    q = Q.euler_to_quat_np(rpy)
+    np.testing.assert_allclose(q, M.euler_to_quat(jnp.asarray(rpy)), atol=1e-12)
+    np.testing.assert_allclose(Q.quat_to_rotmat_np(q), R, atol=1e-12)
+    np.testing.assert_allclose(Q.quat_conjugate_np(q), M.quat_conjugate(jnp.asarray(q)), atol=0)
+
+
+def test_rotmat_to_quat_gradients_finite_on_every_branch():
+    # rotmat_to_quat uses the shared safe_sqrt / safe_div (no private clamp): the unused
+    # Shepperd branches stay finite in value and gradient, at 0, 90 and 180 deg about each axis.
+    for ax in np.eye(3):
+        for ang in (0.0, np.pi / 2, np.pi, np.pi - 1e-9):
+            R = M.so3_exp(jnp.asarray(ax * ang))
+            q = M.rotmat_to_quat(R)
+            np.testing.assert_allclose(np.asarray(M.quat_to_rotmat(q)), np.asarray(R), atol=1e-12)
+            J = jax.jacrev(M.rotmat_to_quat)(R)
+            assert np.all(np.isfinite(np.asarray(J)))

@@ -29,21 +29,15 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
+
+from jvslam._numerics import safe_div
 
 Array = jax.Array
 
 # Newton iterates are clipped to this normalised radius (89.4 deg off axis) so that diverging
 # iterations for points far outside any real field of view stay finite in float32.
 _CLIP = 100.0
-
-
-def safe_div(num: Array, den: Array) -> Array:
-    """num / den with |den| clamped to >= sqrt(eps) of its dtype (sign kept, 0 -> +)."""
-    e = float(np.sqrt(np.finfo(jnp.result_type(den, jnp.float32)).eps))
-    den_safe = jnp.where(jnp.abs(den) < e, jnp.where(den < 0.0, -e, e), den)
-    return num / den_safe
 
 
 def _dtype(x: Array) -> jnp.dtype:

@@ -14,7 +14,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from jvslam._numerics import safe_norm, skew, wrap_angle
+from jvslam._numerics import safe_div, safe_norm, safe_sqrt, skew, wrap_angle
 
 Array = jax.Array
 
@@ -116,45 +116,44 @@ def rotmat_to_quat(R: Array) -> Array:
     cands = jnp.stack([tr, m00, m11, m22], axis=-1)
     k = jnp.argmax(cands, axis=-1)
 
-    def _safe_sqrt(x):
-        return jnp.sqrt(jnp.maximum(x, 1e-12))
-
-    s0 = 2.0 * _safe_sqrt(1.0 + tr)
+    # Only the branch with the largest denominator is used (there 4 q_i^2 >= 1, so s >= 1);
+    # safe_sqrt / safe_div keep the unused branches' values and gradients finite.
+    s0 = 2.0 * safe_sqrt(1.0 + tr)
     q0 = jnp.stack(
         [
             0.25 * s0,
-            (R[..., 2, 1] - R[..., 1, 2]) / s0,
-            (R[..., 0, 2] - R[..., 2, 0]) / s0,
-            (R[..., 1, 0] - R[..., 0, 1]) / s0,
+            safe_div(R[..., 2, 1] - R[..., 1, 2], s0),
+            safe_div(R[..., 0, 2] - R[..., 2, 0], s0),
+            safe_div(R[..., 1, 0] - R[..., 0, 1], s0),
         ],
         -1,
     )
-    s1 = 2.0 * _safe_sqrt(1.0 + m00 - m11 - m22)
+    s1 = 2.0 * safe_sqrt(1.0 + m00 - m11 - m22)
     q1 = jnp.stack(
         [
-            (R[..., 2, 1] - R[..., 1, 2]) / s1,
+            safe_div(R[..., 2, 1] - R[..., 1, 2], s1),
             0.25 * s1,
-            (R[..., 0, 1] + R[..., 1, 0]) / s1,
-            (R[..., 0, 2] + R[..., 2, 0]) / s1,
+            safe_div(R[..., 0, 1] + R[..., 1, 0], s1),
+            safe_div(R[..., 0, 2] + R[..., 2, 0], s1),
         ],
         -1,
     )
-    s2 = 2.0 * _safe_sqrt(1.0 - m00 + m11 - m22)
+    s2 = 2.0 * safe_sqrt(1.0 - m00 + m11 - m22)
     q2 = jnp.stack(
         [
-            (R[..., 0, 2] - R[..., 2, 0]) / s2,
-            (R[..., 0, 1] + R[..., 1, 0]) / s2,
+            safe_div(R[..., 0, 2] - R[..., 2, 0], s2),
+            safe_div(R[..., 0, 1] + R[..., 1, 0], s2),
             0.25 * s2,
-            (R[..., 1, 2] + R[..., 2, 1]) / s2,
+            safe_div(R[..., 1, 2] + R[..., 2, 1], s2),
         ],
         -1,
     )
-    s3 = 2.0 * _safe_sqrt(1.0 - m00 - m11 + m22)
+    s3 = 2.0 * safe_sqrt(1.0 - m00 - m11 + m22)
     q3 = jnp.stack(
         [
-            (R[..., 1, 0] - R[..., 0, 1]) / s3,
-            (R[..., 0, 2] + R[..., 2, 0]) / s3,
-            (R[..., 1, 2] + R[..., 2, 1]) / s3,
+            safe_div(R[..., 1, 0] - R[..., 0, 1], s3),
+            safe_div(R[..., 0, 2] + R[..., 2, 0], s3),
+            safe_div(R[..., 1, 2] + R[..., 2, 1], s3),
             0.25 * s3,
         ],
         -1,

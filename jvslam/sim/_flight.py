@@ -25,6 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._quaternion_np import (
+    euler_to_rotmat_np,
+    quat_from_rotmat_np,
+    quat_multiply_np,
+    quat_to_rotmat_np,
+)
 from ..io._dataset import CameraInfo, Dataset, ImageStream, Stream
 from ..io._replay import IMU_STAMP_KEY
 from ._config import SimConfig
@@ -37,14 +43,7 @@ from ._sensors import (
     log_imu,
     mag_samples,
 )
-from ._trajectory import (
-    Trajectory,
-    euler_zyx_to_rotmat_np,
-    make_trajectory,
-    quat_from_rotmat_np,
-    quat_multiply_np,
-    quat_to_rotmat_np,
-)
+from ._trajectory import Trajectory, make_trajectory
 
 __all__ = [
     "Simulation",
@@ -131,7 +130,7 @@ class Simulation:
         self._scene: Scene | None = None
         self.camera = make_camera(cfg)
         self.nominal_camera = make_camera(cfg, nominal=True)
-        R_mount = euler_zyx_to_rotmat_np(np.radians(np.asarray(cfg.mount_rpy_deg, np.float64)))
+        R_mount = euler_to_rotmat_np(np.radians(np.asarray(cfg.mount_rpy_deg, np.float64)))
         self.R_body_from_cam = R_mount @ R_BODY_FROM_CAM_FORWARD
         self.q_body_from_cam = quat_from_rotmat_np(self.R_body_from_cam)
         self.p_cam_in_body = np.asarray(cfg.p_cam_in_body, np.float64)

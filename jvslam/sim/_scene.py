@@ -1143,7 +1143,7 @@ def _rotate(R: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _R_from_q(q) -> np.ndarray:
-    from ._trajectory import quat_to_rotmat_np
+    from .._quaternion_np import quat_to_rotmat_np
 
     return quat_to_rotmat_np(np.asarray(q, dtype=np.float64))
 

@@ -24,13 +24,9 @@ import math
 
 import numpy as np
 
+from .._quaternion_np import quat_exp_np, quat_multiply_np, quat_to_rotmat_np
 from ._config import SimConfig
-from ._trajectory import (
-    Trajectory,
-    quat_exp_np,
-    quat_multiply_np,
-    quat_to_rotmat_np,
-)
+from ._trajectory import Trajectory
 
 __all__ = [
     "imu_samples",

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._quaternion_np import (  # noqa: F401 - re-exported for the simulator modules
+from .._quaternion_np import (  # noqa: F401 - re-exported (tests, experiments)
+    euler_to_rotmat_np,
     quat_exp_np,
     quat_from_rotmat_np,
     quat_log_np,
@@ -71,21 +72,6 @@ def _normalize(v):
 
 def _dot(a, b):
     return np.sum(a * b, axis=-1, keepdims=True)
-
-
-def _rot_zyx(e):
-    """Rz(e2) Ry(e1) Rx(e0), e (..., 3) -> (..., 3, 3)."""
-    cr, sr = np.cos(e[..., 0]), np.sin(e[..., 0])
-    cp, sp = np.cos(e[..., 1]), np.sin(e[..., 1])
-    cy, sy = np.cos(e[..., 2]), np.sin(e[..., 2])
-    return np.stack(
-        [
-            np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
-            np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
-            np.stack([-sp, cp * sr, cp * cr], -1),
-        ],
-        -2,
-    )
 
 
 # ----------------------------------------------------------------------------- profiles
@@ -230,7 +216,7 @@ def _build_functions(cfg: SimConfig):
         env = _s7((t - air_t) / 3.0)[:, None]
         arg = 2.0 * np.pi * wob["freq"][None] * t[:, None, None] + wob["phase"][None]
         e = env * np.sum(wob["amp"][None] * (np.sin(arg) - np.sin(wob["phase"])[None]), -1)
-        return attitude(t, v_ned(t), accel(t)) @ _rot_zyx(e)
+        return attitude(t, v_ned(t), accel(t)) @ euler_to_rotmat_np(e)
 
     return v_ned, accel, R_ned_from_body
 
@@ -244,17 +230,8 @@ def _fd4(fn, t, h):
     return (fn(t - 2 * h) - 8.0 * fn(t - h) + 8.0 * fn(t + h) - fn(t + 2 * h)) / (12.0 * h)
 
 
-def euler_zyx_to_rotmat_np(rpy: np.ndarray) -> np.ndarray:
-    """[roll, pitch, yaw] (rad) -> Rz(yaw) Ry(pitch) Rx(roll) (numpy)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
+euler_zyx_to_rotmat_np = euler_to_rotmat_np
+"""[roll, pitch, yaw] (rad) -> Rz(yaw) Ry(pitch) Rx(roll) (``jvslam._quaternion_np``)."""
 
 
 # ----------------------------------------------------------------------------- trajectory
