@@ -1,0 +1,171 @@
+"""``jvslam tune FLIGHT...``: tune the INS noise levels by gradient through whole replays."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from jvslam.cli._common import CliError, add_common_flags, add_topics_flag, emit_json, info
+
+_INS = (
+    "sigma_accel sigma_gyro sigma_accel_bias sigma_gyro_bias sigma_gps_h sigma_gps_v "
+    "sigma_gps_bias_h sigma_gps_bias_v tau_gps_bias sigma_gps_vel sigma_attitude sigma_baro "
+    "sigma_baro_bias"
+).split()
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "tune",
+        help="tune filter noise levels by gradient through whole flight replays",
+        description=(
+            "Tune the GPS / attitude / baro aided INS's noise levels (and the camera time "
+            "offset) by gradient descent (optax Adam) through the whole replay of every "
+            "FLIGHT, batched in one compiled call and sharded over every JAX device. Loss: "
+            "innovation negative log-likelihood (nll, needs no ground truth), position error "
+            "against ground truth (ate), NEES consistency (nees) or ate+nees. Early stopping "
+            "on the --validate flights (held out). Writes the tuned values as a SlamConfig "
+            "TOML ([slam] ins_* fields). See docs/tuning.md."
+        ),
+    )
+    p.add_argument("flights", nargs="+", type=Path, help="training flights (MCAP / bag)")
+    p.add_argument("--out", type=Path, required=True, help="tuned configuration (TOML)")
+    p.add_argument("--loss", choices=("nll", "ate", "nees", "ate+nees"), default="nll",
+                   help="objective (default nll; the others need ground truth gt_pose)")
+    p.add_argument(
+        "--params",
+        default="all",
+        metavar="A,B",
+        help="comma-separated parameters to tune (default all INS noise levels; "
+        f"known: {', '.join(_INS)}, t_offset_cam_to_imu)",
+    )
+    p.add_argument("--validate", nargs="+", type=Path, default=[], metavar="FLIGHT",
+                   help="held-out flights for early stopping and the reported scores")
+    p.add_argument("--init", type=Path, default=None, metavar="TOML",
+                   help="start from this SlamConfig TOML's ins_* values (default: defaults)")
+    p.add_argument("--iterations", type=int, default=150, help="most iterations (default 150)")
+    p.add_argument("--lr", type=float, default=0.1,
+                   help="Adam learning rate in log units (default 0.1)")
+    p.add_argument("--patience", type=int, default=20,
+                   help="stop after this many iterations without improvement (default 20)")
+    p.add_argument("--time-budget", type=float, default=None, metavar="S",
+                   help="stop after S seconds of wall clock (compilation included)")
+    p.add_argument("--chunk", type=int, default=128,
+                   help="steps per rematerialised chunk of the gradient (memory, default 128)")
+    p.add_argument("--settle", type=float, default=5.0, metavar="S",
+                   help="seconds at the start excluded from the ground-truth losses")
+    add_topics_flag(p)
+    add_common_flags(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def _load_flight(path: Path, topics, settle: float):
+    import warnings
+
+    from jvslam.io import DatasetError, read_mcap
+    from jvslam.tune import prepare_ins_flight
+
+    if not path.exists():
+        raise CliError(f"file not found: {path}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ds = read_mcap(str(path), topics)
+        return prepare_ins_flight(ds, settle_s=settle), ds
+    except (DatasetError, ValueError, KeyError) as e:
+        raise CliError(f"{path}: {e}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.iterations < 1:
+        raise CliError(f"--iterations must be >= 1, got {args.iterations}")
+    if not args.lr > 0:
+        raise CliError(f"--lr must be > 0, got {args.lr}")
+    names = _INS if args.params == "all" else [s.strip() for s in args.params.split(",") if s]
+    bad = [n for n in names if n not in _INS + ["t_offset_cam_to_imu"]]
+    if bad:
+        raise CliError(f"--params: unknown {bad}; known: {_INS + ['t_offset_cam_to_imu']}")
+    if not args.out.parent.exists():
+        raise CliError(f"--out: folder {args.out.parent} does not exist")
+    initial = {}
+    if args.init is not None:
+        import tomllib
+
+        try:
+            data = tomllib.loads(args.init.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise CliError(f"--init {args.init}: {e}") from None
+        data = data.get("slam", data)
+        initial = {
+            k[4:]: float(v) for k, v in data.items() if k.startswith("ins_") and k[4:] in _INS
+        }
+
+    from jvslam import enable_compilation_cache
+    from jvslam.tune import InsModel, Loss, ins_param_set, tune, write_tuned_toml
+
+    enable_compilation_cache()
+    quiet = args.quiet or args.json
+    if not quiet:
+        info(f"reading {len(args.flights) + len(args.validate)} flight(s)...")
+    train = [_load_flight(f, args.topics, args.settle)[0] for f in args.flights]
+    val = [_load_flight(f, args.topics, args.settle)[0] for f in args.validate]
+    loss = Loss.named(args.loss)
+    if loss.needs_ground_truth:
+        for f, fl in zip(args.flights + args.validate, train + val, strict=True):
+            if not bool(fl.gt_valid.any()):
+                raise CliError(f"{f}: --loss {args.loss} needs ground truth (gt_pose); none here")
+    calib = {}
+    if "t_offset_cam_to_imu" in names:
+        calib["t_offset_cam_to_imu"] = float(train[0].offset0)
+    try:
+        pset = ins_param_set(initial, tune=names, calibration=calib)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    if not quiet:
+        import jax
+
+        info(
+            f"tuning {len(pset.free)} parameter(s) on {len(train)} flight(s) "
+            f"({sum(len(f.t_cam) for f in train)} steps) over {len(jax.devices())} device(s); "
+            "the first iteration compiles the gradient (minutes)..."
+        )
+    res = tune(
+        train,
+        pset,
+        model=InsModel(chunk=args.chunk),
+        loss=loss,
+        validate=val,
+        max_iterations=args.iterations,
+        learning_rate=args.lr,
+        patience=args.patience,
+        time_budget_s=args.time_budget,
+        progress=not quiet,
+    )
+    comment = (
+        f"loss {args.loss}, {len(train)} training / {len(val)} validation flight(s), "
+        f"best iteration {res.best_iteration} of {len(res.history)} ({res.stopped})"
+    )
+    write_tuned_toml(res, args.out, comment=comment)
+    summary = res.summary() | {"out": str(args.out), "loss": args.loss}
+    summary.pop("initial", None)
+    summary["initial_values"] = res.initial
+    if args.json:
+        emit_json(summary)
+    else:
+        key = "validation" if res.validation_metrics is not None else "train"
+        m0 = res.initial_validation_metrics if key == "validation" else res.initial_train_metrics
+        m1 = res.validation_metrics if key == "validation" else res.train_metrics
+        print(f"tuned {len(pset.free)} parameter(s) in {res.wall_s:.0f} s "
+              f"({len(res.history)} iterations, {res.stopped}); wrote {args.out}")
+        print(f"{'parameter':22s} {'initial':>12s} {'tuned':>12s}")
+        for p in pset.free:
+            print(f"{p.name:22s} {res.initial[p.name]:12.4g} {res.values[p.name]:12.4g}")
+        print(f"{key}: NLL/step {m0['nll_per_step']:.4f} -> {m1['nll_per_step']:.4f}", end="")
+        if m1["n_gt"] > 0:
+            print(f", position RMSE {m0['position_rmse_m']:.3f} -> {m1['position_rmse_m']:.3f} m"
+                  f", NEES/dof {m0['nees_per_dof']:.2f} -> {m1['nees_per_dof']:.2f}", end="")
+        print()
+        sys.stdout.flush()
+    return 0
