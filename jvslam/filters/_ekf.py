@@ -131,7 +131,7 @@ def ekf_update_columns(
     Hc = jnp.where(mask[:, None], H_columns, 0.0)
     finite_h = jnp.all(jnp.isfinite(Hc))
     Hc = jnp.where(jnp.isfinite(Hc), Hc, 0.0)
-    PHt = belief.cov[:, columns] @ Hc.T
+    PHt = (Hc @ belief.cov[columns, :]).T  # row gather (P symmetric): column gathers are slow
     HPHt = Hc @ PHt[columns, :]
     return ekf_update_factored(belief, PHt, HPHt, innovation, R, gate, mask, finite_h)
 
@@ -145,6 +145,7 @@ def ekf_update_factored(
     gate: float | Array | None = None,
     mask: Array | None = None,
     finite_jacobian: Array | bool = True,
+    symmetrize_result: bool = True,
 ) -> tuple[Gaussian, UpdateInfo]:
     """The EKF update from ``P H^T`` (n, m) and ``H P H^T`` (m, m) (block-sparse Jacobians).
 
@@ -157,6 +158,11 @@ def ekf_update_factored(
     innovation, so they add nothing to the Mahalanobis distance, ``log det S`` or the
     ``2 pi`` count. Finiteness is tested after masking: a NaN in a masked-out row is ignored.
     ``finite_jacobian`` says the (masked) Jacobian the caller used was finite.
+
+    The Joseph terms are one product ``C M C^T`` with ``C = [K, P H^T]`` (n, 2m) and
+    ``M = [[S, -I], [-I, 0]]``: no n x n transpose (slow on CPU at SLAM sizes). The result
+    is symmetric up to rounding; ``symmetrize_result`` (default) makes it exactly symmetric
+    at the cost of one n x n transpose (the SLAM symmetrises once per step instead).
     """
     m = innovation.shape[0]
     dtype = belief.cov.dtype
@@ -195,8 +201,11 @@ def ekf_update_factored(
     gated = jnp.asarray(False) if gate is None else d2 > gate
     P = belief.cov
     mean_new = belief.mean + K @ innovation
-    KPHt = K @ PHt.T
-    cov_new = symmetrize(P - KPHt - KPHt.T + K @ (S - unit[:, None] * eye) @ K.T)
+    C = jnp.concatenate([K, PHt], axis=1)
+    Mj = jnp.block([[S - unit[:, None] * eye, -eye], [-eye, jnp.zeros_like(eye)]])
+    cov_new = P + (C @ Mj) @ C.T
+    if symmetrize_result:
+        cov_new = symmetrize(cov_new)
     finite_out = jnp.all(jnp.isfinite(mean_new)) & jnp.all(jnp.isfinite(cov_new))
     status = jnp.asarray(0, jnp.int32)
     status = status | jnp.where(finite_in, 0, int(Status.NONFINITE_INPUT))

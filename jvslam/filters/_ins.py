@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jvslam._status import Status
-from jvslam.filters._ekf import Gaussian, chi2_threshold, ekf_update_columns
+from jvslam.filters._ekf import Gaussian, chi2_threshold, ekf_update_columns, ekf_update_factored
 from jvslam.filters._state import (
     INS_LAYOUT,
     StateLayout,
@@ -68,6 +68,7 @@ __all__ = [
     "INS_UPDATERS",
     "robot_update",
     "apply_robot_updates",
+    "apply_robot_updates_stacked",
     "ins_process",
 ]
 
@@ -492,6 +493,80 @@ def apply_robot_updates(
         ns.append(n_)
         ll = ll + l_
     return belief, jnp.stack(st).astype(jnp.int32), jnp.stack(ns), ll
+
+
+def apply_robot_updates_stacked(
+    noise: InsNoise,
+    belief: Gaussian,
+    layout: StateLayout,
+    updaters: tuple[RobotUpdater, ...],
+    inp: InsInputs,
+    symmetrize_result: bool = True,
+) -> tuple[Gaussian, Array, Array, Array]:
+    """All updaters in one EKF update (one pass over a large P instead of one per sensor).
+
+    Each sensor keeps its own chi-square gate (on its prior innovation and its block of S) and
+    its own finiteness test; the rows of gated, invalid or non-finite sensors are masked out
+    exactly. For a linear model this equals the sequential updates; the EKF relinearises
+    only once. Returns ``(belief, status (k,), nis (k,), log-likelihood)`` like
+    :func:`apply_robot_updates`.
+    """
+    x = belief.mean
+    dtype = x.dtype
+    rdim = layout.robot_dim
+    xr = x[:rdim]
+    rs, Hs, Rs, valids, finite = [], [], [], [], []
+    for u in updaters:
+        cols = layout.indices(*u.columns)
+
+        def res(xc, u=u, cols=cols):
+            return u.residual(xr.at[cols].set(xc), inp, layout)
+
+        r = res(xr[cols])
+        Hc = -jax.jacfwd(res)(xr[cols])
+        H = jnp.zeros((u.dof, rdim), dtype).at[:, cols].set(Hc)
+        ok = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(H))
+        v = u.valid(inp) & inp.step_valid
+        rs.append(jnp.where(v & ok, r, 0.0))
+        Hs.append(jnp.where(v & ok, H, 0.0))
+        Rs.append(u.noise_cov(noise, dtype))
+        valids.append(v)
+        finite.append(ok)
+    r = jnp.concatenate(rs)
+    H = jnp.concatenate(Hs, 0)
+    m = r.shape[0]
+    R = jnp.zeros((m, m), dtype)
+    PHt = belief.cov[:, :rdim] @ H.T
+    HPHt = H @ PHt[:rdim]
+    rows, nis, st, o = [], [], [], 0
+    for u, v, ok, Ri in zip(updaters, valids, finite, Rs, strict=True):
+        sl = slice(o, o + u.dof)
+        R = R.at[sl, sl].set(Ri)
+        Si = HPHt[sl, sl] + Ri
+        Li = jnp.linalg.cholesky(Si)
+        wi = jax.scipy.linalg.solve_triangular(
+            jnp.where(jnp.all(jnp.isfinite(Li)), Li, jnp.eye(u.dof, dtype=dtype)), r[sl], lower=True
+        )
+        d2 = jnp.sum(wi * wi)
+        gate = None if noise.gate_scale <= 0 else noise.gate_scale * chi2_threshold(u.dof)
+        gated = jnp.asarray(False) if gate is None else d2 > gate
+        use = v & ok & ~gated
+        rows.append(jnp.broadcast_to(use, (u.dof,)))
+        nis.append(jnp.where(v, d2, 0.0))
+        s_ = jnp.where(v & ~ok, int(Status.NONFINITE_INPUT), 0)
+        s_ = s_ | jnp.where(v & ok & gated, int(Status.GATED), 0)
+        st.append(s_)
+        o += u.dof
+    mask = jnp.concatenate(rows)
+    post, info = ekf_update_factored(
+        belief, PHt, HPHt, r, R, None, mask, True, symmetrize_result
+    )
+    common = info.status & ~int(Status.GATED)
+    status = jnp.stack(
+        [jnp.where(v, s_ | jnp.where(jnp.any(rw), common, 0), 0) for v, s_, rw in zip(
+            valids, st, rows, strict=True)]
+    ).astype(jnp.int32)
+    return normalise_quaternion_block(post, layout), status, jnp.stack(nis), info.log_likelihood
 
 
 def ins_process(

@@ -1,0 +1,1121 @@
+"""EKF-SLAM: the aided INS robot plus a fixed-capacity inverse-depth landmark map, one scan.
+
+State (:class:`StateLayout`): the 23 INS states (``jvslam.filters._ins``) followed by L
+landmark slots of 6 states. A slot holds an inverse-depth point ``[anchor (3) m, az, el (rad),
+rho (1/m)]`` (``jvslam.models._landmark``, anchored at the camera centre of its first
+observation) or, after reparametrisation by the linearity index, a Euclidean point
+``[p_ned (3), 0, 0, 0]`` whose last three states have zero covariance. Empty slots have zero
+mean and zero rows and columns in P.
+
+One step per camera frame (:func:`slam_step`):
+
+1. propagate the robot block through the IMU samples (``P_rr``, ``P_rm`` only);
+2. fuse the telemetry that arrived (GPS position / velocity, FC attitude, baro; each optional);
+3. image checks (black / flat, frozen); predict every slot's pixel with its Jacobians by
+   ``jax.jacfwd`` per block (robot pose 7 + the landmark's own 6, vmapped over slots) and its
+   2x2 innovation covariance; active search of the most uncertain visible landmarks
+   (:mod:`jvslam.filters._matching`), Mahalanobis gate, 1-point RANSAC (Civera et al. 2010)
+   and one EKF update of the inliers built from the Jacobian blocks;
+4. map management: reparametrisation, deletion (failure ratio, unbounded search area, behind
+   the camera, negative inverse depth), landmarks out of view for long leave for the
+   persistent map, persistent landmarks predicted visible re-enter, and new landmarks from
+   the host's corners in empty grid cells (evicting the stalest when the map is full).
+
+No NaN reaches the state: inputs are sanitised, every update is guarded (``ekf_update``), and
+a step whose result is not finite keeps the propagated state and says so in its status.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jvslam._status import Status
+from jvslam.filters._blas import single_threaded_blas
+from jvslam.filters._ekf import Gaussian, ekf_update_factored
+from jvslam.filters._ins import (
+    AttitudeUpdater,
+    BaroUpdater,
+    GpsPositionUpdater,
+    GpsVelocityUpdater,
+    InsInputs,
+    InsMeasurements,
+    InsNoise,
+    apply_robot_updates_stacked,
+    initial_ins_belief,
+    ins_inputs,
+    ins_process,
+)
+from jvslam.filters._matching import extract_patches, half_resolution, match_patches
+from jvslam.filters._slam_config import CameraCalibration, SlamConfig
+from jvslam.filters._state import (
+    INS_LAYOUT,
+    StateLayout,
+    normalise_quaternion_block,
+    propagate_robot_block,
+)
+from jvslam.models._landmark import (
+    idp_to_euclidean,
+    inverse_depth_from_ray,
+    landmark_to_cam_direction,
+    linearity_index,
+)
+from jvslam.models._measurement import camera_pose_in_ned
+from jvslam.models._motion import quat_tangent_jacobian
+
+Array = jax.Array
+
+__all__ = [
+    "LandmarkSlots",
+    "PersistentMap",
+    "SlamState",
+    "SlamStepInputs",
+    "SlamOutput",
+    "SENSOR_NAMES",
+    "slam_layout",
+    "initial_slam_state",
+    "slam_step",
+    "visual_block_products",
+    "run_slam",
+    "detect_corners",
+    "describe_slam_status",
+]
+
+LANDMARK_DIM = 6
+#: columns of ``SlamOutput.sensor_status``
+SENSOR_NAMES = ("gps", "gps_vel", "attitude", "baro", "vision")
+_POSE = np.concatenate([np.arange(0, 3), np.arange(3, 7)]).astype(np.int32)  # p, q
+
+
+class LandmarkSlots(NamedTuple):
+    """Bookkeeping of the L EKF landmark slots (the estimates live in the belief)."""
+
+    active: Array  # (L,) bool
+    euclidean: Array  # (L,) bool: reparametrised to [p_ned, 0, 0, 0]
+    id: Array  # (L,) int32 persistent id, -1 empty
+    pm_index: Array  # (L,) int32 entry in the persistent map, -1 none yet
+    patch0: Array  # (L, p, p, 3) uint8 full-resolution patch of the first observation
+    patch1: Array  # (L, p, p, 3) uint8 half-resolution patch
+    n_search: Array  # (L,) int32 times searched
+    n_match: Array  # (L,) int32 times matched and used (RANSAC inlier)
+    n_unseen: Array  # (L,) int32 consecutive frames not predicted visible
+
+
+class PersistentMap(NamedTuple):
+    """Landmarks outside the covariance (M entries, ring buffer)."""
+
+    xyz: Array  # (M, 3) NED m
+    cov: Array  # (M, 3, 3) marginal covariance when it left the EKF
+    patch0: Array  # (M, p, p, 3) uint8
+    patch1: Array  # (M, p, p, 3) uint8
+    id: Array  # (M,) int32, -1 empty
+    valid: Array  # (M,) bool
+    in_ekf: Array  # (M,) bool: currently active in the EKF (not a candidate)
+    n_match: Array  # (M,) int32
+    ptr: Array  # () int32 next ring position
+
+
+class SlamState(NamedTuple):
+    """The scan carry: belief, slots, persistent map and a few scalars."""
+
+    belief: Gaussian
+    slots: LandmarkSlots
+    pmap: PersistentMap
+    next_id: Array  # () int32
+    ground_down: Array  # () NED down of the ground plane (m)
+    prev_thumb: Array  # (h, w, 3) float32 thumbnail of the previous frame (frozen test)
+
+
+class SlamStepInputs(NamedTuple):
+    """One step's inputs: the INS inputs row, the frame and the host's corner candidates."""
+
+    ins: InsInputs
+    frame: Array  # (H, W, 3) uint8
+    corners: Array  # (C, 2) px
+    corner_valid: Array  # (C,) bool
+
+
+class SlamOutput(NamedTuple):
+    """Per-step results (numpy, step axis first) and the persistent map at the end.
+
+    Attributes:
+        t: (S,) frame time on the telemetry clock (s since ``steps.info.t0_ns``).
+        robot_mean, robot_cov_diag: (S, 23) INS-layout robot state and variances.
+        pose_cov: (S, 6, 6) covariance of [position NED (m), attitude error rotation vector
+            (rad, body-side perturbation ``q = q_hat exp(dtheta)``)].
+        lm_xyz: (S, L, 3) NED Euclidean point of every slot (inverse depth converted with
+            rho clamped at 1e-4 /m; 0 for empty slots).
+        lm_active, lm_euclidean: (S, L) bool; lm_id: (S, L) int32 persistent id (-1 empty).
+        lm_pixel_pred: (S, L, 2) predicted pixel; lm_search_cov: (S, L, 2, 2) innovation
+            covariance (px^2) at the prediction; lm_visible: (S, L) predicted in the image.
+        lm_matched: (S, L) matched by the active search; lm_inlier: (S, L) used in the update.
+        step_status: (S,) int32 ``jvslam._status.Status`` bits of the step.
+        sensor_status: (S, 5) int32 status bits of gps, gps_vel, attitude, baro, vision.
+        nis: (S, 5) normalised innovation squared of those updates (0 when none).
+        n_active, n_new, n_matched, n_inliers, n_deleted, n_reobserved, n_searched,
+            n_visible, n_to_persistent: (S,) int32 counts.
+        pm_xyz (M, 3), pm_cov (M, 3, 3), pm_id (M,), pm_valid (M,): the persistent map at
+            the end (landmarks still in the EKF included, with their final estimate).
+        timings: {"compile_s", "step_ms" (S,) per-step wall time (chunk time / steps),
+            "total_s", "frames_s" (decoding + corners)}.
+    """
+
+    t: np.ndarray
+    robot_mean: np.ndarray
+    robot_cov_diag: np.ndarray
+    pose_cov: np.ndarray
+    lm_xyz: np.ndarray
+    lm_active: np.ndarray
+    lm_euclidean: np.ndarray
+    lm_id: np.ndarray
+    lm_pixel_pred: np.ndarray
+    lm_search_cov: np.ndarray
+    lm_visible: np.ndarray
+    lm_matched: np.ndarray
+    lm_inlier: np.ndarray
+    step_status: np.ndarray
+    sensor_status: np.ndarray
+    nis: np.ndarray
+    n_active: np.ndarray
+    n_new: np.ndarray
+    n_matched: np.ndarray
+    n_inliers: np.ndarray
+    n_deleted: np.ndarray
+    n_reobserved: np.ndarray
+    n_searched: np.ndarray
+    n_visible: np.ndarray
+    n_to_persistent: np.ndarray
+    pm_xyz: np.ndarray
+    pm_cov: np.ndarray
+    pm_id: np.ndarray
+    pm_valid: np.ndarray
+    timings: dict
+
+
+def slam_layout(config: SlamConfig) -> StateLayout:
+    """The INS robot blocks plus ``config.map_capacity`` inverse-depth slots."""
+    return INS_LAYOUT.with_landmarks(config.map_capacity, LANDMARK_DIM)
+
+
+def _updaters(config: SlamConfig):
+    u = []
+    for use, upd in (
+        (config.use_gps, GpsPositionUpdater()),
+        (config.use_gps_vel, GpsVelocityUpdater()),
+        (config.use_attitude, AttitudeUpdater()),
+        (config.use_baro, BaroUpdater()),
+    ):
+        if use:
+            u.append(upd)
+    return tuple(u)
+
+
+class _Static(NamedTuple):
+    """Camera and geometry passed as traced arrays (no recompilation on a new calibration)."""
+
+    camera: object  # jvslam.models.Camera
+    R_cam_from_body: Array
+    p_cam_in_body: Array
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry per slot
+
+
+def _cam_vector(pose: Array, lm: Array, euclid: Array, geo: _Static) -> Array:
+    """Homogeneous camera-frame vector of one slot (IDP or Euclidean)."""
+    p_cam, R_cn = camera_pose_in_ned(pose[0:3], pose[3:7], geo.R_cam_from_body, geo.p_cam_in_body)
+    h_idp = landmark_to_cam_direction(lm, p_cam, R_cn)
+    h_euc = R_cn @ (lm[0:3] - p_cam)
+    return jnp.where(euclid, h_euc, h_idp)
+
+
+def _project_slot(pose, lm, euclid, geo: _Static, margin):
+    h = _cam_vector(pose, lm, euclid, geo)
+    uv, valid = geo.camera.project(h, check_image=True, margin=margin)
+    return uv, (valid, h)
+
+
+def _predict_all(x, lms, euclid, geo: _Static, margin):
+    """Pixels, validity, camera vectors and per-block Jacobians of all L slots (vmapped)."""
+    pose = x[_POSE]
+
+    def one(lm, e):
+        def f(pp, ll):
+            uv, aux = _project_slot(pp, ll, e, geo, margin)
+            return uv, (uv, aux)
+
+        (J_r, J_l), (uv, (valid, h)) = jax.jacfwd(f, argnums=(0, 1), has_aux=True)(pose, lm)
+        return uv, valid, h, J_r, J_l
+
+    return jax.vmap(one)(lms, euclid)
+
+
+def _lm_euclidean_point(lm: Array, euclid: Array) -> Array:
+    l_safe = lm.at[5].set(jnp.maximum(lm[5], 1e-4))
+    return jnp.where(euclid, lm[0:3], idp_to_euclidean(l_safe))
+
+
+def _init_landmark(pose, uv, rho, geo: _Static):
+    ray, _ = geo.camera.unproject(uv, check_image=False)
+    p_cam, R_cn = camera_pose_in_ned(pose[0:3], pose[3:7], geo.R_cam_from_body, geo.p_cam_in_body)
+    return inverse_depth_from_ray(ray, p_cam, R_cn, rho)
+
+
+def _depth_prior(pose, uv, ground_down, geo: _Static, config: SlamConfig):
+    """(rho0, sigma_rho) for a new ray: ground plane below the horizon, else the single guess."""
+    ray, _ = geo.camera.unproject(uv, check_image=False)
+    p_cam, R_cn = camera_pose_in_ned(pose[0:3], pose[3:7], geo.R_cam_from_body, geo.p_cam_in_body)
+    m = R_cn.T @ ray
+    rho_hi_max = 1.0 / config.d_min_m
+    rho_single, sig_single = 0.5 * rho_hi_max, 0.25 * rho_hi_max
+    if config.depth_prior == "single":
+        return jnp.asarray(rho_single, pose.dtype), jnp.asarray(sig_single, pose.dtype)
+    h = ground_down - p_cam[2]  # camera height above the plane (m)
+    dn = m[2] / jnp.maximum(jnp.linalg.norm(m), 1e-12)  # downward component of the unit ray
+    sg = config.ground_sigma_m
+    lo = dn / jnp.maximum(h + 2.0 * sg, 1.0)
+    hi = jnp.minimum(dn / jnp.maximum(h - 2.0 * sg, 1.0), rho_hi_max)
+    use = (dn > 0.02) & (h > 0.0) & (hi > lo)
+    rho0 = jnp.where(use, 0.5 * (lo + hi), rho_single)
+    sig = jnp.where(use, jnp.maximum(0.25 * (hi - lo), 1e-3), sig_single)
+    return rho0, sig
+
+
+def _pose_cov(x: Array, P: Array) -> Array:
+    G = 4.0 * quat_tangent_jacobian(x[3:7]).T  # (3, 4): dtheta = 4 J^T dq for unit q
+    T = jnp.zeros((6, 7), x.dtype).at[0:3, 0:3].set(jnp.eye(3, dtype=x.dtype))
+    T = T.at[3:6, 3:7].set(G)
+    Pp = P[_POSE][:, _POSE]
+    return T @ Pp @ T.T
+
+
+def visual_block_products(P: Array, H_r: Array, H_l: Array, lm_idx: Array) -> tuple[Array, Array]:
+    """``H P`` (2K, n) and ``H P H^T`` (2K, 2K) of K pixel measurements from the blocks.
+
+    Measurement k depends on the robot pose (p, q: 7 states, Jacobian ``H_r[k]`` (2, 7)) and on
+    its landmark's 6 states ``lm_idx[k]`` (``H_l[k]`` (2, 6)): ``H = [H_r, 0.., H_l, 0..]``
+    without forming it (O(K n) instead of O(K n^2)). Rows of P are gathered (P symmetric).
+    """
+    K = H_r.shape[0]
+    n = P.shape[0]
+    HP = jnp.einsum("kia,an->kin", H_r, P[_POSE, :]) + jnp.einsum(
+        "kib,kbn->kin", H_l, P[lm_idx, :]
+    )
+    HP = HP.reshape(2 * K, n)
+    HPHt = jnp.einsum("kia,ma->kim", H_r, HP[:, _POSE]) + jnp.einsum(
+        "kib,mkb->kim", H_l, HP[:, lm_idx]
+    )
+    HPHt = HPHt.reshape(2 * K, 2 * K)
+    return HP, 0.5 * (HPHt + HPHt.T)
+
+
+# ---------------------------------------------------------------------------------------------
+# Initial state
+
+
+def initial_slam_state(
+    belief_robot: Gaussian, config: SlamConfig, image_hw: tuple[int, int]
+) -> SlamState:
+    """Robot belief (23) extended by empty landmark slots; empty persistent map."""
+    layout = slam_layout(config)
+    n, r = layout.dim, layout.robot_dim
+    dt = belief_robot.mean.dtype
+    x = jnp.zeros((n,), dt).at[:r].set(belief_robot.mean)
+    P = jnp.zeros((n, n), dt).at[:r, :r].set(belief_robot.cov)
+    L, M, p = config.map_capacity, config.persistent_capacity, config.patch_size
+    zi = lambda k: jnp.zeros((k,), jnp.int32)  # noqa: E731
+    slots = LandmarkSlots(
+        jnp.zeros((L,), bool),
+        jnp.zeros((L,), bool),
+        jnp.full((L,), -1, jnp.int32),
+        jnp.full((L,), -1, jnp.int32),
+        jnp.zeros((L, p, p, 3), jnp.uint8),
+        jnp.zeros((L, p, p, 3), jnp.uint8),
+        zi(L),
+        zi(L),
+        zi(L),
+    )
+    pmap = PersistentMap(
+        jnp.zeros((M, 3), dt),
+        jnp.zeros((M, 3, 3), dt),
+        jnp.zeros((M, p, p, 3), jnp.uint8),
+        jnp.zeros((M, p, p, 3), jnp.uint8),
+        jnp.full((M,), -1, jnp.int32),
+        jnp.zeros((M,), bool),
+        jnp.zeros((M,), bool),
+        zi(M),
+        jnp.zeros((), jnp.int32),
+    )
+    ground = belief_robot.mean[2] + config.initial_agl_m
+    th = _thumb_shape(image_hw)
+    return SlamState(
+        Gaussian(x, P),
+        slots,
+        pmap,
+        jnp.zeros((), jnp.int32),
+        jnp.asarray(ground, dt),
+        jnp.full(th + (3,), -1.0, jnp.float32),
+    )
+
+
+def _thumb_shape(hw):
+    return (hw[0] // 8, hw[1] // 8)
+
+
+def _thumb(frame: Array) -> Array:
+    h, w = frame.shape[0] // 8 * 8, frame.shape[1] // 8 * 8
+    f = frame[:h, :w].astype(jnp.float32) / 255.0
+    return f.reshape(h // 8, 8, w // 8, 8, 3).mean(axis=(1, 3))
+
+
+# ---------------------------------------------------------------------------------------------
+# Covariance helpers on landmark slots
+
+
+def _zero_slots(P: Array, x: Array, layout: StateLayout, drop: Array) -> tuple[Array, Array]:
+    """Zero the mean and the rows / columns of the slots with ``drop`` (L,) True."""
+    keep = jnp.concatenate(
+        [jnp.ones((layout.robot_dim,), bool), jnp.repeat(~drop, layout.landmark_dim)]
+    )
+    return jnp.where(keep[:, None] & keep[None, :], P, 0.0), jnp.where(keep, x, 0.0)
+
+
+def _transform_slots(P: Array, x_new: Array, layout: StateLayout, T: Array) -> Array:
+    """``P <- T P T^T`` with T block-diagonal: identity on the robot, T_j (6, 6) per slot."""
+    r, L, d = layout.robot_dim, layout.n_landmarks, layout.landmark_dim
+    n = P.shape[0]
+    rows = jnp.einsum("lij,ljn->lin", T, P[r:, :].reshape(L, d, n)).reshape(L * d, n)
+    P = P.at[r:, :].set(rows)
+    cols = jnp.einsum("nlj,lij->nli", P[:, r:].reshape(n, L, d), T).reshape(n, L * d)
+    P = P.at[:, r:].set(cols)
+    return 0.5 * (P + P.T)
+
+
+# ---------------------------------------------------------------------------------------------
+# The step
+
+
+def _sanitize_imu(inp: InsInputs) -> tuple[InsInputs, Array]:
+    """Non-finite IMU samples are replaced by the mean of the step's finite ones (or masked
+    out when none is finite). Returns the inputs and whether anything was replaced."""
+    ok = jnp.all(jnp.isfinite(inp.accel), -1) & jnp.all(jnp.isfinite(inp.gyro), -1)
+    ok = ok & jnp.isfinite(inp.dt)
+    bad = inp.mask & ~ok
+    good = inp.mask & ok
+    ng = jnp.maximum(jnp.sum(good), 1)
+    mean_a = jnp.sum(jnp.where(good[:, None], inp.accel, 0.0), 0) / ng
+    mean_w = jnp.sum(jnp.where(good[:, None], inp.gyro, 0.0), 0) / ng
+    accel = jnp.where(ok[:, None], inp.accel, mean_a)
+    gyro = jnp.where(ok[:, None], inp.gyro, mean_w)
+    dt = jnp.where(jnp.isfinite(inp.dt), inp.dt, 0.0)
+    mask = inp.mask & (ok | jnp.any(good))
+    return inp._replace(accel=accel, gyro=gyro, dt=dt, mask=mask), jnp.any(bad)
+
+
+def slam_step(
+    config: SlamConfig, noise: InsNoise, geo: _Static, state: SlamState, inp: SlamStepInputs
+) -> tuple[SlamState, dict]:
+    """One frame of EKF-SLAM (pure; see the module docstring). Returns the new state and the
+    per-step outputs (a dict of arrays)."""
+    layout = slam_layout(config)
+    r_dim, L = layout.robot_dim, layout.n_landmarks
+    K = config.max_search
+    ps = config.patch_size
+    half = ps // 2
+    cam = geo.camera
+    W, H = cam.width, cam.height
+    st_step = jnp.asarray(0, jnp.int32)
+    valid_step = inp.ins.step_valid
+    state0 = state
+
+    # 1. propagation ----------------------------------------------------------------------
+    ins, imu_bad = _sanitize_imu(inp.ins)
+    st_step = st_step | jnp.where(imu_bad, int(Status.NONFINITE_INPUT), 0)
+    belief = state.belief
+    x_r, F, Q = ins_process(noise, belief.mean[:r_dim], ins, layout)
+    prop_ok = jnp.all(jnp.isfinite(x_r)) & jnp.all(jnp.isfinite(F)) & jnp.all(jnp.isfinite(Q))
+    x_r = jnp.where(prop_ok, x_r, belief.mean[:r_dim])
+    F = jnp.where(prop_ok, F, jnp.eye(r_dim, dtype=F.dtype))
+    Q = jnp.where(prop_ok, Q, 0.0)
+    st_step = st_step | jnp.where(prop_ok, 0, int(Status.NONFINITE_INPUT))
+    belief = propagate_robot_block(belief, layout, x_r, F, Q)
+    belief = normalise_quaternion_block(belief, layout)
+
+    # 2. telemetry ----------------------------------------------------------------------
+    ups = _updaters(config)
+    full_st = jnp.zeros((4,), jnp.int32)
+    full_nis = jnp.zeros((4,), belief.mean.dtype)
+    if ups:
+        belief, st_tel, nis_tel, _ = apply_robot_updates_stacked(
+            noise, belief, layout, ups, ins, symmetrize_result=False
+        )
+    names = ("gps", "gps_vel", "attitude", "baro")
+    for i, u in enumerate(ups):
+        full_st = full_st.at[names.index(u.name)].set(st_tel[i])
+        full_nis = full_nis.at[names.index(u.name)].set(nis_tel[i])
+    st_step = st_step | jnp.where(
+        jnp.any((full_st & int(Status.NONFINITE_INPUT)) != 0), int(Status.NONFINITE_INPUT), 0
+    )
+
+    # 3. vision -------------------------------------------------------------------------
+    frame = inp.frame
+    thumb = _thumb(frame)
+    img_std = jnp.std(thumb)
+    unusable = img_std < config.min_image_std
+    frozen = jnp.mean(jnp.abs(thumb - state.prev_thumb)) < config.frozen_threshold
+    use_img = valid_step & ~unusable & ~frozen
+    st_step = st_step | jnp.where(valid_step & unusable, int(Status.IMAGE_UNUSABLE), 0)
+    st_step = st_step | jnp.where(valid_step & frozen & ~unusable, int(Status.FROZEN_IMAGE), 0)
+
+    slots = state.slots
+    x, P = belief
+    lms = layout.landmarks(x)
+    margin = float(half + 1)
+    uv, proj_ok, hcam, J_r, J_l = _predict_all(x, lms, slots.euclidean, geo, margin)
+    lm_idx = layout.landmark_indices(jnp.arange(L))  # (L, 6)
+    idx13 = jnp.concatenate([jnp.broadcast_to(jnp.asarray(_POSE), (L, 7)), lm_idx], axis=1)
+    Pb = P[idx13[:, :, None], idx13[:, None, :]]  # (L, 13, 13)
+    Hb = jnp.concatenate([J_r, J_l], axis=2)  # (L, 2, 13)
+    R_px = (config.pixel_sigma**2) * jnp.eye(2, dtype=x.dtype)
+    S = jnp.einsum("lia,lab,ljb->lij", Hb, Pb, Hb) + R_px
+    S = 0.5 * (S + jnp.swapaxes(S, 1, 2))
+    finite_pred = jnp.all(jnp.isfinite(uv), -1) & jnp.all(jnp.isfinite(S), (-1, -2))
+    visible = slots.active & proj_ok & finite_pred
+    # search-region size: n_sigma times the largest std of S
+    tr = S[:, 0, 0] + S[:, 1, 1]
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] ** 2
+    lam_max = 0.5 * tr + jnp.sqrt(jnp.maximum(0.25 * tr * tr - det, 0.0))
+    search_px = config.n_sigma * jnp.sqrt(jnp.maximum(lam_max, 0.0))
+    too_big = visible & (search_px > config.kill_search_px)
+    searchable = visible & ~too_big & use_img
+    score_sel = jnp.where(searchable, tr, -jnp.inf)
+    _, sel = jax.lax.top_k(score_sel, K)  # most uncertain first
+    sel_ok = searchable[sel]
+    z, zncc, searched = match_patches(
+        frame, slots.patch0[sel], slots.patch1[sel], uv[sel], S[sel], sel_ok,
+        config.n_sigma, config.search_radius_px,
+    )
+    searched = searched & sel_ok
+    r_px = z - uv[sel]  # (K, 2)
+    S_sel = S[sel]
+    S_inv = jnp.linalg.inv(S_sel + 1e-12 * jnp.eye(2, dtype=x.dtype))
+    d2 = jnp.einsum("ki,kij,kj->k", r_px, S_inv, r_px)
+    matched = searched & (zncc >= config.min_zncc) & (d2 <= config.gate_chi2)
+    matched = matched & jnp.all(jnp.isfinite(r_px), -1)
+    r_px = jnp.where(matched[:, None], r_px, 0.0)
+
+    # block products H P (2K, n) (row gathers of the symmetric P: column gathers are slow
+    # on CPU) and H P H^T (2K, 2K)
+    Hr_s, Hl_s, li_s = J_r[sel], J_l[sel], lm_idx[sel]
+    Hr_s = jnp.where(matched[:, None, None], Hr_s, 0.0)
+    Hl_s = jnp.where(matched[:, None, None], Hl_s, 0.0)
+    n = P.shape[0]
+    HP, HPHt = visual_block_products(P, Hr_s, Hl_s, li_s)
+    # 1-point RANSAC, linearised: hypothesis i moves every prediction by HPHt[:, i] S_ii^-1 r_i
+    w = jnp.einsum("kij,kj->ki", S_inv, r_px)  # (K, 2)
+    D = jnp.einsum("mki,ki->mk", HPHt.reshape(2 * K, K, 2), w)  # (2K, K): change per hyp
+    res_after = r_px.reshape(2 * K)[:, None] - D  # (2K, K)
+    res_after = res_after.reshape(K, 2, K)
+    err = jnp.sqrt(jnp.sum(res_after**2, axis=1))  # (K match, K hyp)
+    inl = (err < config.ransac_threshold_px) & matched[:, None] & matched[None, :]
+    support = jnp.sum(inl, axis=0)
+    best = jnp.argmax(support)
+    inlier = inl[:, best] & (support[best] >= config.min_ransac_support)
+    # the update uses at most max_update inliers (the most uncertain first: sel is ordered)
+    U = min(config.max_update, K)
+    u_sel = jnp.nonzero(inlier, size=U, fill_value=K)[0]
+    u_ok = u_sel < K
+    u_c = jnp.clip(u_sel, 0, K - 1)
+    inlier = jnp.zeros((K,), bool).at[u_sel].set(u_ok, mode="drop")
+    rows = (2 * u_c[:, None] + jnp.arange(2)[None, :]).reshape(-1)
+    HP_u = HP[rows]  # (2U, n)
+    HPHt_u = HPHt[rows][:, rows]
+    r_u = r_px[u_c].reshape(-1)
+    mask_rows = jnp.repeat(u_ok, 2)
+    R_all = (config.pixel_sigma**2) * jnp.eye(2 * U, dtype=x.dtype)
+    post, vinfo = ekf_update_factored(
+        Gaussian(x, P), HP_u.T, HPHt_u, r_u, R_all, None, mask_rows, True, False
+    )
+    any_inl = jnp.any(inlier)
+    v_status = jnp.where(any_inl, vinfo.status, 0)
+    v_nis = jnp.where(any_inl, vinfo.mahalanobis, 0.0)
+    belief = jax.tree.map(lambda a, b: jnp.where(use_img, a, b), post, Gaussian(x, P))
+    belief = normalise_quaternion_block(belief, layout)
+    n_visible = jnp.sum(visible)
+    st_step = st_step | jnp.where(
+        use_img & (n_visible > 0) & ~any_inl & (jnp.sum(slots.active) > 0), int(Status.LOST), 0
+    )
+
+    # per-slot results of this frame
+    matched_L = jnp.zeros((L,), bool).at[sel].set(matched & use_img)
+    inlier_L = jnp.zeros((L,), bool).at[sel].set(inlier & use_img)
+    searched_L = jnp.zeros((L,), bool).at[sel].set(searched & use_img)
+    n_search = slots.n_search + searched_L.astype(jnp.int32)
+    n_match = slots.n_match + inlier_L.astype(jnp.int32)
+    n_unseen = jnp.where(visible | ~slots.active, 0, slots.n_unseen + 1)
+
+    # 4. map management -----------------------------------------------------------------
+    x, P = belief
+    lms = layout.landmarks(x)
+    p_cam, R_cn = camera_pose_in_ned(
+        x[0:3], x[3:7], geo.R_cam_from_body, geo.p_cam_in_body
+    )
+    euclid = slots.euclidean
+    # reparametrisation by the linearity index
+    sig_rho = jnp.sqrt(jnp.maximum(P[lm_idx[:, 5], lm_idx[:, 5]], 0.0))
+    lin = jax.vmap(lambda l_, s_: linearity_index(l_, s_, p_cam))(lms, sig_rho)
+    convert = slots.active & ~euclid & (lin < config.reparam_threshold) & (lms[:, 5] > 0)
+
+    def do_convert(args):
+        P_, x_ = args
+        lms_ = layout.landmarks(x_)
+        J = jax.vmap(jax.jacfwd(idp_to_euclidean))(lms_)  # (L, 3, 6)
+        T6 = jnp.zeros((L, 6, 6), x_.dtype).at[:, 0:3, :].set(J)
+        eye = jnp.broadcast_to(jnp.eye(6, dtype=x_.dtype), (L, 6, 6))
+        T6 = jnp.where(convert[:, None, None], T6, eye)
+        pe = jax.vmap(idp_to_euclidean)(lms_)
+        new = jnp.where(
+            convert[:, None], jnp.concatenate([pe, jnp.zeros_like(pe)], 1), lms_
+        )
+        x_ = x_.at[r_dim:].set(new.reshape(-1))
+        return _transform_slots(P_, x_, layout, T6), x_
+
+    P, x = jax.lax.cond(jnp.any(convert), do_convert, lambda a: a, (P, x))
+    euclid = euclid | convert
+    lms = layout.landmarks(x)
+
+    # deletion and leaving
+    behind = slots.active & (hcam[:, 2] <= 0.0)
+    neg_rho = slots.active & ~euclid & (lms[:, 5] < 0.0)
+    bad_ratio = (
+        slots.active
+        & (n_search >= config.kill_min_searches)
+        & (n_match.astype(jnp.float32) < config.kill_ratio * n_search.astype(jnp.float32))
+    )
+    good = n_match >= config.persist_min_matches
+    out_long = slots.active & (n_unseen >= config.out_of_view_steps)
+    delete = (too_big | neg_rho | bad_ratio | ((behind | out_long) & ~good)) & slots.active
+    leave = slots.active & ~delete & (behind | out_long) & good
+
+    # persistent-map candidates for re-entry (predicted visible, not in the EKF)
+    pm = state.pmap
+    R_ = R_cn
+
+    def proj_pm(pt):
+        uvp, ok = cam.project(R_ @ (pt - p_cam), check_image=True, margin=margin + 4.0)
+        return uvp, ok
+
+    uv_pm, ok_pm = jax.vmap(proj_pm)(pm.xyz)
+    dist_pm = jnp.linalg.norm(pm.xyz - p_cam, axis=1)
+    cand_pm = pm.valid & ~pm.in_ekf & ok_pm & use_img & (dist_pm > config.d_min_m)
+
+    # grid occupancy from visible landmarks that stay
+    gc, gr = config.grid_cols, config.grid_rows
+
+    def cell_of(q):
+        cx = jnp.clip(jnp.floor(q[..., 0] / W * gc), 0, gc - 1).astype(jnp.int32)
+        cy = jnp.clip(jnp.floor(q[..., 1] / H * gr), 0, gr - 1).astype(jnp.int32)
+        return cy * gc + cx
+
+    stays_vis = visible & ~delete & ~leave
+    occ = jnp.zeros((gc * gr,), bool).at[cell_of(uv)].max(stays_vis)
+    # re-entry: one per free cell, most matched first
+    Kr = config.max_reactivate_per_step
+    pm_score = jnp.where(cand_pm & ~occ[cell_of(uv_pm)], pm.n_match.astype(x.dtype), -jnp.inf)
+    pm_score_top, pm_sel = jax.lax.top_k(pm_score, Kr)
+    pm_sel_ok = jnp.isfinite(pm_score_top)
+    # avoid two re-entries in one cell
+    cells_re = cell_of(uv_pm[pm_sel])
+    dup = jnp.any(
+        (cells_re[:, None] == cells_re[None, :]) & jnp.tril(jnp.ones((Kr, Kr), bool), -1)
+        & pm_sel_ok[None, :],
+        axis=1,
+    )
+    pm_sel_ok = pm_sel_ok & ~dup
+    occ = occ.at[cells_re].max(pm_sel_ok)
+
+    # new-landmark candidates from the corners
+    C = inp.corners.shape[0]
+    cxy = inp.corners
+    im = config.init_margin_px
+    in_img = (
+        (cxy[:, 0] >= im)
+        & (cxy[:, 0] <= W - 1 - im)
+        & (cxy[:, 1] >= im)
+        & (cxy[:, 1] <= H - 1 - im)
+    )
+    ccell = cell_of(cxy)
+    pts_taken = jnp.concatenate([uv, uv_pm[pm_sel]], 0)
+    taken_ok = jnp.concatenate([stays_vis, pm_sel_ok], 0)
+    dmin = jnp.min(
+        jnp.where(
+            taken_ok[None, :],
+            jnp.linalg.norm(cxy[:, None, :] - pts_taken[None, :, :], axis=-1),
+            jnp.inf,
+        ),
+        axis=1,
+    )
+    c_ok = (
+        inp.corner_valid & in_img & ~occ[ccell] & (dmin >= config.min_separation_px) & use_img
+        & jnp.all(jnp.isfinite(cxy), -1)
+    )
+    earlier = jnp.tril(jnp.ones((C, C), bool), -1)
+    first = ~jnp.any(earlier & (ccell[:, None] == ccell[None, :]) & c_ok[None, :], axis=1)
+    c_sel_mask = c_ok & first
+    Kn = config.max_new_per_step
+    c_sel = jnp.nonzero(c_sel_mask, size=Kn, fill_value=0)[0]
+    c_sel_ok = jnp.arange(Kn) < jnp.sum(c_sel_mask)
+
+    # make room: evict the stalest landmarks when the map is full
+    free0 = ~slots.active | delete | leave
+    want = jnp.sum(pm_sel_ok) + jnp.sum(c_sel_ok)
+    need = jnp.maximum(want - jnp.sum(free0), 0)
+    map_full = need > 0
+    st_step = st_step | jnp.where(map_full, int(Status.MAP_FULL), 0)
+    ev_score = jnp.where(
+        slots.active & ~free0 & ~inlier_L,
+        (~visible).astype(x.dtype) * 1e6
+        + n_unseen.astype(x.dtype) * 1e3
+        + (n_search - n_match).astype(x.dtype),
+        -jnp.inf,
+    )
+    Ke = Kr + Kn
+    ev_top, ev_sel = jax.lax.top_k(ev_score, Ke)
+    ev_ok = (jnp.arange(Ke) < need) & jnp.isfinite(ev_top)
+    evict = jnp.zeros((L,), bool).at[ev_sel].max(ev_ok)
+    leave = leave | (evict & good)
+    delete = delete | (evict & ~good)
+
+    # write leaving landmarks to the persistent map
+    M = config.persistent_capacity
+    pe_all = jax.vmap(_lm_euclidean_point)(lms, euclid)
+    Jl = jax.vmap(lambda l_, e_: jax.jacfwd(_lm_euclidean_point)(l_, e_))(lms, euclid)  # (L,3,6)
+    Pll = P[lm_idx[:, :, None], lm_idx[:, None, :]]
+    cov_all = jnp.einsum("lia,lab,ljb->lij", Jl, Pll, Jl)
+    new_pm = leave & (slots.pm_index < 0)
+    rank = jnp.cumsum(new_pm) - 1
+    tgt_new = (pm.ptr + rank) % M
+    tgt = jnp.where(slots.pm_index >= 0, slots.pm_index, tgt_new).astype(jnp.int32)
+    tgt_w = jnp.where(leave, tgt, M)  # M = dropped
+    pm_xyz = pm.xyz.at[tgt_w].set(pe_all, mode="drop")
+    pm_cov = pm.cov.at[tgt_w].set(cov_all, mode="drop")
+    pm_p0 = pm.patch0.at[tgt_w].set(slots.patch0, mode="drop")
+    pm_p1 = pm.patch1.at[tgt_w].set(slots.patch1, mode="drop")
+    pm_id = pm.id.at[tgt_w].set(slots.id, mode="drop")
+    pm_valid = pm.valid.at[tgt_w].set(True, mode="drop")
+    pm_nm = pm.n_match.at[tgt_w].set(n_match, mode="drop")
+    # a deleted landmark that had a persistent entry frees it from "in EKF" too (kept there)
+    rel = jnp.where((leave | delete) & (slots.pm_index >= 0), slots.pm_index, M)
+    pm_in = pm.in_ekf.at[rel].set(False, mode="drop")
+    # a deleted re-entered landmark is not offered again
+    pm_valid = pm_valid.at[jnp.where(delete & (slots.pm_index >= 0), slots.pm_index, M)].set(
+        False, mode="drop"
+    )
+    pm_in = pm_in.at[tgt_w].set(False, mode="drop")
+    # a ring slot overwritten by a new entry that was in the EKF: detach that slot
+    overwritten = jnp.where(leave & (slots.pm_index < 0), tgt_new, M)
+    ptr = ((pm.ptr + jnp.sum(new_pm)) % M).astype(jnp.int32)
+
+    gone = delete | leave
+    P, x = jax.lax.cond(
+        jnp.any(gone), lambda a: _zero_slots(a[0], a[1], layout, gone), lambda a: a, (P, x)
+    )
+    active = slots.active & ~gone
+    pm_index = jnp.where(gone, -1, slots.pm_index)
+    # slots pointing at an overwritten ring entry lose their link
+    hit = jnp.any(pm_index[:, None] == jnp.where(overwritten < M, overwritten, -2)[None, :], 1)
+    pm_index = jnp.where(hit, -1, pm_index)
+    n_search = jnp.where(gone, 0, n_search)
+    n_match = jnp.where(gone, 0, n_match)
+    n_unseen = jnp.where(gone, 0, n_unseen)
+    euclid = euclid & ~gone
+    ids = jnp.where(gone, -1, slots.id)
+
+    # free slots for re-entries then new landmarks
+    free = ~active
+    free_idx = jnp.nonzero(free, size=Ke, fill_value=L)[0]
+    n_free = jnp.sum(free)
+    # re-entries take the first free slots
+    re_rank = jnp.cumsum(pm_sel_ok) - 1
+    re_slot = jnp.where(pm_sel_ok & (re_rank < n_free), free_idx[jnp.clip(re_rank, 0, Ke - 1)], L)
+    re_ok = re_slot < L
+    n_re = jnp.sum(re_ok)
+    nw_rank = jnp.cumsum(c_sel_ok) - 1 + n_re
+    nw_slot = jnp.where(c_sel_ok & (nw_rank < n_free), free_idx[jnp.clip(nw_rank, 0, Ke - 1)], L)
+    nw_ok = nw_slot < L
+
+    # re-entry: Euclidean with the stored (inflated) marginal, no cross-correlations
+    re_idx = jnp.where(re_ok[:, None], layout.landmark_indices(jnp.clip(re_slot, 0, L - 1)), n)
+    pm_pts = pm_xyz[pm_sel]
+    re_mean = jnp.concatenate([pm_pts, jnp.zeros_like(pm_pts)], 1)
+    x = x.at[re_idx].set(re_mean, mode="drop")
+    P = P.at[re_idx.reshape(-1), :].set(0.0, mode="drop")
+    P = P.at[:, re_idx.reshape(-1)].set(0.0, mode="drop")
+    blk = jnp.zeros((Kr, 6, 6), x.dtype).at[:, 0:3, 0:3].set(
+        config.reentry_inflation * pm_cov[pm_sel]
+    )
+    P = P.at[re_idx[:, :, None], re_idx[:, None, :]].set(blk, mode="drop")
+    re_w = jnp.where(re_ok, re_slot, L)
+    active = active.at[re_w].set(True, mode="drop")
+    euclid = euclid.at[re_w].set(True, mode="drop")
+    ids = ids.at[re_w].set(pm_id[pm_sel], mode="drop")
+    pm_index = pm_index.at[re_w].set(pm_sel.astype(jnp.int32), mode="drop")
+    patch0 = slots.patch0.at[re_w].set(pm_p0[pm_sel], mode="drop")
+    patch1 = slots.patch1.at[re_w].set(pm_p1[pm_sel], mode="drop")
+    n_match = n_match.at[re_w].set(pm_nm[pm_sel], mode="drop")
+    n_search = n_search.at[re_w].set(pm_nm[pm_sel], mode="drop")
+    pm_in = pm_in.at[jnp.where(re_ok, pm_sel, M)].set(True, mode="drop")
+
+    # new landmarks: inverse depth with the depth prior; covariance from the Jacobian blocks
+    pose = x[_POSE]
+    uv_new = cxy[c_sel]
+    rho0, sig_rho0 = jax.vmap(lambda q: _depth_prior(pose, q, state.ground_down, geo, config))(
+        uv_new
+    )
+
+    def init_one(q, rho):
+        lm = _init_landmark(pose, q, rho, geo)
+        Gr = jax.jacfwd(lambda pp: _init_landmark(pp, q, rho, geo))(pose)
+        Gz = jax.jacfwd(lambda zz: _init_landmark(pose, zz[0:2], zz[2], geo))(
+            jnp.concatenate([q, rho[None]])
+        )
+        return lm, Gr, Gz
+
+    lm_new, Gr, Gz = jax.vmap(init_one)(uv_new, rho0)
+    Sz = jax.vmap(
+        lambda s: jnp.diag(jnp.stack([config.pixel_sigma**2, config.pixel_sigma**2, s * s]))
+    )(sig_rho0)
+    nw_idx = jnp.where(nw_ok[:, None], layout.landmark_indices(jnp.clip(nw_slot, 0, L - 1)), n)
+    A = jnp.einsum("kia,an->kin", Gr, P[_POSE, :])  # (Kn, 6, n)
+    Ppp = P[_POSE][:, _POSE]
+    B = jnp.einsum("kia,ab,ljb->kilj", Gr, Ppp, Gr)  # (Kn, 6, Kn, 6)
+    B = B + jnp.einsum("kia,kab,kjb->kij", Gz, Sz, Gz)[:, :, None, :] * jnp.eye(
+        Kn, dtype=x.dtype
+    )[:, None, :, None]
+    flat = nw_idx.reshape(-1)
+    x = x.at[flat].set(lm_new.reshape(-1), mode="drop")
+    P = P.at[flat, :].set(A.reshape(Kn * 6, n), mode="drop")
+    P = P.at[:, flat].set(A.reshape(Kn * 6, n).T, mode="drop")
+    P = P.at[flat[:, None], flat[None, :]].set(B.reshape(Kn * 6, Kn * 6), mode="drop")
+    nw_w = jnp.where(nw_ok, nw_slot, L)
+    new_ids = (state.next_id + jnp.cumsum(nw_ok) - 1).astype(jnp.int32)
+    active = active.at[nw_w].set(True, mode="drop")
+    euclid = euclid.at[nw_w].set(False, mode="drop")
+    ids = ids.at[nw_w].set(new_ids, mode="drop")
+    pm_index = pm_index.at[nw_w].set(-1, mode="drop")
+    frame1 = half_resolution(frame)
+    patch0 = patch0.at[nw_w].set(extract_patches(frame, uv_new, ps), mode="drop")
+    patch1 = patch1.at[nw_w].set(extract_patches(frame1, (uv_new - 0.5) / 2.0, ps), mode="drop")
+    n_search = n_search.at[nw_w].set(0, mode="drop")
+    n_match = n_match.at[nw_w].set(0, mode="drop")
+    n_unseen = n_unseen.at[nw_w].set(0, mode="drop")
+    next_id = (state.next_id + jnp.sum(nw_ok)).astype(jnp.int32)
+
+    # ground plane from converged landmarks below the camera
+    lms = layout.landmarks(x)
+    var_d = P[lm_idx[:, 2], lm_idx[:, 2]]
+    below = active & euclid & (lms[:, 2] > x[2] + 2.0) & (var_d < 4.0)
+    nb = jnp.sum(below)
+    mean_d = jnp.sum(jnp.where(below, lms[:, 2], 0.0)) / jnp.maximum(nb, 1)
+    ground = jnp.where(nb >= 3, 0.95 * state.ground_down + 0.05 * mean_d, state.ground_down)
+
+    P = 0.5 * (P + P.T)  # once per step (the updates skip it)
+    # guards: a non-finite result keeps the previous state; divergence is flagged
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(P))
+    st_step = st_step | jnp.where(finite, 0, int(Status.NONFINITE_STATE))
+    var_p = jnp.diagonal(P)[0:3]
+    diverged = jnp.any(var_p > 1e6) | jnp.any(jnp.diagonal(P)[:r_dim] < -1e-9)
+    st_step = st_step | jnp.where(diverged, int(Status.DIVERGED), 0)
+    st_step = st_step | jnp.where(v_status != 0, int(Status.GATED) & v_status, 0)
+
+    new_slots = LandmarkSlots(
+        active, euclid, ids, pm_index, patch0, patch1, n_search, n_match, n_unseen
+    )
+    new_pm = PersistentMap(pm_xyz, pm_cov, pm_p0, pm_p1, pm_id, pm_valid, pm_in, pm_nm, ptr)
+    new_state = SlamState(
+        Gaussian(x, P), new_slots, new_pm, next_id, ground,
+        jnp.where(use_img | unusable, thumb, state.prev_thumb),
+    )
+    fallback = state0._replace(
+        belief=Gaussian(
+            jnp.where(jnp.isfinite(state.belief.mean), state.belief.mean, 0.0),
+            state.belief.cov,
+        )
+    )
+    keep = finite & valid_step
+    new_state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_state, fallback)
+
+    # outputs
+    x, P = new_state.belief
+    lms = layout.landmarks(x)
+    sensor_st = jnp.concatenate([full_st, v_status[None]]).astype(jnp.int32)
+    nis = jnp.concatenate([full_nis, v_nis[None]])
+    out = dict(
+        robot_mean=x[:r_dim],
+        robot_cov_diag=jnp.diagonal(P)[:r_dim],
+        pose_cov=_pose_cov(x, P),
+        lm_xyz=jnp.where(
+            new_state.slots.active[:, None],
+            jax.vmap(_lm_euclidean_point)(lms, new_state.slots.euclidean),
+            0.0,
+        ),
+        lm_active=new_state.slots.active,
+        lm_euclidean=new_state.slots.euclidean,
+        lm_id=new_state.slots.id,
+        lm_pixel_pred=uv,
+        lm_search_cov=S,
+        lm_visible=visible,
+        lm_matched=matched_L,
+        lm_inlier=inlier_L,
+        step_status=st_step,
+        sensor_status=sensor_st,
+        nis=nis,
+        n_active=jnp.sum(new_state.slots.active).astype(jnp.int32),
+        n_new=jnp.sum(nw_ok).astype(jnp.int32),
+        n_matched=jnp.sum(matched_L).astype(jnp.int32),
+        n_inliers=jnp.sum(inlier_L).astype(jnp.int32),
+        n_deleted=jnp.sum(delete).astype(jnp.int32),
+        n_reobserved=jnp.sum(re_ok).astype(jnp.int32),
+        n_searched=jnp.sum(searched_L).astype(jnp.int32),
+        n_visible=n_visible.astype(jnp.int32),
+        n_to_persistent=jnp.sum(leave).astype(jnp.int32),
+    )
+    return new_state, out
+
+
+# ---------------------------------------------------------------------------------------------
+# Host side: corners, chunks, run
+
+
+def detect_corners(frames: np.ndarray, n: int, min_distance: float = 10.0):
+    """Shi-Tomasi corners per frame (``cv2.goodFeaturesToTrack``), strongest first, as fixed
+    shapes: ``(corners (S, n, 2) float64 px, valid (S, n) bool)``."""
+    import cv2
+
+    s = frames.shape[0]
+    out = np.zeros((s, n, 2))
+    valid = np.zeros((s, n), bool)
+    for k in range(s):
+        g = cv2.cvtColor(np.ascontiguousarray(frames[k]), cv2.COLOR_RGB2GRAY)
+        c = cv2.goodFeaturesToTrack(g, n, 0.01, min_distance, blockSize=7)
+        if c is None:
+            continue
+        c = c.reshape(-1, 2)[:n]
+        out[k, : len(c)] = c
+        valid[k, : len(c)] = True
+    return out, valid
+
+
+def _robot_only_measurements(meas: InsMeasurements, config: SlamConfig) -> InsMeasurements:
+    """Unused sensors are marked invalid (also for the initial belief)."""
+    m = meas
+    if not config.use_gps:
+        m = m._replace(gps_valid=np.zeros_like(m.gps_valid))
+    if not config.use_gps_vel:
+        m = m._replace(gps_vel_valid=np.zeros_like(m.gps_vel_valid))
+    if not config.use_attitude:
+        m = m._replace(attitude_valid=np.zeros_like(m.attitude_valid))
+    if not config.use_baro:
+        m = m._replace(baro_valid=np.zeros_like(m.baro_valid))
+    return m
+
+
+def _level_attitude(steps) -> np.ndarray | None:
+    """Roll and pitch from the mean specific force of the first steps (yaw 0), for flights
+    without an attitude sensor."""
+    a = np.asarray(steps.imu_accel)[: min(len(steps), 10)]
+    m = np.asarray(steps.imu_mask)[: min(len(steps), 10)]
+    if not np.any(m):
+        return None
+    f = a[m].mean(0)  # ~ -R^T g: [0, 0, -g] level
+    g = -f / max(np.linalg.norm(f), 1e-9)
+    roll = np.arctan2(g[1], g[2])
+    pitch = -np.arcsin(np.clip(g[0], -1, 1))
+    cr, sr, cp, sp = np.cos(roll / 2), np.sin(roll / 2), np.cos(pitch / 2), np.sin(pitch / 2)
+    return np.array([cr * cp, sr * cp, cr * sp, -sr * sp])
+
+
+_CHUNK_CACHE: dict = {}
+
+
+def _compiled_chunk(config: SlamConfig, state, xs, noise, geo):
+    """The compiled scan over one chunk, cached per configuration and input shapes."""
+
+    def sig(tree):
+        return tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(tree))
+
+    key = (config, sig((state, xs, noise, geo)), jax.tree.structure((state, xs, noise, geo)))
+    hit = key in _CHUNK_CACHE
+    if not hit:
+
+        def run_chunk(state, xs, noise, geo):
+            return jax.lax.scan(lambda s, i: slam_step(config, noise, geo, s, i), state, xs)
+
+        _CHUNK_CACHE[key] = jax.jit(run_chunk).lower(state, xs, noise, geo).compile()
+    return _CHUNK_CACHE[key], hit
+
+
+N_CORNERS = 200
+
+
+def run_slam(
+    steps,
+    load_frames: Callable[[np.ndarray], np.ndarray],
+    meas: InsMeasurements,
+    calib: CameraCalibration,
+    config: SlamConfig = SlamConfig(),
+    progress: Callable[[int, int], None] | None = None,
+    chunk: int = 64,
+) -> SlamOutput:
+    """Run the EKF-SLAM over a whole flight: chunks of ``chunk`` frames, each one jitted
+    ``lax.scan`` carrying the state (one compilation per configuration and chunk length).
+
+    Args:
+        steps: :class:`jvslam.io.ReplaySteps`, built at the calibration's time offset.
+        load_frames: frame indices (n,) -> (n, H, W, 3) uint8 RGB (e.g. ``lambda idx:
+            np.stack([ds.images["camera"][int(i)] for i in idx])``).
+        meas: :func:`jvslam.filters.prepare_ins_measurements` of the same steps.
+        calib: :class:`CameraCalibration`; config: :class:`SlamConfig`.
+        progress: called with ``(steps_done, steps_total)`` after each chunk.
+
+    Runs in float64 (the caller's x64 setting is restored afterwards).
+    """
+    from jvslam.io._replay import iter_replay_chunks
+
+    S_total = len(steps)
+    if S_total == 0:
+        raise ValueError("run_slam: the replay has no steps")
+    meas_used = _robot_only_measurements(meas, config)
+    t_start = time.perf_counter()
+    frames_s = 0.0
+    with jax.enable_x64(True), single_threaded_blas():
+        noise = config.ins_noise()
+        noise = jax.tree.map(
+            lambda a: jnp.asarray(a, jnp.float64) if isinstance(a, jax.Array) else a, noise
+        )
+        b0 = initial_ins_belief(meas_used, noise)
+        if not config.use_attitude or not np.any(meas_used.attitude_valid):
+            q = _level_attitude(steps)
+            if q is not None:
+                b0 = Gaussian(b0.mean.at[3:7].set(jnp.asarray(q)), b0.cov)
+        geo = _Static(
+            calib.camera(),
+            jnp.asarray(calib.R_cam_from_body, jnp.float64),
+            jnp.asarray(calib.p_cam_in_body, jnp.float64),
+        )
+        state = initial_slam_state(b0, config, (calib.height, calib.width))
+        outs = []
+        compile_s = 0.0
+        step_ms = []
+        done = 0
+        meas_arr = jax.tree.map(np.asarray, meas_used)
+        for ch in iter_replay_chunks(steps, chunk):
+            sl = slice(ch.start, ch.start + ch.n_valid)
+            m_chunk = InsMeasurements(*(_pad(np.asarray(a)[sl], chunk) for a in meas_arr))
+            tf = time.perf_counter()
+            fi = np.asarray(ch.steps.frame_index)[: ch.n_valid]
+            frames = np.zeros((chunk, calib.height, calib.width, 3), np.uint8)
+            got = np.asarray(load_frames(fi))
+            if got.shape != (ch.n_valid, calib.height, calib.width, 3):
+                raise ValueError(
+                    f"load_frames returned {got.shape} for {ch.n_valid} frames; expected "
+                    f"({ch.n_valid}, {calib.height}, {calib.width}, 3) uint8 RGB"
+                )
+            frames[: ch.n_valid] = got
+            corners, cvalid = detect_corners(frames[: ch.n_valid], N_CORNERS)
+            corners = _pad(corners, chunk)
+            cvalid = _pad(cvalid, chunk) & (np.arange(chunk) < ch.n_valid)[:, None]
+            frames_s += time.perf_counter() - tf
+            xs = SlamStepInputs(
+                ins_inputs(ch.steps, m_chunk, jnp.float64),
+                jnp.asarray(frames),
+                jnp.asarray(corners),
+                jnp.asarray(cvalid),
+            )
+            if not outs:
+                tc = time.perf_counter()
+                compiled, _ = _compiled_chunk(config, state, xs, noise, geo)
+                compile_s = time.perf_counter() - tc
+            t0 = time.perf_counter()
+            state, out = compiled(state, xs, noise, geo)
+            out = jax.tree.map(np.asarray, out)
+            dt = time.perf_counter() - t0
+            step_ms.extend([1e3 * dt / chunk] * ch.n_valid)
+            nv = ch.n_valid
+            outs.append({k: v[:nv] for k, v in out.items()})
+            done += ch.n_valid
+            if progress is not None:
+                progress(done, S_total)
+        res = {k: np.concatenate([o[k] for o in outs], 0) for k in outs[0]}
+        pm = state.pmap
+        # the persistent map at the end includes the landmarks still in the EKF
+        pm_xyz, pm_cov = np.array(pm.xyz), np.array(pm.cov)
+        pm_id, pm_valid = np.array(pm.id), np.array(pm.valid)
+        act = np.asarray(state.slots.active)
+        if np.any(act):
+            M = config.persistent_capacity
+            extra_xyz = res["lm_xyz"][-1][act]
+            layout = slam_layout(config)
+            P = np.asarray(state.belief.cov)
+            xx = np.asarray(state.belief.mean)
+            lm_idx = np.asarray(layout.landmark_indices(jnp.arange(layout.n_landmarks)))[act]
+            eu = np.asarray(state.slots.euclidean)[act]
+            covs = []
+            for k, li in enumerate(lm_idx):
+                lm = jnp.asarray(xx[li])
+                J = np.asarray(jax.jacfwd(_lm_euclidean_point)(lm, jnp.asarray(eu[k])))
+                covs.append(J @ P[np.ix_(li, li)] @ J.T)
+            idx_pm = np.asarray(state.slots.pm_index)[act]
+            ptr = int(pm.ptr)
+            for k in range(len(extra_xyz)):
+                j = idx_pm[k]
+                if j < 0:
+                    j = ptr % M
+                    ptr += 1
+                pm_xyz[j], pm_cov[j] = extra_xyz[k], covs[k]
+                pm_id[j], pm_valid[j] = np.asarray(state.slots.id)[act][k], True
+    t = np.asarray(steps.t)
+    timings = {
+        "compile_s": compile_s,
+        "step_ms": np.asarray(step_ms),
+        "total_s": time.perf_counter() - t_start,
+        "frames_s": frames_s,
+    }
+    return SlamOutput(
+        t=t,
+        pm_xyz=pm_xyz,
+        pm_cov=pm_cov,
+        pm_id=pm_id,
+        pm_valid=pm_valid,
+        timings=timings,
+        **res,
+    )
+
+
+def _pad(a: np.ndarray, n: int) -> np.ndarray:
+    a = np.asarray(a)
+    if a.shape[0] >= n:
+        return a[:n]
+    pad = np.repeat(a[-1:], n - a.shape[0], axis=0) if a.shape[0] else np.zeros((n,) + a.shape[1:])
+    if a.dtype == bool:
+        pad = np.zeros_like(pad)
+    return np.concatenate([a, pad.astype(a.dtype)], 0)
+
+
+def describe_slam_status(out: SlamOutput) -> dict:
+    """Counts of each status bit over a run: the step status and each sensor column."""
+    res = {"step": {}}
+    for m in Status:
+        if m:
+            res["step"][m.name.lower()] = int(np.sum((out.step_status & int(m)) != 0))
+    for k, name in enumerate(SENSOR_NAMES):
+        col = out.sensor_status[:, k]
+        res[name] = {m.name.lower(): int(np.sum((col & int(m)) != 0)) for m in Status if m}
+    return res
+

@@ -1,0 +1,329 @@
+"""Configuration of the EKF-SLAM (:class:`SlamConfig`) and the camera calibration it uses.
+
+Every field has a unit and a sentence; the defaults are for a small UAV outdoors (640x480
+forward camera at ~18 fps, 10-100 m above fields). ``SlamConfig.to_toml`` / ``from_toml``
+give the file form (what RT-SLAM's estimation.cfg / setup.cfg held).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["SlamConfig", "CameraCalibration", "DEPTH_PRIORS"]
+
+DEPTH_PRIORS = ("ground", "single")
+
+
+@dataclasses.dataclass(frozen=True)
+class SlamConfig:
+    """EKF-SLAM settings (static: a change recompiles; one compilation per configuration).
+
+    Map:
+        map_capacity: landmark slots L in the EKF state (6 states each; n = 23 + 6 L).
+        persistent_capacity: size M of the persistent map outside the covariance
+            (Euclidean estimate, 3x3 marginal, patch); a ring buffer, oldest overwritten.
+        max_new_per_step: at most this many new landmarks are initialised per frame.
+        max_reactivate_per_step: at most this many persistent landmarks re-enter per frame.
+        grid_cols, grid_rows: image grid for initialisation; a new landmark only in a cell
+            without a visible landmark.
+        init_margin_px: new landmarks at least this far from the image border (px).
+        min_separation_px: new landmarks at least this far from every predicted landmark (px).
+    Measurement and search:
+        pixel_sigma: std of a matched pixel (px) in the EKF measurement noise.
+        patch_size: side of the stored RGB patch (px, odd), matched by ZNCC.
+        max_search: at most this many visible landmarks are searched per frame (the most
+            uncertain first, MonoSLAM's information order); also bounds the update size.
+        max_update: at most this many RANSAC inliers enter the EKF update per frame (the
+            most uncertain first); the update costs O(n^2 max_update).
+        n_sigma: search region = the n_sigma ellipse of the 2x2 innovation covariance.
+        search_radius_px: the search box is clipped to this half-size (px); a landmark whose
+            ``n_sigma`` ellipse exceeds ``kill_search_px`` is deleted (unbounded search area).
+        kill_search_px: see above (px).
+        min_zncc: a match needs a ZNCC score of at least this (-1..1).
+        gate_chi2: per-match Mahalanobis gate on the pixel innovation (2 dof; 13.8 = 0.999).
+        ransac_threshold_px: 1-point RANSAC inlier threshold on the residual after the
+            hypothesis' update (px, Civera et al. 2010).
+        min_ransac_support: a RANSAC hypothesis must explain at least this many matches,
+            otherwise no visual update is made in the frame.
+    Landmarks:
+        depth_prior: ``"ground"`` (rays below the horizon: inverse depth from the camera
+            height over a ground plane, with ``ground_sigma_m``; above: the single guess) or
+            ``"single"`` (Civera's one guess for every ray: rho in [0, 1/d_min] at 2 sigma).
+        d_min_m: nearest landmark distance considered at initialisation (m).
+        ground_sigma_m: std of the ground height around the plane (hills, trees) (m).
+        initial_agl_m: height of the body above the ground plane at the first step (m;
+            0.5 for a take-off from the ground); the plane follows the converged landmarks.
+        reparam_threshold: inverse depth -> Euclidean when the linearity index is below this
+            (Civera et al. 2008: 0.1).
+        kill_ratio: delete after ``kill_min_searches`` searches when matched/searched < this.
+        kill_min_searches: see above.
+        out_of_view_steps: a landmark not predicted visible for this many frames leaves the
+            EKF (to the persistent map if matched >= ``persist_min_matches`` times).
+        persist_min_matches: see above.
+        reentry_inflation: factor on the stored 3x3 marginal covariance at re-entry
+            (cross-correlations with the robot are lost there; > 1 compensates).
+    Image checks:
+        min_image_std: frames whose RGB std (0..1) is below this are unusable (black, flat).
+        frozen_threshold: frames whose mean absolute change from the previous frame is below
+            this (0..1) are frozen (a repeated frame) and not used.
+    Telemetry (each optional: all False = visual-inertial mode):
+        use_gps, use_gps_vel, use_attitude, use_baro: fuse that sensor.
+        ins_*: noise levels of :class:`jvslam.filters.InsNoise` (same names and units).
+    """
+
+    map_capacity: int = 100
+    persistent_capacity: int = 2048
+    max_new_per_step: int = 6
+    max_reactivate_per_step: int = 4
+    grid_cols: int = 8
+    grid_rows: int = 6
+    init_margin_px: float = 20.0
+    min_separation_px: float = 20.0
+    pixel_sigma: float = 1.0
+    patch_size: int = 11
+    max_search: int = 64
+    max_update: int = 24
+    n_sigma: float = 3.0
+    search_radius_px: int = 24
+    kill_search_px: float = 80.0
+    min_zncc: float = 0.8
+    gate_chi2: float = 13.8
+    ransac_threshold_px: float = 2.5
+    min_ransac_support: int = 2
+    depth_prior: str = "ground"
+    d_min_m: float = 5.0
+    ground_sigma_m: float = 8.0
+    initial_agl_m: float = 0.5
+    reparam_threshold: float = 0.1
+    kill_ratio: float = 0.5
+    kill_min_searches: int = 10
+    out_of_view_steps: int = 10
+    persist_min_matches: int = 5
+    reentry_inflation: float = 2.0
+    min_image_std: float = 0.01
+    frozen_threshold: float = 1e-4
+    use_gps: bool = True
+    use_gps_vel: bool = True
+    use_attitude: bool = True
+    use_baro: bool = True
+    ins_sigma_accel: float = 2e-2
+    ins_sigma_gyro: float = 2e-3
+    ins_sigma_accel_bias: float = 1e-3
+    ins_sigma_gyro_bias: float = 1e-5
+    ins_sigma_gps_h: float = 0.7
+    ins_sigma_gps_v: float = 1.0
+    ins_sigma_gps_bias_h: float = 3.0
+    ins_sigma_gps_bias_v: float = 5.0
+    ins_tau_gps_bias: float = 100.0
+    ins_sigma_gps_vel: float = 0.3
+    ins_sigma_attitude: float = 0.03
+    ins_sigma_baro: float = 0.5
+    ins_sigma_baro_bias: float = 0.05
+    ins_gate_scale: float = 4.0
+
+    def __post_init__(self) -> None:
+        if self.depth_prior not in DEPTH_PRIORS:
+            raise ValueError(f"depth_prior must be one of {DEPTH_PRIORS}, got {self.depth_prior!r}")
+        if self.patch_size < 5 or self.patch_size % 2 == 0:
+            raise ValueError(f"patch_size must be odd and >= 5, got {self.patch_size}")
+        for name in ("map_capacity", "persistent_capacity", "max_search", "max_new_per_step"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_search > self.map_capacity:
+            object.__setattr__(self, "max_search", int(self.map_capacity))
+
+    def ins_noise(self):
+        """The :class:`jvslam.filters.InsNoise` of these settings."""
+        from jvslam.filters._ins import InsNoise
+        from jvslam.models._motion import InertialModel
+
+        return InsNoise(
+            InertialModel(
+                self.ins_sigma_accel,
+                self.ins_sigma_gyro,
+                self.ins_sigma_accel_bias,
+                self.ins_sigma_gyro_bias,
+            ),
+            sigma_gps_h=self.ins_sigma_gps_h,
+            sigma_gps_v=self.ins_sigma_gps_v,
+            sigma_gps_bias_h=self.ins_sigma_gps_bias_h,
+            sigma_gps_bias_v=self.ins_sigma_gps_bias_v,
+            tau_gps_bias=self.ins_tau_gps_bias,
+            sigma_gps_vel=self.ins_sigma_gps_vel,
+            sigma_attitude=self.ins_sigma_attitude,
+            sigma_baro=self.ins_sigma_baro,
+            sigma_baro_bias=self.ins_sigma_baro_bias,
+            gate_scale=self.ins_gate_scale,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def replace(self, **kw: Any) -> SlamConfig:
+        return dataclasses.replace(self, **kw)
+
+    def to_toml(self, path: str | Path) -> Path:
+        """Write a flat ``[slam]`` table (every field, with its value)."""
+        lines = ["# jvslam EKF-SLAM configuration (see docs/slam.md for each field)", "[slam]"]
+        for k, v in self.to_dict().items():
+            lines.append(f"{k} = {json.dumps(v)}")
+        p = Path(path)
+        p.write_text("\n".join(lines) + "\n")
+        return p
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> SlamConfig:
+        """Read a TOML file with a ``[slam]`` table (or top-level keys); unknown keys raise."""
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ValueError(f"{p}: cannot read SLAM config: {e}") from None
+        data = data.get("slam", data)
+        return cls.from_dict(data, source=str(p))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> SlamConfig:
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(fields))
+        if unknown:
+            raise ValueError(f"{source}: unknown SLAM config keys {unknown}")
+        kw = {}
+        for k, v in data.items():
+            default = fields[k].default
+            try:
+                kw[k] = type(default)(v) if not isinstance(default, bool) else bool(v)
+            except (TypeError, ValueError):
+                msg = f"{source}: {k} = {v!r} is not a {type(default).__name__}"
+                raise ValueError(msg) from None
+        return cls(**kw)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CameraCalibration:
+    """Camera intrinsics, lens, mount and clock offset (all the SLAM needs of the camera).
+
+    Attributes:
+        width, height: image size (px).
+        fx, fy, cx, cy: pinhole intrinsics (px; OpenCV pixel-centre convention).
+        distortion_model: ``"radtan"`` (OpenCV k1 k2 p1 p2 k3), ``"fisheye"``, ``"radial"``
+            or ``"none"`` (``jvslam.models.Camera.from_opencv``).
+        distortion: the coefficients.
+        R_cam_from_body: (3, 3) rotation body FRD -> camera (x right, y down, z forward).
+        p_cam_in_body: (3,) camera centre in the body frame (m).
+        t_offset_cam_to_imu: t_imu = t_cam + offset (s); used when building the replay.
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion_model: str = "radtan"
+    distortion: tuple[float, ...] = ()
+    R_cam_from_body: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    )
+    p_cam_in_body: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    t_offset_cam_to_imu: float = 0.0
+
+    def __post_init__(self) -> None:
+        R = np.asarray(self.R_cam_from_body, np.float64)
+        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+            raise ValueError(f"R_cam_from_body must be a 3x3 rotation, got {R.tolist()}")
+        object.__setattr__(self, "R_cam_from_body", R)
+        p = np.asarray(self.p_cam_in_body, np.float64).reshape(3)
+        object.__setattr__(self, "p_cam_in_body", p)
+        object.__setattr__(self, "distortion", tuple(float(d) for d in self.distortion))
+
+    def camera(self):
+        """The :class:`jvslam.models.Camera` (intrinsics + distortion), float64 parameters."""
+        import jax.numpy as jnp
+
+        from jvslam.models import Camera
+
+        K = np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+        cam = Camera.from_opencv(
+            K, np.asarray(self.distortion, np.float64), self.width, self.height,
+            self.distortion_model,
+        )
+        import jax
+
+        return jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), cam)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["R_cam_from_body"] = np.asarray(self.R_cam_from_body).tolist()
+        d["p_cam_in_body"] = np.asarray(self.p_cam_in_body).tolist()
+        return d
+
+    @classmethod
+    def from_dataset_truth(cls, ds) -> CameraCalibration:
+        """The true calibration recorded in a simulated flight's metadata (ablations only)."""
+        from jvslam.sim._flight import TRUTH_KEY
+
+        raw = (getattr(ds, "metadata", None) or {}).get(TRUTH_KEY)
+        if raw is None:
+            raise ValueError(
+                f"{getattr(ds, 'source', 'dataset')}: no simulator truth ({TRUTH_KEY}) in the "
+                "metadata; pass a calibration file instead"
+            )
+        t = json.loads(raw) if isinstance(raw, str | bytes) else dict(raw)
+        intr = t["intrinsics"]
+        return cls(
+            width=int(intr["width"]),
+            height=int(intr["height"]),
+            fx=float(intr["fx"]),
+            fy=float(intr["fy"]),
+            cx=float(intr["cx"]),
+            cy=float(intr["cy"]),
+            distortion_model=str(t.get("distortion_model", "radtan")),
+            distortion=tuple(t.get("distortion", ())),
+            R_cam_from_body=np.asarray(t["R_body_from_cam"], np.float64).T,
+            p_cam_in_body=np.asarray(t["p_cam_in_body"], np.float64),
+            t_offset_cam_to_imu=float(t["t_offset_cam_to_imu"]),
+        )
+
+    @classmethod
+    def from_camera_info(
+        cls,
+        info,
+        R_cam_from_body: np.ndarray | None = None,
+        p_cam_in_body: np.ndarray | None = None,
+        t_offset_cam_to_imu: float = 0.0,
+    ) -> CameraCalibration:
+        """From a :class:`jvslam.io.CameraInfo` (K, distortion) plus the mount and offset
+        (default: forward camera, x_body = z_cam, no offset)."""
+        K = np.asarray(info.K, np.float64)
+        model = {
+            "plumb_bob": "radtan",
+            "rational_polynomial": "radtan",
+            "equidistant": "fisheye",
+            "radial": "radial",
+        }
+        dm = str(getattr(info, "distortion_model", "plumb_bob") or "plumb_bob")
+        d = np.asarray(getattr(info, "D", getattr(info, "distortion", ())), np.float64).ravel()
+        kw = {}
+        if R_cam_from_body is not None:
+            kw["R_cam_from_body"] = R_cam_from_body
+        if p_cam_in_body is not None:
+            kw["p_cam_in_body"] = p_cam_in_body
+        return cls(
+            width=int(info.width),
+            height=int(info.height),
+            fx=float(K[0, 0]),
+            fy=float(K[1, 1]),
+            cx=float(K[0, 2]),
+            cy=float(K[1, 2]),
+            distortion_model=model.get(dm, "radtan") if d.size else "none",
+            distortion=tuple(d.tolist()),
+            t_offset_cam_to_imu=float(t_offset_cam_to_imu),
+            **kw,
+        )

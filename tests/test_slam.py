@@ -1,0 +1,257 @@
+"""EKF-SLAM building blocks: block Jacobians vs finite differences, block products vs the dense
+H, stacked telemetry = sequential on a linear model, the +-180 deg attitude wrap, the depth
+prior, the configuration file and the camera calibration from the simulator truth."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jvslam.filters import (
+    INS_LAYOUT,
+    AttitudeUpdater,
+    CameraCalibration,
+    Gaussian,
+    GpsPositionUpdater,
+    GpsVelocityUpdater,
+    InsInputs,
+    InsNoise,
+    SlamConfig,
+    apply_robot_updates,
+    ekf_update,
+    slam_layout,
+    visual_block_products,
+)
+from jvslam.filters._ins import apply_robot_updates_stacked
+from jvslam.filters._slam import (
+    _POSE,
+    _depth_prior,
+    _init_landmark,
+    _predict_all,
+    _project_slot,
+    _Static,
+)
+from jvslam.models import euler_to_quat, quat_to_euler
+
+
+def _calib() -> CameraCalibration:
+    return CameraCalibration(
+        640, 480, 522.4, 521.7, 323.8, 236.1, "radtan", (-0.112, 0.031, 0.0007, -0.0004, -0.003)
+    )
+
+
+def _geo(calib: CameraCalibration) -> _Static:
+    # a forward camera pitched 10 deg down
+    c, s = np.cos(np.radians(10)), np.sin(np.radians(10))
+    R_body_from_camfwd = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    Ry = np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]])  # pitch down
+    R_cam_from_body = (Ry @ R_body_from_camfwd).T
+    return _Static(
+        calib.camera(), jnp.asarray(R_cam_from_body), jnp.asarray([0.12, 0.01, 0.04])
+    )
+
+
+def _pose() -> jnp.ndarray:
+    q = euler_to_quat(jnp.asarray([0.05, -0.03, 0.7]))
+    return jnp.concatenate([jnp.asarray([10.0, -5.0, -60.0]), q])
+
+
+def _fd_jacobian(f, x, eps=1e-6):
+    cols = []
+    for i in range(x.shape[0]):
+        e = jnp.zeros_like(x).at[i].set(eps)
+        cols.append((f(x + e) - f(x - e)) / (2 * eps))
+    return jnp.stack(cols, axis=-1)
+
+
+def test_per_block_jacobians_match_finite_differences():
+    geo = _geo(_calib())
+    pose = _pose()
+    # inverse depth landmarks ahead of the camera, and one Euclidean
+    uv = jnp.asarray([[150.0, 300.0], [320.0, 240.0], [480.0, 350.0]])
+    lms = jnp.stack([_init_landmark(pose, q, r, geo) for q, r in zip(uv, [0.02, 0.005, 0.05], strict=True)])
+    lms = lms.at[:, 3:5].add(0.01).at[:, 0:3].add(jnp.asarray([-1.0, 0.5, 0.3]))
+    p_e = lms[0, 0:3] + 30.0 * jnp.asarray([np.cos(0.7), np.sin(0.7), 0.3])
+    lms = jnp.concatenate([lms, jnp.concatenate([p_e, jnp.zeros(3)])[None]], 0)
+    euclid = jnp.asarray([False, False, False, True])
+    x = jnp.zeros(INS_LAYOUT.robot_dim).at[_POSE].set(pose)
+    _, valid, _, J_r, J_l = _predict_all(x, lms, euclid, geo, 6.0)
+    assert bool(jnp.all(valid))
+    for k in range(lms.shape[0]):
+        f_r = lambda pp, k=k: _project_slot(pp, lms[k], euclid[k], geo, 6.0)[0]  # noqa: E731
+        f_l = lambda ll, k=k: _project_slot(pose, ll, euclid[k], geo, 6.0)[0]  # noqa: E731
+        np.testing.assert_allclose(J_r[k], _fd_jacobian(f_r, pose), rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(J_l[k], _fd_jacobian(f_l, lms[k]), rtol=1e-5, atol=1e-4)
+    # the Euclidean slot's unused states have zero Jacobian columns
+    np.testing.assert_array_equal(np.asarray(J_l[3, :, 3:]), 0.0)
+    # the initialisation Jacobians too (anchor = camera, direction from the pixel)
+    q0, r0 = uv[1], jnp.asarray(0.01)
+    G_r = jax.jacfwd(lambda pp: _init_landmark(pp, q0, r0, geo))(pose)
+    fd = _fd_jacobian(lambda pp: _init_landmark(pp, q0, r0, geo), pose)
+    np.testing.assert_allclose(G_r, fd, rtol=1e-5, atol=1e-6)
+    # a new landmark projects back to its pixel, at every inverse depth incl. infinity
+    for rho in (0.0, 0.01, 0.1):
+        lm = _init_landmark(pose, q0, jnp.asarray(rho), geo)
+        back, ok = _project_slot(pose, lm, False, geo, 0.0)[0], True
+        np.testing.assert_allclose(back, q0, atol=1e-6)
+        assert ok
+
+
+def test_block_products_equal_dense_jacobian():
+    cfg = SlamConfig(map_capacity=7, max_search=4, persistent_capacity=8)
+    lay = slam_layout(cfg)
+    n = lay.dim
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(n, n))
+    P = jnp.asarray(A @ A.T / n + np.eye(n))
+    K = 4
+    H_r = jnp.asarray(rng.normal(size=(K, 2, 7)))
+    H_l = jnp.asarray(rng.normal(size=(K, 2, 6)))
+    slots = jnp.asarray([5, 1, 3, 6])
+    lm_idx = lay.landmark_indices(slots)
+    H = np.zeros((2 * K, n))
+    for k in range(K):
+        H[2 * k : 2 * k + 2, _POSE] = H_r[k]
+        H[2 * k : 2 * k + 2, np.asarray(lm_idx[k])] = H_l[k]
+    HP, HPHt = visual_block_products(P, H_r, H_l, lm_idx)
+    np.testing.assert_allclose(HP, H @ np.asarray(P), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(HPHt, H @ np.asarray(P) @ H.T, rtol=1e-12, atol=1e-11)
+    # and the factored update from the blocks equals the dense EKF update
+    from jvslam.filters import ekf_update_factored
+
+    b = Gaussian(jnp.asarray(rng.normal(size=n)), P)
+    r = jnp.asarray(rng.normal(size=2 * K))
+    R = 0.5 * jnp.eye(2 * K)
+    dense, i_d = ekf_update(b, jnp.asarray(H), r, R)
+    blk, i_b = ekf_update_factored(b, HP.T, HPHt, r, R)
+    np.testing.assert_allclose(blk.mean, dense.mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(blk.cov, dense.cov, rtol=1e-9, atol=1e-11)
+    assert float(i_b.log_likelihood) == pytest.approx(float(i_d.log_likelihood), rel=1e-10)
+
+
+def _step_inputs(gps, vel, q_att, valid=(True, True, True)):
+    k = 4
+    return InsInputs(
+        jnp.zeros((k, 3)), jnp.zeros((k, 3)), jnp.zeros(k), jnp.zeros(k, bool), jnp.asarray(True),
+        jnp.asarray(gps), jnp.asarray(valid[0]), jnp.asarray(0.0),
+        jnp.asarray(vel), jnp.asarray(valid[1]),
+        jnp.asarray(q_att), jnp.asarray(valid[2]), jnp.asarray(0.0),
+        jnp.asarray(0.0), jnp.asarray(False),
+    )  # fmt: skip
+
+
+def _robot_belief(seed=0, yaw=0.3):
+    rng = np.random.default_rng(seed)
+    r = INS_LAYOUT.robot_dim
+    x = np.zeros(r)
+    x[0:3] = rng.normal(size=3)
+    x[3:7] = np.asarray(euler_to_quat(jnp.asarray([0.02, -0.01, yaw])))
+    x[7:10] = rng.normal(size=3)
+    A = rng.normal(size=(r, r)) * 0.1
+    P = A @ A.T + 0.05 * np.eye(r)
+    return Gaussian(jnp.asarray(x), jnp.asarray(P))
+
+
+def test_stacked_linear_updates_equal_sequential_kalman():
+    """GPS position and velocity are linear in the state: one stacked update must equal the
+    two sequential ones (the exact Kalman filter), incl. the log-likelihood."""
+    b = _robot_belief()
+    # no attitude uncertainty: the quaternion normalisation between sequential updates is then
+    # a no-op and the model is exactly linear
+    b = Gaussian(b.mean, b.cov.at[3:7, :].set(0.0).at[:, 3:7].set(0.0))
+    noise = InsNoise()
+    ups = (GpsPositionUpdater(), GpsVelocityUpdater())
+    inp = _step_inputs([1.0, 2.0, -0.5], [0.3, -0.2, 0.1], [1.0, 0, 0, 0])
+    seq, st_s, nis_s, ll_s = apply_robot_updates(noise, b, INS_LAYOUT, ups, inp)
+    stk, st_k, nis_k, ll_k = apply_robot_updates_stacked(noise, b, INS_LAYOUT, ups, inp)
+    np.testing.assert_array_equal(np.asarray(st_s), 0)
+    np.testing.assert_array_equal(np.asarray(st_k), 0)
+    np.testing.assert_allclose(stk.mean, seq.mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(stk.cov, seq.cov, rtol=1e-9, atol=1e-12)
+    assert float(ll_k) == pytest.approx(float(ll_s), rel=1e-10)
+    assert float(nis_k[0]) == pytest.approx(float(nis_s[0]), rel=1e-10)  # first: same prior
+
+
+def test_yaw_innovation_wraps_at_180_deg():
+    """RT-SLAM's UAV failure: a yaw of -179 vs +179 deg was a 358 deg innovation."""
+    b = _robot_belief(yaw=np.radians(179.0))
+    b = Gaussian(b.mean, b.cov.at[3:7, :].set(0.0).at[:, 3:7].set(0.0))
+    b = Gaussian(b.mean, b.cov.at[3:7, 3:7].set(1e-4 * jnp.eye(4)))
+    q_meas = euler_to_quat(jnp.asarray([0.02, -0.01, np.radians(-179.0)]))
+    inp = _step_inputs(np.zeros(3), np.zeros(3), q_meas, valid=(False, False, True))
+    r = AttitudeUpdater().residual(b.mean, inp, INS_LAYOUT)
+    assert np.degrees(float(jnp.linalg.norm(r))) == pytest.approx(2.0, abs=0.05)
+    for stacked in (False, True):
+        f = apply_robot_updates_stacked if stacked else apply_robot_updates
+        post, st, nis, _ = f(InsNoise(gate_scale=4.0), b, INS_LAYOUT, (AttitudeUpdater(),), inp)
+        assert int(st[0]) == 0  # not gated: a 2 deg innovation
+        yaw = np.degrees(float(quat_to_euler(post.mean[3:7])[2]))
+        # moved across the wrap towards -179 (i.e. beyond +179 or below -179), by < 2 deg
+        assert abs(yaw) > 179.0 - 1e-6, yaw
+        assert np.all(np.isfinite(np.asarray(post.cov)))
+
+
+def test_ground_plane_depth_prior_brackets_the_ground():
+    """Rays below the horizon: the prior interval (2 sigma) contains the inverse distance to
+    the flat ground for heights 20..150 m and is much narrower than the single guess from
+    60 m up;
+    rays above the horizon fall back to the single guess [0, 1/d_min]."""
+    calib = _calib()
+    geo = _geo(calib)
+    cfg = SlamConfig()
+    single = SlamConfig(depth_prior="single")
+    for h in (20.0, 60.0, 150.0):
+        pose = _pose().at[2].set(-h)
+        ground = jnp.asarray(0.0)
+        for v in (300.0, 400.0, 470.0):
+            q = jnp.asarray([320.0, v])
+            rho0, sig = _depth_prior(pose, q, ground, geo, cfg)
+            ray, _ = geo.camera.unproject(q, check_image=False)
+            from jvslam.models import camera_pose_in_ned
+
+            p_cam, R_cn = camera_pose_in_ned(
+                pose[0:3], pose[3:7], geo.R_cam_from_body, geo.p_cam_in_body
+            )
+            m = np.asarray(R_cn.T @ ray)
+            if m[2] <= 0.02:
+                continue
+            d = (0.0 - float(p_cam[2])) / m[2]  # distance along the ray to z = 0
+            assert abs(1.0 / d - float(rho0)) <= 2.0 * float(sig) + 1e-9, (h, v)
+            rho_s, sig_s = _depth_prior(pose, q, ground, geo, single)
+            if h >= 60.0:  # well above the terrain's +-2 sigma
+                assert float(sig) < 0.5 * float(sig_s)
+    # above the horizon
+    q_up = jnp.asarray([320.0, 20.0])
+    pose = _pose().at[2].set(-60.0).at[3:7].set(euler_to_quat(jnp.asarray([0.0, 0.35, 0.0])))
+    rho0, sig = _depth_prior(pose, q_up, jnp.asarray(0.0), geo, cfg)
+    assert float(rho0) == pytest.approx(0.5 / cfg.d_min_m)
+    assert float(sig) == pytest.approx(0.25 / cfg.d_min_m)
+
+
+def test_config_toml_round_trip_and_errors(tmp_path):
+    cfg = SlamConfig(map_capacity=40, pixel_sigma=0.7, depth_prior="single", use_gps=False)
+    p = cfg.to_toml(tmp_path / "slam.toml")
+    back = SlamConfig.from_toml(p)
+    assert back == cfg
+    assert back.to_dict()["map_capacity"] == 40
+    (tmp_path / "bad.toml").write_text("[slam]\nmap_capacty = 3\n")
+    with pytest.raises(ValueError, match="unknown SLAM config keys"):
+        SlamConfig.from_toml(tmp_path / "bad.toml")
+    with pytest.raises(ValueError, match="depth_prior"):
+        SlamConfig(depth_prior="guess")
+
+
+def test_calibration_from_simulator_truth():
+    from jvslam.sim import SimConfig, Simulation
+
+    sim = Simulation(SimConfig(duration_s=1.0, seed=2))
+    ds = sim.dataset()
+    cal = CameraCalibration.from_dataset_truth(ds)
+    np.testing.assert_allclose(cal.R_cam_from_body, np.asarray(sim.R_body_from_cam).T)
+    np.testing.assert_allclose(cal.p_cam_in_body, np.asarray(sim.p_cam_in_body))
+    assert cal.t_offset_cam_to_imu == pytest.approx(sim.cfg.t_offset_cam_to_imu)
+    assert (cal.width, cal.height) == (640, 480)
+    ci = CameraCalibration.from_camera_info(ds.camera_info["camera"])
+    assert ci.fx == pytest.approx(float(ds.camera_info["camera"].K[0, 0]))
