@@ -4,7 +4,16 @@ intrinsics and distortion from chessboard images, and the calibration file share
 and ROS.
 """
 
+from ._chessboard import BoardObservations as BoardObservations
+from ._chessboard import CameraCalibrationResult as CameraCalibrationResult
+from ._chessboard import board_points as board_points
+from ._chessboard import calibrate_camera as calibrate_camera
+from ._chessboard import find_board_corners as find_board_corners
 from ._file import Calibration as Calibration
 from ._file import CalibrationError as CalibrationError
 from ._file import read_calibration as read_calibration
 from ._file import write_calibration as write_calibration
+from ._flight import CameraRotations as CameraRotations
+from ._flight import FlightCalibration as FlightCalibration
+from ._flight import calibrate_flight as calibrate_flight
+from ._flight import rotation_error_deg as rotation_error_deg

@@ -1,0 +1,784 @@
+"""Target-free camera-to-body calibration from a flight (docs/calibration.md).
+
+1. Camera rotation per frame pair from the flow field through the lens model
+   (``_camera_rotation``): ``phi_cam_k = Log(R_c(k-1)_from_c(k))`` with its covariance.
+2. Body rotation over the same interval on the telemetry clock, from gyro samples or the
+   flight controller's attitude (``_body_rotation``), at ``t = t_cam + t_offset_cam_to_imu``.
+3. Model: ``phi_cam_k = R_cam_from_body (phi_body_k(t_offset) - b dt_k)``, exact for relative
+   rotations (``R_c0_from_c1 = R_cb R_b0_from_b1 R_cb^T``).
+4. Coarse search over offsets (vmapped; per candidate the best rotation in closed form,
+   Kabsch), then one optimistix Levenberg-Marquardt problem over
+   (t_offset, R_cam_from_body, gyro bias, focal scale), whitened by each pair's covariance,
+   with robust (Cauchy) pair weights and the camera rotation linearised in the focal scale
+   (forward-mode derivative through the pair fit); a few outer rounds re-weight, re-integrate
+   the gyro with the new bias and re-fit the pairs at the new focal length.
+5. Standard deviations from the Jacobian at the optimum; warnings where the motion does not
+   determine a parameter.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings as _warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._file import Calibration, CalibrationError
+
+ProgressFn = Callable[[str, int, int], None]
+
+_AXES = ("x", "y", "z")
+
+
+@dataclass
+class CameraRotations:
+    """Per frame pair camera rotations (all numpy, float64; P pairs).
+
+    t0_cam, t1_cam: (P,) frame times of the pair, s since the time origin, camera clock.
+    phi: (P, 3) ``Log(R_c0_from_c1)`` rad; cov: (P, 3, 3) rad^2; dphi_dscale: (P, 3) rad per
+    unit focal scale; n_used: (P,) windows used; low_texture: (P,) bool; focal_scale: the
+    scale they were computed at; frame_index: (P + 1,) frame indices; centers (N, 2),
+    flow (P, N, 2), weight (P, N) the flow the fits used.
+    """
+
+    t0_cam: np.ndarray
+    t1_cam: np.ndarray
+    phi: np.ndarray
+    cov: np.ndarray
+    dphi_dscale: np.ndarray
+    n_used: np.ndarray
+    low_texture: np.ndarray
+    focal_scale: float
+    frame_index: np.ndarray
+    centers: np.ndarray
+    flow: np.ndarray
+    weight: np.ndarray
+
+
+@dataclass
+class FlightCalibration:
+    """Result of :func:`calibrate_flight` (SI, jvslam frames; see docs/calibration.md).
+
+    Attributes:
+        t_offset_cam_to_imu: s, ``t_imu = t_cam + t_offset_cam_to_imu``; ``t_offset_std``.
+        R_cam_from_body: (3, 3); ``rotation_std``: (3,) rad about the camera axes.
+        gyro_bias: (3,) rad/s body FRD (0 for attitude-only telemetry); ``gyro_bias_std``.
+        focal_scale: refined / nominal focal length (1 if not refined); ``focal_scale_std``.
+        camera: the camera (focal refined if asked), a ``jvslam.models.Camera``.
+        body_source: "gyro" or "fc_attitude".
+        coarse_offsets, coarse_scores: the coarse search (normalised residual per candidate).
+        n_pairs, n_used, n_low_texture: frame pairs in all / used / flagged low-texture.
+        rms_rad: RMS of the rotation residual of the used pairs (rad per pair).
+        warnings: one line each.  solver: optimistix result message and steps.
+        timings_s: seconds per stage.
+    """
+
+    t_offset_cam_to_imu: float
+    t_offset_std: float
+    R_cam_from_body: np.ndarray
+    rotation_std: np.ndarray
+    gyro_bias: np.ndarray
+    gyro_bias_std: np.ndarray
+    focal_scale: float
+    focal_scale_std: float
+    camera: Any
+    body_source: str
+    coarse_offsets: np.ndarray
+    coarse_scores: np.ndarray
+    n_pairs: int
+    n_used: int
+    n_low_texture: int
+    rms_rad: float
+    warnings: list[str] = field(default_factory=list)
+    solver: dict[str, Any] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    rotations: CameraRotations | None = None
+
+    def to_calibration(self, camera_name: str = "camera") -> Calibration:
+        """The calibration file content (intrinsics, mount rotation, offset, stds)."""
+        cam = self.camera
+        cal = Calibration.from_camera(
+            cam,
+            R_cam_from_body=self.R_cam_from_body,
+            t_offset_cam_to_imu=self.t_offset_cam_to_imu,
+            camera_name=camera_name,
+        )
+        cal.std = {
+            "t_offset_cam_to_imu": self.t_offset_std,
+            "R_cam_from_body": np.asarray(self.rotation_std),
+        }
+        if self.focal_scale_std > 0:
+            cal.std["fx"] = self.focal_scale_std * cal.fx / self.focal_scale
+            cal.std["fy"] = self.focal_scale_std * cal.fy / self.focal_scale
+        cal.info = {
+            "method": "jvslam calibrate flight (flow rotation vs " + self.body_source + ")",
+            "n_pairs_used": self.n_used,
+            "rms_rad": self.rms_rad,
+            "gyro_bias": list(np.asarray(self.gyro_bias, float)),
+        }
+        return cal
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary with the documented names (docs/calibration.md)."""
+        c = self.to_calibration()
+        return {
+            "t_offset_cam_to_imu_s": self.t_offset_cam_to_imu,
+            "t_offset_cam_to_imu_std_s": self.t_offset_std,
+            "R_cam_from_body": np.asarray(self.R_cam_from_body).tolist(),
+            "R_cam_from_body_std_rad": np.asarray(self.rotation_std).tolist(),
+            "gyro_bias_rad_s": np.asarray(self.gyro_bias).tolist(),
+            "gyro_bias_std_rad_s": np.asarray(self.gyro_bias_std).tolist(),
+            "focal_scale": self.focal_scale,
+            "focal_scale_std": self.focal_scale_std,
+            "fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy,
+            "fx_std": c.std.get("fx", 0.0), "fy_std": c.std.get("fy", 0.0),
+            "cx_std": 0.0, "cy_std": 0.0,
+            "distortion_model": c.distortion_model,
+            "distortion": c.distortion.tolist(),
+            "body_source": self.body_source,
+            "n_pairs": self.n_pairs, "n_used": self.n_used, "n_low_texture": self.n_low_texture,
+            "rms_rad": self.rms_rad,
+            "warnings": list(self.warnings),
+            "solver": dict(self.solver),
+            "timings_s": dict(self.timings_s),
+        }  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- helpers
+def _rotation_angle_deg(R: np.ndarray) -> float:
+    c = (np.trace(R) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle (deg) of ``R_a R_b^T``."""
+    return _rotation_angle_deg(np.asarray(R_a) @ np.asarray(R_b).T)
+
+
+def _load(dataset_or_path, topics=None):  # noqa: ANN001, ANN202
+    from ..io import Dataset
+
+    if isinstance(dataset_or_path, Dataset):
+        return dataset_or_path
+    from ..io import read_mcap
+
+    p = Path(dataset_or_path)
+    if not p.exists():
+        raise CalibrationError(f"flight not found: {p}")
+    return read_mcap(p, topics)
+
+
+def _default_camera(ds, camera_key: str):  # noqa: ANN001, ANN202
+    from ..models import Camera
+
+    info = ds.camera_info.get(camera_key)
+    if info is None:
+        raise CalibrationError(
+            f"{ds.source or 'dataset'}: no camera_info for {camera_key!r}; pass a camera "
+            "(--camera CALIB.yaml)"
+        )
+    model = {"plumb_bob": "radtan", "equidistant": "fisheye", "radial": "radial",
+             "none": "none"}.get(info.distortion_model, None)  # fmt: skip
+    if model is None:
+        raise CalibrationError(
+            f"{ds.source}: camera_info distortion model {info.distortion_model!r} not supported"
+        )
+    return Camera.from_opencv(info.K, info.D, info.width, info.height, model)
+
+
+def _body_samples(ds, source: str, t_ref_ns: int):  # noqa: ANN001, ANN202
+    """(kind, t (N,) s since t_ref, w (N, 3) rad/s)."""
+    from ._body_rotation import rates_from_attitude
+
+    have_gyro = "imu" in ds.streams and len(ds.streams["imu"]) > 1
+    have_att = "fc_attitude" in ds.streams and len(ds.streams["fc_attitude"]) > 1
+    if source == "auto":
+        source = "gyro" if have_gyro else "fc_attitude" if have_att else ""
+    if source == "gyro":
+        if not have_gyro:
+            raise CalibrationError(f"{ds.source or 'dataset'}: no gyro samples (stream 'imu')")
+        s = ds.streams["imu"]
+        t = (s.t_ns - t_ref_ns) * 1e-9
+        w = np.asarray(s["gyro"], np.float64)
+    elif source in ("fc_attitude", "attitude"):
+        if not have_att:
+            raise CalibrationError(
+                f"{ds.source or 'dataset'}: no attitude samples (stream 'fc_attitude')"
+            )
+        s = ds.streams["fc_attitude"]
+        t, w = rates_from_attitude((s.t_ns - t_ref_ns) * 1e-9, s["q_ned_from_body"])
+        source = "fc_attitude"
+    else:
+        raise CalibrationError(
+            f"{ds.source or 'dataset'}: neither gyro ('imu') nor attitude ('fc_attitude') "
+            "telemetry"
+        )
+    good = np.all(np.isfinite(w), axis=1)
+    t, w = t[good], w[good]
+    order = np.argsort(t, kind="stable")
+    t, w = t[order], w[order]
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    return source, t[keep], w[keep]
+
+
+# ----------------------------------------------------------------------------- stage 1
+def camera_rotations(
+    images,  # noqa: ANN001 - jvslam.io.ImageStream
+    camera,  # noqa: ANN001 - jvslam.models.Camera
+    t_ref_ns: int,
+    frame_index: np.ndarray,
+    flow_levels: int = 5,
+    focal_scale: float = 1.0,
+    progress: ProgressFn | None = None,
+    min_used_fraction: float = 0.25,
+) -> CameraRotations:
+    """Flow between consecutive frames of ``frame_index`` and the camera rotation per pair."""
+    import jax.numpy as jnp
+
+    from ..flow import FlowConfig, build_pyramid, hierarchical_flow_pyr
+
+    cfg = FlowConfig(n_levels=flow_levels, gn_iters=(6, 6, 5, 4, 2, 1)[-flow_levels:])
+    n = len(frame_index)
+    if n < 3:
+        raise CalibrationError(f"need at least 3 camera frames, got {n}")
+    flows, weights, centers = [], [], None
+    pyr_prev = None
+    init = jnp.zeros(3, jnp.float32)
+    from concurrent.futures import ThreadPoolExecutor
+
+    def load(i: int):  # noqa: ANN202
+        return images[int(i)]
+
+    with ThreadPoolExecutor(2) as pool:
+        futs = [pool.submit(load, frame_index[j]) for j in range(min(4, n))]
+        for j in range(n):
+            img = futs[j].result()
+            if j + 4 < n:
+                futs.append(pool.submit(load, frame_index[j + 4]))
+            futs[j] = None
+            pyr = build_pyramid(jnp.asarray(img), cfg.n_levels)
+            if pyr_prev is not None:
+                res = hierarchical_flow_pyr(pyr_prev, pyr, cfg, None, init)
+                fl = np.asarray(res.flow, np.float64)
+                ok = (
+                    np.asarray(res.determinable)
+                    & ~np.asarray(res.failed)
+                    & (np.asarray(res.median_residual) < 3.0)
+                )
+                wq = np.where(ok, np.clip(np.asarray(res.quality, np.float64), 0.05, 1.0), 0.0)
+                flows.append(fl)
+                weights.append(wq)
+                if centers is None:
+                    centers = np.asarray(res.centers, np.float64)
+                med = np.median(fl[ok], axis=0) if ok.any() else np.zeros(2)
+                init = jnp.asarray([med[0], med[1], 0.0], jnp.float32)
+            pyr_prev = pyr
+            if progress is not None:
+                progress("flow", j + 1, n)
+    flow = np.stack(flows)
+    weight = np.stack(weights)
+    t_cam = (images.t_ns[frame_index] - t_ref_ns) * 1e-9
+    out = fit_pairs(camera, centers, flow, weight, focal_scale, progress)
+    n_win = weight.shape[1]
+    low = out["n_used"] < min_used_fraction * n_win
+    return CameraRotations(
+        t_cam[:-1], t_cam[1:], out["phi"], out["cov"], out["dphi"], out["n_used"], low,
+        float(focal_scale), np.asarray(frame_index), centers, flow, weight,
+    )  # fmt: skip
+
+
+_PAIR_CHUNK = 64
+
+
+def _pair_fn():
+    import equinox as eqx
+    import jax
+
+    from ._camera_rotation import pair_rotation_with_focal_derivative
+
+    @eqx.filter_jit
+    def fit(camera, centers, flow, weight, s):  # noqa: ANN001, ANN202
+        def one(f, w):  # noqa: ANN001, ANN202
+            out, d = pair_rotation_with_focal_derivative(camera, centers, f, w, s)
+            return out["phi"], out["cov"], d, out["n_inliers"]
+
+        return jax.vmap(one)(flow, weight)
+
+    return fit
+
+
+_FIT = None
+
+
+def fit_pairs(camera, centers, flow, weight, focal_scale=1.0, progress=None) -> dict:  # noqa: ANN001
+    """Camera rotation of every pair (vmapped in chunks of 64, float64)."""
+    global _FIT
+    import jax
+    import jax.numpy as jnp
+
+    if _FIT is None:
+        _FIT = _pair_fn()
+    P = flow.shape[0]
+    outs = []
+    with jax.enable_x64(True):
+        cam = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64) if eqx_is_array(x) else x,
+                           camera)  # fmt: skip
+        c = jnp.asarray(centers, jnp.float64)
+        s = jnp.asarray(focal_scale, jnp.float64)
+        for k in range(0, P, _PAIR_CHUNK):
+            fl = np.zeros((_PAIR_CHUNK,) + flow.shape[1:])
+            wt = np.zeros((_PAIR_CHUNK,) + weight.shape[1:])
+            m = min(_PAIR_CHUNK, P - k)
+            fl[:m], wt[:m] = flow[k : k + m], weight[k : k + m]
+            r = _FIT(cam, c, jnp.asarray(fl), jnp.asarray(wt), s)
+            outs.append([np.asarray(x)[:m] for x in r])
+            if progress is not None:
+                progress("rotation", min(k + m, P), P)
+    phi, cov, d, nin = (np.concatenate([o[i] for o in outs]) for i in range(4))
+    return {"phi": phi, "cov": cov, "dphi": d, "n_used": nin.astype(int)}
+
+
+def eqx_is_array(x) -> bool:  # noqa: ANN001
+    import jax
+
+    return isinstance(x, jax.Array | np.ndarray) and np.issubdtype(np.asarray(x).dtype,
+                                                                  np.floating)  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- stage 2-4
+def coarse_search(rates, t0, t1, phi, wpair, offsets):  # noqa: ANN001, ANN201
+    """Normalised Kabsch residual per candidate offset (vmapped): ``(score (C,), R (C, 3, 3),
+    n_covered (C,))``."""
+    import jax
+    import jax.numpy as jnp
+
+    from ._body_rotation import covered, relative_rotation
+
+    @jax.jit
+    def run(rates, t0, t1, phi, wpair, offsets):  # noqa: ANN001, ANN202
+        def one(d):  # noqa: ANN001, ANN202
+            ok = covered(rates, t0 + d, t1 + d) & (wpair > 0)
+            pb = relative_rotation(rates, t0 + d, t1 + d)
+            w = jnp.where(ok, wpair, 0.0)
+            M = jnp.einsum("k,ki,kj->ij", w, phi, pb)
+            U, _, Vt = jnp.linalg.svd(M)
+            sgn = jnp.sign(jnp.linalg.det(U @ Vt))
+            R = U @ jnp.diag(jnp.array([1.0, 1.0, 1.0]).at[2].set(sgn)) @ Vt
+            e = phi - pb @ R.T
+            den = jnp.maximum(jnp.sum(w * jnp.sum(phi * phi, -1)), 1e-30)
+            return jnp.sum(w * jnp.sum(e * e, -1)) / den, R, jnp.sum(ok)
+
+        return jax.lax.map(one, offsets, batch_size=64)
+
+    with jax.enable_x64(True):
+        return [np.asarray(x) for x in run(rates, jnp.asarray(t0), jnp.asarray(t1),
+                                           jnp.asarray(phi), jnp.asarray(wpair),
+                                           jnp.asarray(offsets))]  # fmt: skip
+
+
+def _whitening(cov: np.ndarray, dt: np.ndarray, sigma_body: float, sigma_model: float):
+    """(P, 3, 3) L with L^T L = (cov + (sigma_body^2 dt + sigma_model^2) I)^-1."""
+    S = cov + (sigma_body**2 * dt + sigma_model**2)[:, None, None] * np.eye(3)
+    Sinv = np.linalg.inv(S)
+    C = np.linalg.cholesky(0.5 * (Sinv + np.swapaxes(Sinv, 1, 2)))
+    return np.swapaxes(C, 1, 2)  # upper: C C^T = Sinv -> L = C^T, L^T L = Sinv
+
+
+def make_residual_fn(free: tuple[str, ...]):
+    """Residual function ``f(theta, args) -> (P * 3,)`` of the refinement (see module doc).
+
+    theta packs the free parameters in order: offset (1) if "offset", rotation increment
+    (3) if "rotation", gyro bias (3) if "bias", focal scale (1) if "focal". args: dict with
+    rates, t0, t1, phi, dphi, L (whitening), w (pair weights), dt, R0, offset0, bias0, s0.
+    """
+    import jax.numpy as jnp
+
+    from ..models import so3_exp
+    from ._body_rotation import relative_rotation
+
+    def unpack(theta, args):  # noqa: ANN001, ANN202
+        i = 0
+        out = {}
+        for name, n, default in (
+            ("offset", 1, args["offset0"][None]),
+            ("rotation", 3, jnp.zeros(3, theta.dtype)),
+            ("bias", 3, args["bias0"]),
+            ("focal", 1, args["s0"][None]),
+        ):
+            if name in free:
+                out[name] = theta[i : i + n]
+                i += n
+            else:
+                out[name] = default
+        return out
+
+    def residuals(theta, args):  # noqa: ANN001, ANN202
+        p = unpack(theta, args)
+        d = p["offset"][0]
+        R = so3_exp(p["rotation"]) @ args["R0"]
+        pb = relative_rotation(args["rates"], args["t0"] + d, args["t1"] + d)
+        pb = pb - (p["bias"] - args["rates"].bias_ref)[None, :] * args["dt"][:, None]
+        pc = args["phi"] + args["dphi"] * (p["focal"][0] - args["s_lin"])
+        e = pc - pb @ R.T
+        r = jnp.einsum("kij,kj->ki", args["L"], e) * jnp.sqrt(args["w"])[:, None]
+        return r.reshape(-1)
+
+    return residuals, unpack
+
+
+_SOLVERS: dict = {}
+
+
+def _solve(free: tuple[str, ...]):  # noqa: ANN202
+    """The jitted optimistix Levenberg-Marquardt solve of the refinement (one per free set)."""
+    if free not in _SOLVERS:
+        import equinox as eqx
+        import optimistix as optx
+
+        residuals, _ = make_residual_fn(free)
+        lm = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
+
+        @eqx.filter_jit
+        def solve(theta0, args):  # noqa: ANN001, ANN202
+            return optx.least_squares(
+                residuals, lm, theta0, args=args, max_steps=200, throw=False
+            )
+
+        _SOLVERS[free] = solve
+    return _SOLVERS[free]
+
+
+def calibrate_flight(
+    dataset_or_path,  # noqa: ANN001 - Dataset | str | Path
+    *,
+    camera=None,  # noqa: ANN001 - jvslam.models.Camera | Calibration | None
+    body: str = "auto",
+    offset_range: tuple[float, float] = (-1.0, 1.0),
+    offset_step: float = 0.002,
+    refine_focal: bool = False,
+    refine_bias: bool = True,
+    window_s: tuple[float, float] | None = None,
+    max_frames: int | None = None,
+    flow_levels: int = 5,
+    camera_key: str = "camera",
+    topics=None,  # noqa: ANN001
+    progress: ProgressFn | None = None,
+    keep_rotations: bool = False,
+) -> FlightCalibration:
+    """Camera-telemetry time offset, camera mount rotation, gyro bias and (optionally) the
+    focal length from a flight's video and gyro (or attitude) telemetry, without a target.
+
+    Args:
+        dataset_or_path: a ``jvslam.io.Dataset`` or a flight file (MCAP / bag).
+        camera: starting camera (``jvslam.models.Camera`` or ``Calibration``); default the
+            flight's camera_info. Its R_cam_from_body / offset are not used as priors.
+        body: "auto" (gyro if logged, else the FC attitude), "gyro" or "fc_attitude".
+        offset_range: candidate ``t_offset_cam_to_imu`` range (s) of the coarse search; an
+            optimum within 2 steps of either end raises ``CalibrationError``.
+        offset_step: coarse grid step (s).
+        refine_focal: also refine one scale on fx, fy.
+        refine_bias: estimate a constant gyro bias (ignored for attitude telemetry).
+        window_s: (start, end) s of frames to use, relative to the first frame.
+        max_frames: use at most this many consecutive frames (from the window start).
+        flow_levels: window levels of the flow (5: 16x16 windows).
+        progress: ``progress(stage, done, total)`` callback.
+        keep_rotations: keep the per-pair camera rotations in the result.
+
+    Raises ``CalibrationError`` (one line) on bad input: no frames, no gyro/attitude, no time
+    overlap, an offset outside the search range, too little rotation.
+    """
+    import jax
+    import jax.numpy as jnp
+    import optimistix as optx
+
+    from ..models import so3_exp
+    from ._body_rotation import make_body_rates
+
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    ds = _load(dataset_or_path, topics)
+    src = ds.source or "dataset"
+    if camera_key not in ds.images or len(ds.images[camera_key]) == 0:
+        raise CalibrationError(f"{src}: no camera frames (image stream {camera_key!r})")
+    images = ds.images[camera_key]
+    if camera is None:
+        camera = _default_camera(ds, camera_key)
+    elif isinstance(camera, Calibration):
+        camera = camera.camera()
+    if (camera.width, camera.height) != (images.width, images.height):
+        raise CalibrationError(
+            f"{src}: camera is {camera.width}x{camera.height} but frames are "
+            f"{images.width}x{images.height}"
+        )
+    # time origin: the first telemetry sample of the body stream
+    body_stream = "imu" if body in ("auto", "gyro") and "imu" in ds.streams else "fc_attitude"
+    if body_stream not in ds.streams or len(ds.streams[body_stream]) < 2:
+        body_stream = "fc_attitude" if body == "auto" else body_stream
+    if body_stream not in ds.streams or len(ds.streams[body_stream]) < 2:
+        raise CalibrationError(
+            f"{src}: neither gyro ('imu') nor attitude ('fc_attitude') telemetry"
+        )
+    t_ref_ns = int(ds.streams[body_stream].t_ns[0])
+    kind, tb, wb = _body_samples(ds, body, t_ref_ns)
+    if tb.shape[0] < 4:
+        raise CalibrationError(f"{src}: fewer than 4 usable {kind} samples")
+
+    t_frames = (images.t_ns - t_ref_ns) * 1e-9
+    idx = np.arange(len(images))
+    if window_s is not None:
+        rel = t_frames - t_frames[0]
+        idx = idx[(rel >= window_s[0]) & (rel <= window_s[1])]
+    if max_frames is not None:
+        idx = idx[: int(max_frames)]
+    if idx.shape[0] < 3:
+        raise CalibrationError(f"{src}: need at least 3 camera frames, got {idx.shape[0]}")
+    lo, hi = float(offset_range[0]), float(offset_range[1])
+    if not hi > lo:
+        raise CalibrationError(f"offset range must have max > min, got [{lo}, {hi}]")
+    tf = t_frames[idx]
+    if tf[-1] + hi < tb[0] or tf[0] + lo > tb[-1]:
+        raise CalibrationError(
+            f"{src}: no {kind} overlap: frames span [{tf[0]:.3f}, {tf[-1]:.3f}] s, {kind} "
+            f"[{tb[0]:.3f}, {tb[-1]:.3f}] s on the telemetry clock (offsets "
+            f"[{lo:+.3f}, {hi:+.3f}] s searched)"
+        )
+    timings["load"] = time.perf_counter() - t_start
+
+    # ---- stage 1: camera rotations
+    t1_ = time.perf_counter()
+    rot = camera_rotations(images, camera, t_ref_ns, idx, flow_levels, 1.0, progress)
+    timings["flow_and_pairs"] = time.perf_counter() - t1_
+    P = rot.phi.shape[0]
+    use = ~rot.low_texture & np.all(np.isfinite(rot.phi), axis=1)
+    use &= np.all(np.isfinite(rot.cov.reshape(P, -1)), axis=1)
+    warn: list[str] = []
+    if rot.low_texture.any():
+        warn.append(
+            f"{int(rot.low_texture.sum())} of {P} frame pairs have too little texture "
+            "(fewer than 25 % usable flow windows) and were left out"
+        )
+    if use.sum() < 10:
+        raise CalibrationError(
+            f"{src}: only {int(use.sum())} usable frame pairs (low texture); need >= 10"
+        )
+
+    # ---- stage 2: coarse search
+    t2_ = time.perf_counter()
+    bias0 = np.zeros(3)
+    rates = make_body_rates(tb, wb, bias0)
+    dt_pair = rot.t1_cam - rot.t0_cam
+    sig_cam = np.sqrt(np.clip(np.trace(rot.cov, axis1=1, axis2=2) / 3.0, 0.0, None))
+    noise = np.median(sig_cam[use])
+    sigma_body = 2e-4 if kind == "gyro" else 5e-4  # rad/sqrt(s) integrated rate noise
+    wpair = np.where(use, 1.0 / (sig_cam**2 + noise**2 + sigma_body**2 * dt_pair), 0.0)
+    mag = np.linalg.norm(rot.phi, axis=1)
+    if np.median(mag[use]) < 5.0 * noise:
+        raise CalibrationError(
+            f"{src}: too little rotation (median {np.median(mag[use]):.2e} rad per frame pair, "
+            f"noise {noise:.1e} rad): pure translation or hover determines neither the time "
+            "offset nor the mount rotation"
+        )
+    n_c = int(round((hi - lo) / offset_step)) + 1
+    offsets = np.linspace(lo, hi, n_c)
+    scores, Rs, ncov = coarse_search(rates, rot.t0_cam, rot.t1_cam, rot.phi, wpair, offsets)
+    scores = np.where(ncov >= max(10, 0.2 * use.sum()), scores, np.inf)
+    if not np.isfinite(scores).any():
+        raise CalibrationError(
+            f"{src}: no {kind} overlap for any offset in [{lo:+.3f}, {hi:+.3f}] s"
+        )
+    kbest = int(np.argmin(scores))
+    if kbest <= 1 or kbest >= n_c - 2:
+        raise CalibrationError(
+            f"{src}: the best time offset ({offsets[kbest]:+.3f} s) is at the edge of the "
+            f"search range [{lo:+.3f}, {hi:+.3f}] s: the offset is outside it (widen the "
+            "range) or the motion does not determine it"
+        )
+    # parabolic refinement of the minimum
+    y0, y1, y2 = scores[kbest - 1 : kbest + 2]
+    den = y0 - 2 * y1 + y2
+    frac = 0.5 * (y0 - y2) / den if den > 0 else 0.0
+    offset0 = float(offsets[kbest] + np.clip(frac, -1, 1) * offset_step)
+    R0 = np.asarray(Rs[kbest], np.float64)
+    timings["coarse"] = time.perf_counter() - t2_
+    # second-best separated minimum: ambiguity warning
+    sep = np.abs(offsets - offsets[kbest]) > 0.1
+    if sep.any() and np.isfinite(scores[sep]).any():
+        second = float(np.min(scores[sep]))
+        if second < 1.15 * scores[kbest]:
+            warn.append(
+                f"time offset ambiguous: another minimum within 15 % of the best "
+                f"(score {second:.3g} vs {scores[kbest]:.3g}) more than 0.1 s away"
+            )
+
+    # ---- stage 3: refinement (one optimistix LM problem per outer round)
+    t3_ = time.perf_counter()
+    free = ["offset", "rotation"]
+    if refine_bias and kind == "gyro":
+        free.append("bias")
+    if refine_focal:
+        free.append("focal")
+    free_t = tuple(free)
+    residuals, unpack = make_residual_fn(free_t)
+    offset_c, bias_c, s_c = offset0, bias0.copy(), 1.0
+    Rc = R0
+    robust_w = use.astype(np.float64)
+    sol = None
+    steps_total = 0
+    sigma_model = noise
+    with jax.enable_x64(True):
+        for rnd in range(4):
+            rates = make_body_rates(tb, wb, bias_c)
+            L = _whitening(rot.cov, dt_pair, sigma_body, sigma_model)
+            cov_ok = (rot.t0_cam + offset_c >= tb[0]) & (rot.t1_cam + offset_c <= tb[-1])
+            w_eff = robust_w * cov_ok
+            args = {
+                "rates": rates, "t0": jnp.asarray(rot.t0_cam), "t1": jnp.asarray(rot.t1_cam),
+                "phi": jnp.asarray(rot.phi), "dphi": jnp.asarray(rot.dphi_dscale),
+                "L": jnp.asarray(L), "w": jnp.asarray(w_eff), "dt": jnp.asarray(dt_pair),
+                "R0": jnp.asarray(Rc), "offset0": jnp.asarray(offset_c),
+                "bias0": jnp.asarray(bias_c), "s0": jnp.asarray(s_c),
+                "s_lin": jnp.asarray(rot.focal_scale),
+            }  # fmt: skip
+            theta0 = [np.array([offset_c])]
+            theta0.append(np.zeros(3))
+            if "bias" in free_t:
+                theta0.append(bias_c)
+            if "focal" in free_t:
+                theta0.append(np.array([s_c]))
+            theta0 = jnp.asarray(np.concatenate(theta0))
+            sol = _solve(free_t)(theta0, args)  # throw=False: the result code is checked
+            steps_total += int(sol.stats["num_steps"])
+            if sol.result != optx.RESULTS.successful:
+                msg = optx.RESULTS[sol.result]
+                if sol.result == optx.RESULTS.max_steps_reached:
+                    warn.append(f"refinement round {rnd}: {msg}")
+                else:
+                    raise CalibrationError(f"{src}: refinement failed: {msg}")
+            p = unpack(sol.value, args)
+            offset_c = float(p["offset"][0])
+            Rc = np.asarray(so3_exp(p["rotation"])) @ Rc
+            bias_new = np.asarray(p["bias"], np.float64)
+            s_new = float(p["focal"][0])
+            # robust pair weights (Cauchy on the whitened pair residual norm)
+            r = np.asarray(residuals(sol.value, args)).reshape(P, 3)
+            rn = np.linalg.norm(r, axis=1) / np.sqrt(np.maximum(w_eff, 1e-300))
+            med = np.median(rn[w_eff > 0]) if (w_eff > 0).any() else 1.0
+            c = 2.385 * 1.4826 * med / 0.83  # median of a 3-dof chi norm ~ 1.54 sigma
+            robust_w = use / (1.0 + (rn / max(c, 1e-12)) ** 2)
+            bias_c = bias_new
+            if "focal" in free_t and abs(s_new - rot.focal_scale) > 2e-3:
+                rot2 = fit_pairs(camera, rot.centers, rot.flow, rot.weight, s_new)
+                rot.phi, rot.cov, rot.dphi_dscale = rot2["phi"], rot2["cov"], rot2["dphi"]
+                rot.focal_scale = s_new
+            s_c = s_new
+        # ---- stage 4: standard deviations at the optimum (last round's problem)
+        theta = sol.value
+        J = np.asarray(jax.jacfwd(residuals)(theta, args))
+        r = np.asarray(residuals(theta, args))
+    timings["refine"] = time.perf_counter() - t3_
+    n_res = int(3 * np.sum(np.asarray(args["w"]) > 1e-3))
+    dof = max(n_res - theta.shape[0], 1)
+    chi2 = float(r @ r) / dof
+    JTJ = J.T @ J
+    try:
+        cov_theta = np.linalg.inv(JTJ) * max(chi2, 1.0)
+    except np.linalg.LinAlgError:
+        cov_theta = np.full((theta.shape[0],) * 2, np.inf)
+    std = np.sqrt(np.clip(np.diag(cov_theta), 0, None))
+    i = 0
+    t_std = float(std[0])
+    i = 1
+    rot_std = std[i : i + 3]
+    i += 3
+    if "bias" in free_t:
+        b_std = std[i : i + 3]
+        i += 3
+    else:
+        b_std = np.zeros(3)
+    s_std = float(std[i]) if "focal" in free_t else 0.0
+
+    # residual RMS in rad (unwhitened)
+    with jax.enable_x64(True):
+        from ._body_rotation import relative_rotation
+
+        pb = np.asarray(relative_rotation(rates, jnp.asarray(rot.t0_cam + offset_c),
+                                          jnp.asarray(rot.t1_cam + offset_c)))  # fmt: skip
+    pb = pb - (bias_c - np.asarray(rates.bias_ref))[None] * dt_pair[:, None]
+    e = rot.phi + rot.dphi_dscale * (s_c - rot.focal_scale) - pb @ Rc.T
+    used = np.asarray(args["w"]) > 0.5 * np.max(np.asarray(args["w"]))
+    rms = float(np.sqrt(np.mean(np.sum(e[used] ** 2, 1)))) if used.any() else float("nan")
+
+    # ---- warnings: what the motion does not determine
+    if t_std > 5e-4:
+        warn.append(
+            f"time offset poorly determined (std {t_std * 1e3:.2f} ms): the flight needs "
+            "more angular acceleration"
+        )
+    pbw = pb[used]
+    ev, evec = np.linalg.eigh(pbw.T @ pbw / max(len(pbw), 1))
+    for k in range(3):
+        if rot_std[k] > np.radians(0.1):
+            warn.append(
+                f"mount rotation about camera axis {_AXES[k]} poorly determined "
+                f"(std {np.degrees(rot_std[k]):.2f} deg)"
+            )
+    if ev[0] < 1e-3 * ev[2]:
+        ax = evec[:, 0]
+        warn.append(
+            "too little rotation about body axis "
+            f"[{ax[0]:+.2f}, {ax[1]:+.2f}, {ax[2]:+.2f}] (rms rotation per pair "
+            f"{np.sqrt(max(ev[0], 0)):.1e} vs {np.sqrt(ev[2]):.1e} rad): the mount rotation "
+            "about it is not determined"
+        )
+    if "focal" in free_t and s_std > 0.005:
+        warn.append(f"focal length poorly determined (std {100 * s_std:.2f} %)")
+    edge = min(offset_c - lo, hi - offset_c)
+    if edge < 5 * offset_step:
+        warn.append(f"time offset {offset_c:+.4f} s is near the edge of the search range")
+
+    if refine_focal:
+        from ._camera_rotation import scaled_camera
+
+        cam_out = scaled_camera(camera, s_c)
+    else:
+        cam_out = camera
+    for w_ in warn:
+        _warnings.warn(w_, stacklevel=2)
+    timings["total"] = time.perf_counter() - t_start
+    return FlightCalibration(
+        t_offset_cam_to_imu=offset_c,
+        t_offset_std=t_std,
+        R_cam_from_body=Rc,
+        rotation_std=np.asarray(rot_std),
+        gyro_bias=bias_c if kind == "gyro" else np.zeros(3),
+        gyro_bias_std=np.asarray(b_std),
+        focal_scale=s_c,
+        focal_scale_std=s_std,
+        camera=cam_out,
+        body_source=kind,
+        coarse_offsets=offsets,
+        coarse_scores=scores,
+        n_pairs=P,
+        n_used=int(used.sum()),
+        n_low_texture=int(rot.low_texture.sum()),
+        rms_rad=rms,
+        warnings=warn,
+        solver={"result": optx.RESULTS[sol.result], "steps": steps_total, "rounds": 4,
+                "chi2_per_dof": chi2, "free": list(free_t)},  # fmt: skip
+        timings_s=timings,
+        rotations=rot if keep_rotations else None,
+    )
+
+
+def so3_log_np(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of a rotation matrix (numpy)."""
+    import jax
+
+    from ..models import so3_log
+
+    with jax.enable_x64(True):
+        return np.asarray(so3_log(np.asarray(R, np.float64)))
