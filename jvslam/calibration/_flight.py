@@ -491,12 +491,7 @@ def calibrate_flight(
     Raises ``CalibrationError`` (one line) on bad input: no frames, no gyro/attitude, no time
     overlap, an offset outside the search range, too little rotation.
     """
-    import jax
-    import jax.numpy as jnp
-    import optimistix as optx
 
-    from ..models import so3_exp
-    from ._body_rotation import make_body_rates
 
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
@@ -552,6 +547,50 @@ def calibrate_flight(
     t1_ = time.perf_counter()
     rot = camera_rotations(images, camera, t_ref_ns, idx, flow_levels, 1.0, progress)
     timings["flow_and_pairs"] = time.perf_counter() - t1_
+    res = calibrate_from_rotations(
+        rot, tb, wb, kind, camera=camera, offset_range=offset_range, offset_step=offset_step,
+        refine_focal=refine_focal, refine_bias=refine_bias, source=src,
+        keep_rotations=keep_rotations,
+    )  # fmt: skip
+    timings.update(res.timings_s)
+    timings["total"] = time.perf_counter() - t_start
+    res.timings_s = timings
+    return res
+
+
+def calibrate_from_rotations(
+    rot: CameraRotations,
+    t_body: np.ndarray,
+    w_body: np.ndarray,
+    kind: str = "gyro",
+    *,
+    camera=None,  # noqa: ANN001
+    offset_range: tuple[float, float] = (-1.0, 1.0),
+    offset_step: float = 0.002,
+    refine_focal: bool = False,
+    refine_bias: bool = True,
+    source: str = "dataset",
+    keep_rotations: bool = False,
+) -> FlightCalibration:
+    """Stages 2-5 of :func:`calibrate_flight` on given per-pair camera rotations and body rate
+    samples ``t_body`` (N,) s (same time origin as ``rot``), ``w_body`` (N, 3) rad/s; ``kind``
+    "gyro" or "fc_attitude" (rates from :func:`rates_from_attitude`, no bias)."""
+    import jax
+    import jax.numpy as jnp
+    import optimistix as optx
+
+    from ..models import so3_exp
+    from ._body_rotation import make_body_rates
+
+    src = source
+    tb, wb = np.asarray(t_body, np.float64), np.asarray(w_body, np.float64)
+    lo, hi = float(offset_range[0]), float(offset_range[1])
+    if not hi > lo:
+        raise CalibrationError(f"offset range must have max > min, got [{lo}, {hi}]")
+    if refine_focal and (rot.flow is None or camera is None):
+        raise CalibrationError("refine_focal needs the flow and the camera of the pairs")
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
     P = rot.phi.shape[0]
     use = ~rot.low_texture & np.all(np.isfinite(rot.phi), axis=1)
     use &= np.all(np.isfinite(rot.cov.reshape(P, -1)), axis=1)
@@ -748,7 +787,7 @@ def calibrate_flight(
         cam_out = camera
     for w_ in warn:
         _warnings.warn(w_, stacklevel=2)
-    timings["total"] = time.perf_counter() - t_start
+    timings["estimate"] = time.perf_counter() - t_start
     return FlightCalibration(
         t_offset_cam_to_imu=offset_c,
         t_offset_std=t_std,
