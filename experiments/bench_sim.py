@@ -280,14 +280,17 @@ def compare_baseline(rev: str, n_frames: int, repeats: int = 3) -> None:
     cpu: dict[str, float] = {k: 0.0 for k in mods}
     cpu_min: dict[str, float] = {k: 0.0 for k in mods}
     for k in mods:  # warm-up (ray grid, caches)
-        mods[k].render_frame(scenes[k], sim.camera, *poses[0])
-    for j, (q, p) in enumerate(poses):
+        p0, q0 = poses[0]  # by name: older revisions took (q, p)
+        mods[k].render_frame(scenes[k], sim.camera, q_ned_from_cam=q0, p_cam_in_ned=p0)
+    for j, (p, q) in enumerate(poses):
         best = {k: np.inf for k in mods}
         last: dict[str, tuple] = {}
         for _ in range(max(1, repeats)):
             for k in mods:
                 c0, t0 = time.process_time(), time.perf_counter()
-                last[k] = mods[k].render_frame(scenes[k], sim.camera, q, p)
+                last[k] = mods[k].render_frame(
+                    scenes[k], sim.camera, q_ned_from_cam=q, p_cam_in_ned=p
+                )
                 wall[k].append(time.perf_counter() - t0)
                 dc = time.process_time() - c0
                 cpu[k] += dc
@@ -362,7 +365,7 @@ def figures(out: Path) -> None:
     h = terrain_height(sim.scene, p[:, 0], p[:, 1])
     fig, ax = plt.subplots(1, 2, figsize=(10, 4.2), gridspec_kw={"width_ratios": [1.1, 1]})
     sc = ax[0].scatter(p[::50, 1], p[::50, 0], c=t[::50], s=3, cmap="viridis")
-    qf, pf = sim.frame_pose(i)
+    pf, qf = sim.frame_pose(i)
     ax[0].plot(pf[1], pf[0], "r*", ms=12, label=f"sample frame (t = {sim.t_frames[i]:.1f} s)")
     ax[0].set_xlabel("east (m)")
     ax[0].set_ylabel("north (m)")

@@ -163,8 +163,8 @@ def test_trajectory_shape():
 def test_render_matches_camera_model_and_opencv(sim_small):
     sim = sim_small
     cam = sim.camera
-    q, p = sim.frame_pose(200)
-    rgb, depth = render_frame(sim.scene, cam, q, p)
+    p, q = sim.frame_pose(200)
+    rgb, depth = render_frame(sim.scene, cam, p, q)
     assert rgb.shape == (cam.height, cam.width, 3) and np.isfinite(depth).mean() > 0.3
     R = quat_to_rotmat_np(q)
     # (1) every depth pixel unprojects to a point on the terrain
@@ -377,7 +377,7 @@ def test_ground_truth_flow_matches_opencv_reprojection(sim_small, t_s):
         R_b = quat_to_rotmat_np(sim.trajectory.state_at(sim.t_frames[i])[2])
         assert abs(math.degrees(math.atan2(R_b[2, 1], R_b[2, 2]))) > 10.0
     else:  # really on the ground
-        assert -sim.frame_pose(i)[1][2] < 0.3
+        assert -sim.frame_pose(i)[0][2] < 0.3
     K, dist = (np.asarray(a, np.float64) for a in sim.camera.to_opencv())
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     for j in (i + 1, i + 3):
@@ -389,9 +389,9 @@ def test_ground_truth_flow_matches_opencv_reprojection(sim_small, t_s):
         xy = cv2.undistortPoints(uv0[:, None], K, dist, None, None, None, crit)[:, 0]
         z = depth0[v, u].astype(np.float64)
         p_cam0 = np.concatenate([xy, np.ones((len(z), 1))], 1) * z[:, None]
-        R0, R1 = quat_to_rotmat_np(pose0[0]), quat_to_rotmat_np(pose1[0])
-        X = p_cam0 @ R0.T + pose0[1]
-        p_cam1 = (X - pose1[1]) @ R1
+        R0, R1 = quat_to_rotmat_np(pose0[1]), quat_to_rotmat_np(pose1[1])
+        X = p_cam0 @ R0.T + pose0[0]
+        p_cam1 = (X - pose1[0]) @ R1
         uv1, _ = cv2.projectPoints(p_cam1, np.zeros(3), np.zeros(3), K, dist)
         ref = uv1[:, 0] - uv0
         ok = valid[v, u]
@@ -400,7 +400,7 @@ def test_ground_truth_flow_matches_opencv_reprojection(sim_small, t_s):
         assert np.median(np.linalg.norm(ref[ok], axis=1)) > 0.3  # the camera moved
         assert np.median(err) < 1e-3 and err.max() < 0.02, (np.median(err), err.max())
         # visibility reference: in front, inside frame 1 and the first hit along the ray
-        d = X - pose1[1]
+        d = X - pose1[0]
         rng_ = np.linalg.norm(d, axis=1)
         inside = (
             (p_cam1[:, 2] > 0.05)
@@ -411,13 +411,43 @@ def test_ground_truth_flow_matches_opencv_reprojection(sim_small, t_s):
         )
         dn = (d / rng_[:, None]).astype(np.float32)
         t_hit, found, _ = _intersect(
-            sim.scene, dn[:, 0], dn[:, 1], dn[:, 2], np.asarray(pose1[1], np.float32)
+            sim.scene, dn[:, 0], dn[:, 1], dn[:, 2], np.asarray(pose1[0], np.float32)
         )
         seen = inside & found & (t_hit > 0.97 * rng_ - 0.05)
         hidden = inside & found & (t_hit < 0.9 * rng_ - 0.2)
         assert np.sum(ok & hidden) <= 1e-3 * ok.sum()
         # conservative only where frame 1 is ambiguous (far hill crests, < 10 %)
         assert np.sum(seen & ~ok) < 0.1 * seen.sum(), (np.sum(seen & ~ok), seen.sum())
+
+
+def test_camera_pose_order_matches_models_camera_pose_in_ned():
+    # Regression: Simulation.camera_pose returned (q, p) where models.camera_pose_in_ned returns
+    # (p, R). One order everywhere: position first.
+    import jax.numpy as jnp
+
+    from jvslam.models import camera_pose_in_ned
+
+    sim = Simulation(small(duration_s=3.0))
+    t = np.array([0.7, 1.9, 2.6])
+    p_c, q_c = sim.camera_pose(t)
+    assert p_c.shape == (3, 3) and q_c.shape == (3, 4)
+    p_b, _, q_b = sim.trajectory.state_at(t)
+    for k in range(3):
+        p_ref, R_cam_from_ned = camera_pose_in_ned(
+            jnp.asarray(p_b[k]),
+            jnp.asarray(q_b[k]),
+            jnp.asarray(sim.R_body_from_cam.T),
+            jnp.asarray(sim.p_cam_in_body),
+        )
+        np.testing.assert_allclose(p_c[k], np.asarray(p_ref), atol=1e-12)
+        np.testing.assert_allclose(
+            quat_to_rotmat_np(q_c[k]), np.asarray(R_cam_from_ned).T, atol=1e-12
+        )
+    p_f, q_f = sim.frame_pose(4)
+    np.testing.assert_array_equal(p_f, sim.camera_pose(sim.t_frames[4])[0])
+    np.testing.assert_array_equal(q_f, sim.camera_pose(sim.t_frames[4])[1])
+    p_j, q_j, _, _ = sim._job(4)  # the render job carries the same order
+    assert p_j.shape[-1] == 3 and q_j.shape[-1] == 4
 
 
 def test_mcap_roundtrip(tmp_path):

@@ -53,8 +53,8 @@ def test_worker_frames_bit_identical_and_errors():
     bad = n - 1
 
     def job(i):
-        q, p, g, o = sim._job(i)
-        return (q[:, :2], p, g, o) if i == bad else (q, p, g, o)  # wrong quaternion shape
+        p, q, g, o = sim._job(i)
+        return (p, q[:, :2], g, o) if i == bad else (p, q, g, o)  # wrong quaternion shape
 
     with ProcessRenderer(cfg.to_json(), None, in_flight=3) as pool:
         procs = list(pool._procs)

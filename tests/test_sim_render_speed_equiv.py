@@ -143,9 +143,9 @@ def test_frames_independent_of_chunking_threads_and_order(sim, monkeypatch):
     idx = [5, 120, 300]
     poses = [sim.frame_pose(i) for i in idx]
     ref = [render_frame(sim.scene, sim.camera, *ps) for ps in poses]
-    q = np.stack([ps[0] for ps in poses])
-    p = np.stack([ps[1] for ps in poses])
-    rgb, depth = render_frames(sim.scene, sim.camera, q[::-1], p[::-1], workers=2)
+    p = np.stack([ps[0] for ps in poses])
+    q = np.stack([ps[1] for ps in poses])
+    rgb, depth = render_frames(sim.scene, sim.camera, p[::-1], q[::-1], workers=2)
     for k, (r, d) in enumerate(ref):
         np.testing.assert_array_equal(rgb[len(idx) - 1 - k], r)
         np.testing.assert_array_equal(depth[len(idx) - 1 - k], d)

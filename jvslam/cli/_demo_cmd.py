@@ -221,7 +221,7 @@ def _true_flow_at(sim, i: int, uv0):
     ray, ok_ray = sim.camera.unproject(jnp.asarray(uv0, jnp.float32))
     ray = np.asarray(ray, np.float64)
     X0 = ray * (np.where(finite, z, 1.0) / ray[:, 2])[:, None]
-    (q0, p0), (q1, p1) = sim.frame_pose(i), sim.frame_pose(i + 1)
+    (p0, q0), (p1, q1) = sim.frame_pose(i), sim.frame_pose(i + 1)
     R0 = np.asarray(quat_to_rotmat(jnp.asarray(q0)), np.float64)
     R1 = np.asarray(quat_to_rotmat(jnp.asarray(q1)), np.float64)
     Xw = X0 @ R0.T + p0
@@ -247,7 +247,7 @@ def _run_flow(ds, cfg, n_pairs: int, quiet: bool):
     # Frames in the air: the first frame at least 30 m above the take-off point after 60 % of
     # the flight (or the last frames of a short flight).
     t_cam = np.asarray(sim.t_frames)
-    alt = np.array([-sim.frame_pose(k)[1][2] for k in range(n)])
+    alt = np.array([-sim.frame_pose(k)[0][2] for k in range(n)])
     cand = np.flatnonzero((alt > 30.0) & (t_cam >= 0.6 * t_cam[-1]))
     start = int(cand[0]) if cand.size else max(0, n - 1 - n_pairs)
     idx = list(range(start, min(n - 1, start + n_pairs)))

@@ -159,14 +159,18 @@ class Simulation:
 
     # ------------------------------------------------------------------ camera poses / frames
     def camera_pose(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        """(q_ned_from_cam (..., 4), p_cam_in_ned (..., 3)) at telemetry times t (s)."""
+        """(p_cam_in_ned (..., 3) m, q_ned_from_cam (..., 4)) at telemetry times t (s).
+
+        Position first, as everywhere in jvslam (``jvslam.models.camera_pose_in_ned`` returns
+        ``(p_cam_in_ned, R_cam_from_ned)``; the renderer takes ``p_cam_in_ned, q_ned_from_cam``).
+        """
         p, _, q = self.trajectory.state_at(t)
         q_nc = quat_multiply_np(q, np.broadcast_to(self.q_body_from_cam, q.shape))
         p_c = p + np.einsum("...ij,j->...i", quat_to_rotmat_np(q), self.p_cam_in_body)
-        return q_nc, p_c
+        return p_c, q_nc
 
     def frame_pose(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Camera pose at mid-exposure of frame i."""
+        """Camera pose ``(p_cam_in_ned, q_ned_from_cam)`` at mid-exposure of frame i."""
         return self.camera_pose(self.t_frames[i])
 
     def _prepare(self) -> None:
@@ -180,7 +184,7 @@ class Simulation:
                 self._prepared = True
 
     def _exposure_poses(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Sub-frame camera poses (q (S, 4), p (S, 3)) of frame i's exposure (motion blur)."""
+        """Sub-frame camera poses (p (S, 3), q (S, 4)) of frame i's exposure (motion blur)."""
         cfg = self.cfg
         s = cfg.motion_blur_subframes
         off = (np.arange(s) / (s - 1) - 0.5) * cfg.exposure_s if s > 1 else np.zeros(1)
@@ -188,9 +192,9 @@ class Simulation:
 
     def _job(self, i: int) -> tuple[np.ndarray, np.ndarray, float, int]:
         """Frame i's exposure for a render worker (``_parallel``): the arguments of the
-        ``render_exposure`` call in ``render(i)``."""
-        q, p = self._exposure_poses(i)
-        return q, p, float(self.gains[i]), int(self.noise_offsets[i])
+        ``render_exposure`` call in ``render(i)``: (p (S, 3), q (S, 4), gain, noise offset)."""
+        p, q = self._exposure_poses(i)
+        return p, q, float(self.gains[i]), int(self.noise_offsets[i])
 
     def render(self, i: int, with_noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Frame i as logged before JPEG: (rgb (H, W, 3) uint8, depth (H, W) float32 m, inf =
@@ -198,20 +202,20 @@ class Simulation:
         render, gain 1)."""
         self._prepare()
         cfg = self.cfg
-        q, p = self._exposure_poses(i)
+        p, q = self._exposure_poses(i)
+        pose = {"p_cam_in_ned": p, "q_ned_from_cam": q}  # by name (benchmarks swap renderers)
         if with_noise:
             return render_exposure(
                 self.scene,
                 self.camera,
-                q,
-                p,
-                None,
-                float(self.gains[i]),
-                cfg.pixel_noise,
-                int(self.noise_offsets[i]),
-                cfg.supersample,
+                **pose,
+                weights=None,
+                gain=float(self.gains[i]),
+                noise_sigma=cfg.pixel_noise,
+                noise_offset=int(self.noise_offsets[i]),
+                supersample=cfg.supersample,
             )
-        return render_exposure(self.scene, self.camera, q, p, supersample=cfg.supersample)
+        return render_exposure(self.scene, self.camera, **pose, supersample=cfg.supersample)
 
     def _load(self, i: int) -> np.ndarray:
         """ImageStream loader: renders frame i; sequential access (i = previous + 1, as in

@@ -478,14 +478,14 @@ class SimulatorFootage:
         q = np.asarray(self._r2q(R), np.float64)
         k = self.supersample
         if k == 1:
-            img, depth = self._render(self.scene, self.camera, q, p)
+            img, depth = self._render(self.scene, self.camera, p, q)
         else:
-            big, depth_big = self._render(self.scene, self._camera_ss, q, p)
+            big, depth_big = self._render(self.scene, self._camera_ss, p, q)
             img = cv2.resize(np.asarray(big), self.hw[::-1], interpolation=cv2.INTER_AREA)
             if k % 2 == 1:  # the middle sub-pixel's ray is the frame pixel's centre ray
                 depth = np.asarray(depth_big)[k // 2 :: k, k // 2 :: k]
             else:
-                _, depth = self._render(self.scene, self.camera, q, p)
+                _, depth = self._render(self.scene, self.camera, p, q)
         return np.asarray(img), np.asarray(depth, np.float64), R, p
 
     def next_pair(self, name: str = "sim") -> FlowPair:

@@ -111,10 +111,10 @@ def _worker_main(
             continue
         if task is None:
             return
-        i, (q, p, gain, offset) = task
+        i, (p, q, gain, offset) = task
         try:
             rgb, _ = render_exposure(
-                scene, camera, q, p, None, gain, cfg.pixel_noise, offset, cfg.supersample
+                scene, camera, p, q, None, gain, cfg.pixel_noise, offset, cfg.supersample
             )
             out = rgb if jpeg_quality is None else encode_image(rgb, "jpeg", jpeg_quality)
             results.put((i, out, None))

@@ -1061,15 +1061,18 @@ def supersampled_camera(camera, k: int):
 
 
 def render_frame(
-    scene: Scene, camera, q_ned_from_cam, p_cam_in_ned
+    scene: Scene, camera, p_cam_in_ned, q_ned_from_cam
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render one noise-free frame (numpy + cv2, ~35-50 ms CPU at 640x480).
 
     Args:
         scene: from ``make_scene``.
         camera: ``jvslam.models.Camera`` (intrinsics + distortion); its rays are cached.
-        q_ned_from_cam: (4,) Hamilton [w, x, y, z], camera optical frame -> NED.
         p_cam_in_ned: (3,) m, camera centre in NED.
+        q_ned_from_cam: (4,) Hamilton [w, x, y, z], camera optical frame -> NED.
+
+    The pose is ``(p, q)``, position first, as ``Simulation.camera_pose`` returns it and as
+    everywhere in jvslam (``jvslam.models.camera_pose_in_ned``).
 
     Returns:
         rgb (H, W, 3) uint8 and depth (H, W) float32: z along the optical axis (m), ``inf``
@@ -1085,15 +1088,15 @@ def render_frame(
 def render_exposure(
     scene: Scene,
     camera,
-    q_ned_from_cam,
     p_cam_in_ned,
+    q_ned_from_cam,
     weights=None,
     gain: float = 1.0,
     noise_sigma: float = 0.0,
     noise_offset: int = 0,
     supersample: int = 1,
 ):
-    """A camera exposure: the weighted mean of sub-frame renders at poses q (S, 4), p (S, 3)
+    """A camera exposure: the weighted mean of sub-frame renders at poses p (S, 3), q (S, 4)
     (motion blur), times ``gain``, plus Gaussian pixel noise (DN) -> (rgb uint8, depth of the
     middle sub-frame).
 
@@ -1122,8 +1125,8 @@ def render_exposure(
     return img, depth
 
 
-def render_frames(scene: Scene, camera, q_ned_from_cam, p_cam_in_ned, workers: int = 2):
-    """Batched ``render_frame``: q (B, 4), p (B, 3) -> rgb (B, H, W, 3) uint8, depth (B, H, W)
+def render_frames(scene: Scene, camera, p_cam_in_ned, q_ned_from_cam, workers: int = 2):
+    """Batched ``render_frame``: p (B, 3), q (B, 4) -> rgb (B, H, W, 3) uint8, depth (B, H, W)
     float32, rendered by ``workers`` threads (numpy and cv2 release the GIL)."""
     from concurrent.futures import ThreadPoolExecutor
 
@@ -1131,7 +1134,7 @@ def render_frames(scene: Scene, camera, q_ned_from_cam, p_cam_in_ned, workers: i
     p = np.asarray(p_cam_in_ned, np.float64).reshape(-1, 3)
     prepare_renderer(scene, camera)  # once, not in every thread
     with ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
-        res = list(ex.map(lambda i: render_frame(scene, camera, q[i], p[i]), range(q.shape[0])))
+        res = list(ex.map(lambda i: render_frame(scene, camera, p[i], q[i]), range(q.shape[0])))
     return np.stack([r[0] for r in res]), np.stack([r[1] for r in res])
 
 
@@ -1159,7 +1162,8 @@ def ground_truth_flow(
     """Exact optical flow from frame 0 to frame 1 of the static scene.
 
     Args:
-        pose0, pose1: ``(q_ned_from_cam (4,), p_cam_in_ned (3,))`` of the two frames.
+        pose0, pose1: ``(p_cam_in_ned (3,), q_ned_from_cam (4,))`` of the two frames (as
+            ``Simulation.frame_pose`` returns them).
         depth0: frame 0's depth if already rendered (else it is rendered).
         occlusion_tol: relative depth tolerance of the visibility check in frame 1.
 
@@ -1179,9 +1183,9 @@ def ground_truth_flow(
     z0 = np.where(finite, depth0.reshape(-1), 1.0).astype(np.float64)
     rays = cr.rays.astype(np.float64)
     pts = rays * (z0 / rays[:, 2])[:, None]
-    R0, R1 = _R_from_q(pose0[0]), _R_from_q(pose1[0])
-    X = _rotate(R0, pts) + np.asarray(pose0[1], np.float64)
-    p1 = _rotate(R1.T, X - np.asarray(pose1[1], np.float64))
+    R0, R1 = _R_from_q(pose0[1]), _R_from_q(pose1[1])
+    X = _rotate(R0, pts) + np.asarray(pose0[0], np.float64)
+    p1 = _rotate(R1.T, X - np.asarray(pose1[0], np.float64))
     with jax.enable_x64(True):
         cam64 = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a), jnp.float64), camera)
         uv1, v1 = cam64.project(jnp.asarray(p1), check_image=True)
