@@ -125,8 +125,9 @@ def test_help_imports_no_jax():
 _SECOND_PROCESS = """
 import numpy as np, jax.numpy as jnp
 from jvslam import compile_cached
+# packages=(): key on jvslam's top-level modules only (others may edit subpackages meanwhile)
 c = compile_cached("t_proc", lambda a: jnp.cumsum(jnp.sin(a)), (np.zeros(64, np.float32),),
-                   log=print)
+                   log=print, packages=())
 print("SOURCE", c.source, float(c(np.ones(64, np.float32))[-1]))
 """
 
