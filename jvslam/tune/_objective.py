@@ -78,6 +78,8 @@ def _per_flight_sums(model, values: dict[str, Array], flight: Any) -> dict[str, 
     e_ok = gt_ok & jnp.all(jnp.isfinite(e), axis=-1)
     e = jnp.where(e_ok[:, None], e, 0.0)
     sq = jnp.sum(e * e, axis=-1)
+    e_ok = e_ok & jnp.isfinite(sq)
+    sq = jnp.where(e_ok, sq, 0.0)
     dot = jnp.sum(out.q * q_gt.astype(out.q.dtype), axis=-1)
     att = 4.0 * (1.0 - jnp.clip(dot * dot, 0.0, 1.0))
     att = jnp.where(e_ok & jnp.isfinite(att), att, 0.0)
@@ -89,7 +91,8 @@ def _per_flight_sums(model, values: dict[str, Array], flight: Any) -> dict[str, 
     L_ok = jnp.all(jnp.isfinite(L), axis=(-2, -1))
     L = jnp.where(L_ok[:, None, None], L, jnp.eye(d, dtype=P.dtype))
     wv = jax.vmap(lambda Li, ei: jax.scipy.linalg.solve_triangular(Li, ei, lower=True))(L, e)
-    nees = jnp.where(P_ok & L_ok, jnp.sum(wv * wv, -1), 0.0)
+    nees = jnp.sum(wv * wv, -1)
+    nees = jnp.where(P_ok & L_ok & jnp.isfinite(nees), nees, 0.0)
     n_gt = jnp.sum(e_ok)
     return {
         "nll_sum": -w * jnp.sum(ll),

@@ -107,14 +107,14 @@ def write_tuned_toml(result: TuneResult, path: str | Path, base=None, comment: s
 class _Evaluator:
     """Compiled objective / gradient for one training batch and an optional validation batch."""
 
-    def __init__(self, model, pset, loss, flights, validate, devices, dtype):
+    def __init__(self, model, pset, loss, flights, validate, devices, dtype, objective=None):
         chunk = int(getattr(model, "chunk", 0))
         n_dev = len(jax.devices() if devices is None else devices)
         self.batch = put_batch(stack_flights(list(flights), chunk, n_dev), devices, dtype)
         self.vbatch = None
         if validate:
             self.vbatch = put_batch(stack_flights(list(validate), chunk, n_dev), devices, dtype)
-        self.value, self.vg = make_objective(model, pset, loss)
+        self.value, self.vg = make_objective(model, pset, loss) if objective is None else objective
         self.dtype = dtype
 
     def val(self, u):
@@ -138,6 +138,7 @@ def tune(
     time_budget_s: float | None = None,
     devices: Any = None,
     progress: bool | Callable[[dict], None] = True,
+    objective: tuple | None = None,
 ) -> TuneResult:
     """Tune ``pset``'s free parameters by gradient descent through whole-flight replays.
 
@@ -153,6 +154,8 @@ def tune(
             min_rel_improvement, time_budget_s (wall clock, compilation included).
         devices: devices to shard the flight axis over (default all: ``jax.devices()``).
         progress: True for a tqdm bar on stderr, or a callback receiving each history row.
+        objective: ``make_objective(model, pset, loss)`` to reuse (its compiled code is
+            shared with other calls on batches of the same shape).
 
     Runs in float64 (the caller's x64 setting is restored afterwards).
     """
@@ -162,7 +165,7 @@ def tune(
     loss = Loss.named(loss) if isinstance(loss, str) else loss
     t_start = time.perf_counter()
     with jax.enable_x64(True):
-        ev = _Evaluator(model, pset, loss, flights, validate, devices, jnp.float64)
+        ev = _Evaluator(model, pset, loss, flights, validate, devices, jnp.float64, objective)
         u = jnp.asarray(pset.to_unconstrained(), jnp.float64)
         opt = optax.apply_if_finite(
             optax.chain(optax.adam(learning_rate), optax.clip(max_step)), max_consecutive_errors=5
@@ -256,12 +259,13 @@ def evaluate(
     model: Any = None,
     loss: Loss | str = "nll",
     devices: Any = None,
+    objective: tuple | None = None,
 ) -> tuple[float, dict[str, float]]:
     """(objective, metrics) of ``flights`` at ``values`` (default: the set's initial values)."""
     model = InsModel() if model is None else model
     loss = Loss.named(loss) if isinstance(loss, str) else loss
     with jax.enable_x64(True):
-        ev = _Evaluator(model, pset, loss, flights, (), devices, jnp.float64)
+        ev = _Evaluator(model, pset, loss, flights, (), devices, jnp.float64, objective)
         u = jnp.asarray(pset.to_unconstrained(values), jnp.float64)
         v, m = ev.value(u, ev.batch)
         return float(v), _floats(m)
@@ -278,6 +282,7 @@ def random_search(
     seed: int = 0,
     devices: Any = None,
     max_evaluations: int = 100_000,
+    objective: tuple | None = None,
 ) -> TuneResult:
     """The baseline: uniform samples of ``u`` in a box of half-width ``radius`` around the
     initial vector (log-uniform within a factor 30 by default), clipped to the bounds; the best
@@ -288,7 +293,7 @@ def random_search(
     rng = np.random.default_rng(seed)
     t_start = time.perf_counter()
     with jax.enable_x64(True):
-        ev = _Evaluator(model, pset, loss, flights, validate, devices, jnp.float64)
+        ev = _Evaluator(model, pset, loss, flights, validate, devices, jnp.float64, objective)
         u0 = pset.to_unconstrained()
         lo, hi = pset.bounds()
         best = (np.inf, 0, u0)
