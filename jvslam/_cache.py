@@ -73,12 +73,14 @@ def aot_dir() -> Path:
     return cache_dir() / "aot"
 
 
-def enable_compilation_cache(min_compile_time_s: float = 0.3) -> Path | None:
+def enable_compilation_cache(min_compile_time_s: float = 0.0) -> Path | None:
     """Point JAX's persistent compilation cache at ``cache_dir()/xla`` (idempotent).
 
     Every later ``jax.jit`` compilation that takes at least ``min_compile_time_s`` is stored and
-    reused by the next process. Returns the folder, or None when switched off
-    (``$JVSLAM_NO_COMPILE_CACHE``) or when the folder cannot be created.
+    reused by the next process. The default 0 stores all: the demo's ~140 small eager-op
+    compilations cost 47 s at load 20 (each one 0.3-1 s), a few seconds when idle. Returns the
+    folder, or None when switched off (``$JVSLAM_NO_COMPILE_CACHE``) or when the folder cannot
+    be created.
     """
     global _enabled_dir
     if compile_cache_disabled():

@@ -363,7 +363,7 @@ def _plots(out: Path, tracks: dict, flow_last) -> list[str]:
     ax.set_xlabel("t (s)")
     ax.set_ylabel("m")
     ax.set_title("INS position error per axis and its 3-sigma bounds")
-    ax.legend(handles=handles, fontsize=8)
+    ax.legend(handles=handles, fontsize=8, loc="lower right", ncol=2, framealpha=0.9)
 
     ax = axes[1, 1]
     att_ok = tracks["att_ok"]
