@@ -82,6 +82,7 @@ def main() -> None:
     ap.add_argument("--demo", action="store_true", help="also time jvslam demo (minutes)")
     ap.add_argument("--flight", type=Path, default=None, help="flight for replay / demo")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each cached call")
+    ap.add_argument("--demo-only", action="store_true", help="only the reference and the demo")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="jvslam-startup-"))
     env = dict(os.environ, JVSLAM_CACHE_DIR=str(tmp / "cache"))
@@ -99,16 +100,17 @@ def main() -> None:
     load0 = os.getloadavg()
     print(f"load average {load0[0]:.1f} at start; cache {tmp / 'cache'}", flush=True)
     measure('python -c "import jax"', "reference", [sys.executable, "-c", "import jax"], a.repeat)
-    measure("jvslam --help", "-", [*JVSLAM, "--help"], a.repeat)
-    flow = [*JVSLAM, "flow", str(f[0]), str(f[1])]
-    measure("jvslam flow A B (640x480)", "first (empty)", flow)
-    measure("jvslam flow A B (640x480)", "second", flow, a.repeat)
-    measure("jvslam flow C D (new images)", "second", [*JVSLAM, "flow", str(f[2]), str(f[3])])
-    if flight is not None and flight.exists():
+    if not a.demo_only:
+        measure("jvslam --help", "-", [*JVSLAM, "--help"], a.repeat)
+        flow = [*JVSLAM, "flow", str(f[0]), str(f[1])]
+        measure("jvslam flow A B (640x480)", "first (empty)", flow)
+        measure("jvslam flow A B (640x480)", "second", flow, a.repeat)
+        measure("jvslam flow C D (new images)", "second", [*JVSLAM, "flow", str(f[2]), str(f[3])])
+    if flight is not None and flight.exists() and not a.demo_only:
         rep = [*JVSLAM, "replay", str(flight), "--fast"]
         measure("jvslam replay --fast", "first (empty)", rep)
         measure("jvslam replay --fast", "second", rep, a.repeat)
-    if a.demo:
+    if a.demo or a.demo_only:
         demo = [*JVSLAM, "demo", "--out", str(tmp / "demo"), "--quiet"]
         if flight is not None:
             demo += ["--flight", str(flight)]
