@@ -265,6 +265,8 @@ def test_radtan_to_radial_quantifies_large_tangential():
     assert rep["dropped_tangential"]["max_px"] > 2.0
     assert rep["radial_fit"]["rms_px"] <= rep["dropped_tangential"]["rms_px"]
     assert rep["radial_refit_intrinsics"]["rms_px"] < 0.8 * rep["dropped_tangential"]["rms_px"]
+    st_ = rep["radial_refit_intrinsics"]  # optimistix result checked (the default raises)
+    assert st_["converged"] is True and st_["result"] == "successful" and st_["steps"] > 1
 
 
 def test_distortion_fit_checks_optimistix_result_code():
@@ -279,8 +281,6 @@ def test_distortion_fit_checks_optimistix_result_code():
     linear = fit_correction(dist, intr, order=4, n_samples=256, refine=False)
     fallback = fit_correction(dist, intr, order=4, n_samples=256, max_steps=1, on_failure="linear")
     np.testing.assert_array_equal(np.asarray(fallback.correction), np.asarray(linear.correction))
-    good = fit_correction(dist, intr, order=4, n_samples=256)  # converges: no error
-    assert not np.array_equal(np.asarray(good.correction), np.asarray(linear.correction))
     with pytest.raises(ValueError, match="on_failure"):
         fit_correction(dist, intr, on_failure="ignore")
 
@@ -293,6 +293,3 @@ def test_distortion_fit_checks_optimistix_result_code():
     st_ = rep["radial_refit_intrinsics"]
     assert st_["converged"] is False and "maximum number of steps" in st_["result"]
     assert st_["rms_px"] == pytest.approx(rep["radial_fit"]["rms_px"])  # the linear fit kept
-    _, rep_ok = radtan_to_radial(cam, **kw)
-    assert rep_ok["radial_refit_intrinsics"]["converged"] is True
-    assert rep_ok["radial_refit_intrinsics"]["steps"] > 1

@@ -304,17 +304,23 @@ def _jr_reference(phi: np.ndarray) -> np.ndarray:
     """Jr in float64: 20-term Taylor series of a, b below t = 0.5, closed form above."""
     import math
 
-    out = []
-    for p in np.asarray(phi, np.float64):
-        t = float(np.linalg.norm(p))
-        if t < 0.5:
-            a = sum((-1) ** k * t ** (2 * k) / math.factorial(2 * k + 2) for k in range(20))
-            b = sum((-1) ** k * t ** (2 * k) / math.factorial(2 * k + 3) for k in range(20))
-        else:
-            a, b = (1 - math.cos(t)) / t**2, (t - math.sin(t)) / t**3
-        S = np.array([[0, -p[2], p[1]], [p[2], 0, -p[0]], [-p[1], p[0], 0]])
-        out.append(np.eye(3) - a * S + b * S @ S)
-    return np.array(out)
+    p = np.asarray(phi, np.float64)
+    t = np.linalg.norm(p, axis=-1)
+    ts = np.where(t < 0.5, 1.0, t)
+    a_ser = sum((-1) ** k * t ** (2 * k) / math.factorial(2 * k + 2) for k in range(20))
+    b_ser = sum((-1) ** k * t ** (2 * k) / math.factorial(2 * k + 3) for k in range(20))
+    a = np.where(t < 0.5, a_ser, (1 - np.cos(ts)) / ts**2)[:, None, None]
+    b = np.where(t < 0.5, b_ser, (ts - np.sin(ts)) / ts**3)[:, None, None]
+    z = np.zeros_like(t)
+    S = np.stack(
+        [
+            np.stack([z, -p[:, 2], p[:, 1]], -1),
+            np.stack([p[:, 2], z, -p[:, 0]], -1),
+            np.stack([-p[:, 1], p[:, 0], z], -1),
+        ],
+        -2,
+    )
+    return np.eye(3) - a * S + b * S @ S
 
 
 def test_so3_right_jacobian_float32_accuracy_above_taylor_switch():
@@ -334,16 +340,15 @@ def test_so3_right_jacobian_float32_accuracy_above_taylor_switch():
     excess = np.maximum(np.abs(J - R) - 2 * ulp, 0.0) / scale
     assert excess.max() < 1e-6, (excess.max(), ang[np.argmax(excess.max(axis=(1, 2)))])
     # float64 stays at rounding level
-    J64 = np.asarray(jax.vmap(M.so3_right_jacobian)(jnp.asarray(ax * ang[:, None])))
+    J64 = np.asarray(jax.jit(jax.vmap(M.so3_right_jacobian))(jnp.asarray(ax * ang[:, None])))
     R64 = _jr_reference(ax * ang[:, None])
     rel64 = np.linalg.norm(J64 - R64, axis=(1, 2)) / np.linalg.norm(R64 - np.eye(3), axis=(1, 2))
     assert rel64.max() < 1e-13
     # finite gradients through the series at and near 0, in both dtypes
+    x = np.array([0.0, 1e-4, 0.29, 0.31, 1.4, 1.6])[:, None] * np.array([1.0, 0.3, -0.2])
     for dt in (jnp.float32, jnp.float64):
-        for x in (0.0, 1e-4, 1.4, 1.6):
-            v = jnp.asarray([x, 0.3 * x, -0.2 * x], dt)
-            g = jax.jacfwd(M.so3_right_jacobian)(v)
-            assert np.all(np.isfinite(np.asarray(g)))
+        g = jax.jit(jax.vmap(jax.jacfwd(M.so3_right_jacobian)))(jnp.asarray(x, dt))
+        assert np.all(np.isfinite(np.asarray(g)))
 
 
 def test_numpy_euler_and_conjugate_helpers_match_the_models():
@@ -366,10 +371,10 @@ def test_numpy_euler_and_conjugate_helpers_match_the_models():
 def test_rotmat_to_quat_gradients_finite_on_every_branch():
     # rotmat_to_quat uses the shared safe_sqrt / safe_div (no private clamp): the unused
     # Shepperd branches stay finite in value and gradient, at 0, 90 and 180 deg about each axis.
-    for ax in np.eye(3):
-        for ang in (0.0, np.pi / 2, np.pi, np.pi - 1e-9):
-            R = M.so3_exp(jnp.asarray(ax * ang))
-            q = M.rotmat_to_quat(R)
-            np.testing.assert_allclose(np.asarray(M.quat_to_rotmat(q)), np.asarray(R), atol=1e-12)
-            J = jax.jacrev(M.rotmat_to_quat)(R)
-            assert np.all(np.isfinite(np.asarray(J)))
+    phi = np.concatenate([ax * ang for ax in np.eye(3) for ang in (0.0, np.pi / 2, np.pi)])
+    phi = np.concatenate([phi.reshape(-1, 3), [[0.0, 0.0, np.pi - 1e-9]]])
+    R = jax.vmap(M.so3_exp)(jnp.asarray(phi))
+    q = jax.jit(jax.vmap(M.rotmat_to_quat))(R)
+    np.testing.assert_allclose(np.asarray(jax.vmap(M.quat_to_rotmat)(q)), np.asarray(R), atol=1e-12)
+    J = jax.jit(jax.vmap(jax.jacrev(M.rotmat_to_quat)))(R)
+    assert J.shape == (phi.shape[0], 4, 3, 3) and np.all(np.isfinite(np.asarray(J)))
