@@ -9,7 +9,14 @@ Conventions (frames, quaternions, units, time offset sign): ``docs/conventions.m
 __version__ = "0.1.0"
 
 # Compiled-code cache helpers, loaded on first use (see jvslam/_cache.py and `jvslam cache`).
-_LAZY_CACHE = ("cache_dir", "compile_cached", "enable_compilation_cache")
+_LAZY_CACHE = (
+    "cache_clear",
+    "cache_dir",
+    "cache_info",
+    "compile_cached",
+    "enable_compilation_cache",
+    "report_compiles",
+)
 
 
 def __getattr__(name: str):

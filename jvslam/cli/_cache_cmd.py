@@ -35,7 +35,7 @@ def _mb(n: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jvslam._cache import cache_clear, cache_info
+    from jvslam import cache_clear, cache_info
 
     try:
         if args.action == "clear":

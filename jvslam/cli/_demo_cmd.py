@@ -66,7 +66,7 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def cache_dir() -> Path:
     """Where the default flight is cached: the jvslam cache folder ($JVSLAM_CACHE_DIR, else
     $XDG_CACHE_HOME/jvslam, else ~/.cache/jvslam; see ``jvslam cache``)."""
-    from jvslam._cache import cache_dir as _dir
+    from jvslam import cache_dir as _dir
 
     return _dir()
 
@@ -443,7 +443,7 @@ def _flow_plot(path: Path, img0, res, i: int, g, has_gt, scale: float = 3.0) -> 
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from jvslam._cache import enable_compilation_cache, report_compiles
+    from jvslam import enable_compilation_cache, report_compiles
     from jvslam.io import build_replay_steps, read_mcap, summarize
 
     t_all = time.perf_counter()
