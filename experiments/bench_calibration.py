@@ -162,6 +162,111 @@ def bench_chessboard() -> list[dict]:
     return rows
 
 
+def _cori_rotations(ds, rot):  # noqa: ANN001, ANN202
+    """CameraRotations whose 'camera' is GoPro's CORI orientation, on the frame times of rot."""
+    from jvslam.calibration._body_rotation import (
+        make_body_rates,
+        rates_from_attitude,
+        relative_rotation,
+    )
+
+    s = ds.streams["camera_orientation"]
+    t_ref = int(ds.streams["imu"].t_ns[0])
+    tm, w = rates_from_attitude((s.t_ns - t_ref) * 1e-9, s["q_ref_from_body"])
+    import jax
+    import jax.numpy as jnp
+
+    rates = make_body_rates(tm, w)
+    with jax.enable_x64(True):
+        ok = (rot.t0_cam >= tm[0]) & (rot.t1_cam <= tm[-1])
+        phi = np.asarray(relative_rotation(rates, jnp.asarray(rot.t0_cam),
+                                           jnp.asarray(rot.t1_cam)))  # fmt: skip
+    r2 = dataclasses.replace(rot, phi=phi, cov=np.tile(1e-8 * np.eye(3), (len(phi), 1, 1)),
+                             low_texture=~ok, flow=None)  # fmt: skip
+    return r2, tm, w
+
+
+def bench_real() -> list[dict]:
+    """GoPro Max (gyro vs video, checked against CORI) and EuRoC V1_01 micro (vs T_BS)."""
+    import jax.numpy as jnp
+
+    from jvslam.calibration import rotation_error_deg
+    from jvslam.calibration._flight import (
+        _body_samples,
+        _default_camera,
+        calibrate_from_rotations,
+        camera_rotations,
+    )
+    from jvslam.io.importers import import_euroc, import_gopro
+    from jvslam.models import Camera, Equidistant, Pinhole
+
+    rows = []
+    e_dir = DATA / "euroc-v101-micro"
+    if e_dir.is_dir():
+        ds = import_euroc(e_dir)
+        ext = json.loads(ds.metadata["jvslam.euroc.extrinsics"])
+        R_true = np.asarray(ext["R_cam_from_body"])
+        cam = _default_camera(ds, "camera")
+        t_ref = int(ds.streams["imu"].t_ns[0])
+        t = time.perf_counter()
+        rot = camera_rotations(ds.images["camera"], cam, t_ref, np.arange(len(ds.images["camera"])))
+        kind, tb, wb = _body_samples(ds, "gyro", t_ref)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for rng_s in (0.5, 0.2):
+                try:
+                    r = calibrate_from_rotations(rot, tb, wb, kind, camera=cam,
+                                                 offset_range=(-rng_s, rng_s), offset_step=0.001)
+                    rows.append({"data": f"EuRoC V1_01 micro (2 s), range +-{rng_s} s",
+                                 "offset_ms": r.t_offset_cam_to_imu * 1e3,
+                                 "offset_std_ms": r.t_offset_std * 1e3,
+                                 "rot_err_deg (vs T_BS)": rotation_error_deg(r.R_cam_from_body, R_true),
+                                 "rot_std_deg": float(np.degrees(np.max(r.rotation_std))),
+                                 "pairs": f"{r.n_used}/{r.n_pairs}", "time_s": time.perf_counter() - t,
+                                 "warnings": "; ".join(r.warnings)[:200]})
+                except Exception as ex:  # noqa: BLE001
+                    rows.append({"data": f"EuRoC micro, range +-{rng_s} s", "error": str(ex)})
+    g = DATA / "video-imu" / "gopro-max-heromode" / "max-heromode.mp4"
+    if g.is_file():
+        ds = import_gopro(g)
+        W, H = ds.images["camera"].width, ds.images["camera"].height
+        # no published intrinsics: an equidistant guess (HFOV ~118 deg), focal refined
+        cam = Camera(Pinhole(jnp.asarray(412.0), jnp.asarray(412.0), jnp.asarray((W - 1) / 2),
+                             jnp.asarray((H - 1) / 2), W, H), Equidistant(jnp.zeros(4)))
+        t_ref = int(ds.streams["imu"].t_ns[0])
+        t = time.perf_counter()
+        rot = camera_rotations(ds.images["camera"], cam, t_ref, np.arange(len(ds.images["camera"])))
+        kind, tb, wb = _body_samples(ds, "gyro", t_ref)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = {}
+            try:
+                res["video-gyro"] = calibrate_from_rotations(
+                    dataclasses.replace(rot), tb, wb, kind, camera=cam, refine_focal=True)
+                rc, tm, w = _cori_rotations(ds, rot)
+                res["CORI-gyro"] = calibrate_from_rotations(rc, tb, wb, kind, refine_bias=True)
+                res["video-CORI"] = calibrate_from_rotations(
+                    dataclasses.replace(rot), tm, w, "fc_attitude", camera=cam, refine_focal=True)
+            except Exception as ex:  # noqa: BLE001
+                rows.append({"data": "GoPro Max", "error": str(ex)})
+            for k, r in res.items():
+                rows.append({"data": f"GoPro Max 10.5 s: {k}",
+                             "offset_ms": r.t_offset_cam_to_imu * 1e3,
+                             "offset_std_ms": r.t_offset_std * 1e3,
+                             "rot_std_deg": float(np.degrees(np.max(r.rotation_std))),
+                             "focal_scale": r.focal_scale,
+                             "pairs": f"{r.n_used}/{r.n_pairs}", "time_s": time.perf_counter() - t,
+                             "warnings": "; ".join(r.warnings)[:200]})
+            if len(res) == 3:
+                R_chain = res["video-CORI"].R_cam_from_body @ res["CORI-gyro"].R_cam_from_body
+                rows.append({"data": "GoPro: R_cam_from_imu (video-gyro) vs video-CORI o CORI-gyro",
+                             "rot_err_deg (vs T_BS)": rotation_error_deg(
+                                 res["video-gyro"].R_cam_from_body, R_chain),
+                             "offset_ms": (res["video-CORI"].t_offset_cam_to_imu
+                                           + res["CORI-gyro"].t_offset_cam_to_imu) * 1e3})
+    return rows
+
+
 def _table(rows: list[dict]) -> None:
     if not rows:
         return
@@ -184,6 +289,7 @@ def main() -> None:
     ap.add_argument("--window", default=None, metavar="T0:T1", help="frames used, s")
     ap.add_argument("--chessboard-only", action="store_true")
     ap.add_argument("--no-chessboard", action="store_true")
+    ap.add_argument("--real-only", action="store_true", help="only the GoPro / EuRoC data")
     a = ap.parse_args()
     import jax
 
@@ -192,6 +298,10 @@ def main() -> None:
         print("## chessboard (OpenCV left set, same detected corners)")
         _table(bench_chessboard())
     if a.chessboard_only:
+        return
+    if a.real_only:
+        print("## real video + IMU")
+        _table(bench_real())
         return
     window = tuple(float(x) for x in a.window.split(":")) if a.window else None
     rows = []
