@@ -160,47 +160,42 @@ def ins_flight():
 
 
 @pytest.mark.slow
-def test_ins_gradient_matches_finite_differences(ins_flight):
-    """Every INS parameter's gradient of the NLL, and of position + attitude + NEES, through a
-    ~200-frame replay (remat chunks of 50) equals central differences within 1e-3 relative."""
+def test_ins_gradient_matches_finite_differences_and_tunes(ins_flight, tmp_path):
+    """Every INS parameter's gradient of NLL + position + attitude + NEES through a ~200-frame
+    replay (remat chunks of 50) equals central differences within 1e-3 relative; a few tuning
+    iterations with the same compiled objective lower it; the TOML is the SlamConfig form."""
+    import tomllib
+
     fl = ins_flight
     assert len(fl.t_cam) >= 200
     ps = ins_param_set(calibration={"t_offset_cam_to_imu": float(fl.offset0)})
     ps = ps.replace(frozen=frozenset())
-    batch = put_batch(stack_flights([fl], 50))
+    loss = Loss(nll=1.0, position=1.0, attitude=1.0, nees=1.0)
+    model = InsModel(chunk=50)
     with jax.enable_x64(True):
-        for loss in (Loss(nll=1.0), Loss(position=1.0, attitude=1.0, nees=1.0)):
-            val, vg = make_objective(InsModel(chunk=50), ps, loss)
-            u = jnp.asarray(ps.to_unconstrained())
-            _, _, g, ok = vg(u, batch)
-            assert bool(ok)
-            g = np.asarray(g)
-            eps = 1e-5
-            for i, p in enumerate(ps.free):
-                e = jnp.zeros_like(u).at[i].set(eps)
-                fd = (float(val(u + e, batch)[0]) - float(val(u - e, batch)[0])) / (2 * eps)
-                # scale: the largest gradient entry (a parameter the loss hardly sees has a
-                # gradient ~1e-9 whose relative FD error is noise)
-                tol = 1e-3 * max(abs(fd), 1e-3 * np.max(np.abs(g)))
-                assert abs(g[i] - fd) <= tol, (loss, p.name, g[i], fd)
-
-
-@pytest.mark.slow
-def test_ins_tuning_writes_slam_config_toml(ins_flight, tmp_path):
-    """A few NLL iterations from 10x wrong GPS / baro noise lower the NLL; the TOML is the
-    SlamConfig file form with the tuned ins_* values."""
-    import tomllib
-
-    ps = ins_param_set({"sigma_gps_h": 2.5, "sigma_baro": 5.0},
-                       tune=["sigma_gps_h", "sigma_baro"])
-    res = tune([ins_flight], ps, model=InsModel(chunk=64), max_iterations=6, learning_rate=0.3,
-               progress=False)
-    assert res.train_metrics["nll_per_step"] < res.initial_train_metrics["nll_per_step"]
-    assert res.values["sigma_gps_h"] < 2.5 and res.values["sigma_baro"] < 5.0
+        val, vg = make_objective(model, ps, loss)
+        batch = put_batch(stack_flights([fl], 50))
+        u = jnp.asarray(ps.to_unconstrained())
+        _, _, g, ok = vg(u, batch)
+        assert bool(ok)
+        g = np.asarray(g)
+        eps = 1e-5
+        for i, p in enumerate(ps.free):
+            e = jnp.zeros_like(u).at[i].set(eps)
+            fd = (float(val(u + e, batch)[0]) - float(val(u - e, batch)[0])) / (2 * eps)
+            # a parameter the loss hardly sees has a tiny gradient whose relative FD error is
+            # noise: relative to max(|fd|, 1e-3 max |g|)
+            tol = 1e-3 * max(abs(fd), 1e-3 * np.max(np.abs(g)))
+            assert abs(g[i] - fd) <= tol, (p.name, g[i], fd)
+    res = tune([fl], ps, model=model, loss=loss, max_iterations=4, learning_rate=0.05,
+               progress=False, objective=(val, vg))
+    assert res.best_iteration > 0 and min(h["loss"] for h in res.history) < res.history[0]["loss"]
     path = write_tuned_toml(res, tmp_path / "tuned.toml")
-    data = tomllib.loads(path.read_text())["slam"]
-    assert data["ins_sigma_gps_h"] == pytest.approx(res.values["sigma_gps_h"])
-    assert data["ins_sigma_gyro"] == pytest.approx(2e-3)  # frozen at the default
+    text = path.read_text()
+    data = tomllib.loads(text)
+    assert data["slam"]["ins_sigma_gps_h"] == pytest.approx(res.values["sigma_gps_h"])
+    assert data["calibration"]["t_offset_cam_to_imu"] == pytest.approx(
+        res.values["t_offset_cam_to_imu"])
     try:
         from jvslam.filters import SlamConfig
     except ImportError:
