@@ -59,11 +59,10 @@ def _pose() -> jnp.ndarray:
 
 
 def _fd_jacobian(f, x, eps=1e-6):
-    cols = []
-    for i in range(x.shape[0]):
-        e = jnp.zeros_like(x).at[i].set(eps)
-        cols.append((f(x + e) - f(x - e)) / (2 * eps))
-    return jnp.stack(cols, axis=-1)
+    """Central differences, all columns in one jitted vmap."""
+    E = eps * jnp.eye(x.shape[0], dtype=x.dtype)
+    g = jax.jit(jax.vmap(lambda e: (f(x + e) - f(x - e)) / (2 * eps)))
+    return jnp.moveaxis(g(E), 0, -1)
 
 
 def test_per_block_jacobians_match_finite_differences():
@@ -77,7 +76,7 @@ def test_per_block_jacobians_match_finite_differences():
     lms = jnp.concatenate([lms, jnp.concatenate([p_e, jnp.zeros(3)])[None]], 0)
     euclid = jnp.asarray([False, False, False, True])
     x = jnp.zeros(INS_LAYOUT.robot_dim).at[_POSE].set(pose)
-    _, valid, _, J_r, J_l = _predict_all(x, lms, euclid, geo, 6.0)
+    _, valid, _, J_r, J_l = jax.jit(lambda x_, l_: _predict_all(x_, l_, euclid, geo, 6.0))(x, lms)
     assert bool(jnp.all(valid))
     for k in range(lms.shape[0]):
         f_r = lambda pp, k=k: _project_slot(pp, lms[k], euclid[k], geo, 6.0)[0]  # noqa: E731
@@ -164,8 +163,12 @@ def test_stacked_linear_updates_equal_sequential_kalman():
     noise = InsNoise()
     ups = (GpsPositionUpdater(), GpsVelocityUpdater())
     inp = _step_inputs([1.0, 2.0, -0.5], [0.3, -0.2, 0.1], [1.0, 0, 0, 0])
-    seq, st_s, nis_s, ll_s = apply_robot_updates(noise, b, INS_LAYOUT, ups, inp)
-    stk, st_k, nis_k, ll_k = apply_robot_updates_stacked(noise, b, INS_LAYOUT, ups, inp)
+    seq, st_s, nis_s, ll_s = jax.jit(
+        lambda b_, i_: apply_robot_updates(noise, b_, INS_LAYOUT, ups, i_)
+    )(b, inp)
+    stk, st_k, nis_k, ll_k = jax.jit(
+        lambda b_, i_: apply_robot_updates_stacked(noise, b_, INS_LAYOUT, ups, i_)
+    )(b, inp)
     np.testing.assert_array_equal(np.asarray(st_s), 0)
     np.testing.assert_array_equal(np.asarray(st_k), 0)
     np.testing.assert_allclose(stk.mean, seq.mean, rtol=1e-10, atol=1e-12)
@@ -185,7 +188,9 @@ def test_yaw_innovation_wraps_at_180_deg():
     assert np.degrees(float(jnp.linalg.norm(r))) == pytest.approx(2.0, abs=0.05)
     for stacked in (False, True):
         f = apply_robot_updates_stacked if stacked else apply_robot_updates
-        post, st, nis, _ = f(InsNoise(gate_scale=4.0), b, INS_LAYOUT, (AttitudeUpdater(),), inp)
+        post, st, nis, _ = jax.jit(
+            lambda b_, i_, f=f: f(InsNoise(gate_scale=4.0), b_, INS_LAYOUT, (AttitudeUpdater(),), i_)
+        )(b, inp)
         assert int(st[0]) == 0  # not gated: a 2 deg innovation
         yaw = np.degrees(float(quat_to_euler(post.mean[3:7])[2]))
         # moved across the wrap towards -179 (i.e. beyond +179 or below -179), by < 2 deg
@@ -202,12 +207,14 @@ def test_ground_plane_depth_prior_brackets_the_ground():
     geo = _geo(calib)
     cfg = SlamConfig()
     single = SlamConfig(depth_prior="single")
+    prior = jax.jit(lambda p_, q_, g_: _depth_prior(p_, q_, g_, geo, cfg))
+    prior_s = jax.jit(lambda p_, q_, g_: _depth_prior(p_, q_, g_, geo, single))
     for h in (20.0, 60.0, 150.0):
         pose = _pose().at[2].set(-h)
         ground = jnp.asarray(0.0)
         for v in (300.0, 400.0, 470.0):
             q = jnp.asarray([320.0, v])
-            rho0, sig = _depth_prior(pose, q, ground, geo, cfg)
+            rho0, sig = prior(pose, q, ground)
             ray, _ = geo.camera.unproject(q, check_image=False)
             from jvslam.models import camera_pose_in_ned
 
@@ -219,7 +226,7 @@ def test_ground_plane_depth_prior_brackets_the_ground():
                 continue
             d = (0.0 - float(p_cam[2])) / m[2]  # distance along the ray to z = 0
             assert abs(1.0 / d - float(rho0)) <= 2.0 * float(sig) + 1e-9, (h, v)
-            rho_s, sig_s = _depth_prior(pose, q, ground, geo, single)
+            rho_s, sig_s = prior_s(pose, q, ground)
             if h >= 60.0:  # well above the terrain's +-2 sigma
                 assert float(sig) < 0.5 * float(sig_s)
     # above the horizon

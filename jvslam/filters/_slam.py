@@ -154,6 +154,7 @@ class SlamOutput(NamedTuple):
         lm_pixel_pred: (S, L, 2) predicted pixel; lm_search_cov: (S, L, 2, 2) innovation
             covariance (px^2) at the prediction; lm_visible: (S, L) predicted in the image.
         lm_matched: (S, L) matched by the active search; lm_inlier: (S, L) used in the update.
+        lm_innovation: (S, L, 2) matched pixel minus prediction (px; 0 when not matched).
         step_status: (S,) int32 ``jvslam._status.Status`` bits of the step.
         sensor_status: (S, 5) int32 status bits of gps, gps_vel, attitude, baro, vision.
         nis: (S, 5) normalised innovation squared of those updates (0 when none).
@@ -178,6 +179,7 @@ class SlamOutput(NamedTuple):
     lm_visible: np.ndarray
     lm_matched: np.ndarray
     lm_inlier: np.ndarray
+    lm_innovation: np.ndarray
     step_status: np.ndarray
     sensor_status: np.ndarray
     nis: np.ndarray
@@ -285,6 +287,16 @@ def _depth_prior(pose, uv, ground_down, geo: _Static, config: SlamConfig):
     rho0 = jnp.where(use, 0.5 * (lo + hi), rho_single)
     sig = jnp.where(use, jnp.maximum(0.25 * (hi - lo), 1e-3), sig_single)
     return rho0, sig
+
+
+def _inv2(S: Array) -> Array:
+    """Inverse of a batch of SPD 2x2 matrices (..., 2, 2) in closed form (0 if singular)."""
+    a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
+    det = a * d - b * c
+    ok = det > 0
+    inv_det = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
+    adj = jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-c, a], -1)], -2)
+    return adj * inv_det[..., None, None]
 
 
 def _pose_cov(x: Array, P: Array) -> Array:
@@ -419,13 +431,25 @@ def _sanitize_imu(inp: InsInputs) -> tuple[InsInputs, Array]:
 
 
 def slam_step(
-    config: SlamConfig, noise: InsNoise, geo: _Static, state: SlamState, inp: SlamStepInputs
+    config: SlamConfig,
+    noise: InsNoise,
+    geo: _Static,
+    state: SlamState,
+    inp: SlamStepInputs,
+    stop_after: str | None = None,
 ) -> tuple[SlamState, dict]:
     """One frame of EKF-SLAM (pure; see the module docstring). Returns the new state and the
-    per-step outputs (a dict of arrays)."""
+    per-step outputs (a dict of arrays).
+
+    ``stop_after`` (static; benchmarks only) returns early after ``"propagate"`` (robot
+    propagation and telemetry), ``"predict"`` (landmark predictions and innovation
+    covariances), ``"search"`` (active search) or ``"update"`` (RANSAC and the visual update),
+    with the intermediate results as outputs, so each phase can be timed.
+    """
     layout = slam_layout(config)
     r_dim, L = layout.robot_dim, layout.n_landmarks
-    K = config.max_search
+    K = max(config.max_search, 1)
+    vision_on = config.max_search > 0
     ps = config.patch_size
     half = ps // 2
     cam = geo.camera
@@ -463,6 +487,9 @@ def slam_step(
         jnp.any((full_st & int(Status.NONFINITE_INPUT)) != 0), int(Status.NONFINITE_INPUT), 0
     )
 
+    if stop_after == "propagate":
+        return state._replace(belief=belief), {"st": full_st}
+
     # 3. vision -------------------------------------------------------------------------
     frame = inp.frame
     thumb = _thumb(frame)
@@ -493,18 +520,22 @@ def slam_step(
     lam_max = 0.5 * tr + jnp.sqrt(jnp.maximum(0.25 * tr * tr - det, 0.0))
     search_px = config.n_sigma * jnp.sqrt(jnp.maximum(lam_max, 0.0))
     too_big = visible & (search_px > config.kill_search_px)
-    searchable = visible & ~too_big & use_img
+    searchable = visible & ~too_big & use_img & vision_on
     score_sel = jnp.where(searchable, tr, -jnp.inf)
     _, sel = jax.lax.top_k(score_sel, K)  # most uncertain first
     sel_ok = searchable[sel]
+    if stop_after == "predict":
+        return state._replace(belief=belief), {"S": S[sel], "uv": uv[sel], "ok": sel_ok}
     z, zncc, searched = match_patches(
         frame, slots.patch0[sel], slots.patch1[sel], uv[sel], S[sel], sel_ok,
         config.n_sigma, config.search_radius_px,
     )
     searched = searched & sel_ok
+    if stop_after == "search":
+        return state._replace(belief=belief), {"z": z, "score": zncc, "S": S[sel]}
     r_px = z - uv[sel]  # (K, 2)
     S_sel = S[sel]
-    S_inv = jnp.linalg.inv(S_sel + 1e-12 * jnp.eye(2, dtype=x.dtype))
+    S_inv = _inv2(S_sel)
     d2 = jnp.einsum("ki,kij,kj->k", r_px, S_inv, r_px)
     matched = searched & (zncc >= config.min_zncc) & (d2 <= config.gate_chi2)
     matched = matched & jnp.all(jnp.isfinite(r_px), -1)
@@ -542,11 +573,41 @@ def slam_step(
     post, vinfo = ekf_update_factored(
         Gaussian(x, P), HP_u.T, HPHt_u, r_u, R_all, None, mask_rows, True, False
     )
+    v_status_1 = jnp.where(jnp.any(inlier), vinfo.status, 0)
+    if config.rescue_chi2 > 0:
+        # Civera et al. 2010, second stage: rescue the high-innovation matches the 1-point
+        # hypothesis did not explain, re-tested (linearised) against the partial posterior
+        x1, P1 = post
+        dx = x1 - x
+        Jr_s, Jl_s = J_r[sel], J_l[sel]
+        dh = jnp.einsum("kia,a->ki", Jr_s, dx[_POSE]) + jnp.einsum("kib,kb->ki", Jl_s, dx[li_s])
+        r2 = jnp.where(matched[:, None], z - uv[sel] - dh, 0.0)
+        i13 = idx13[sel]
+        Hb_s = jnp.concatenate([Jr_s, Jl_s], axis=2)
+        S1 = jnp.einsum("kia,kab,kjb->kij", Hb_s, P1[i13[:, :, None], i13[:, None, :]], Hb_s)
+        S1 = S1 + R_px
+        d2_1 = jnp.einsum("ki,kij,kj->k", r2, _inv2(S1), r2)
+        cand = matched & ~inlier & (d2_1 <= config.rescue_chi2)
+        c_sel = jnp.nonzero(cand, size=U, fill_value=K)[0]
+        c_ok = c_sel < K
+        c_c = jnp.clip(c_sel, 0, K - 1)
+        Hr2 = jnp.where(c_ok[:, None, None], Jr_s[c_c], 0.0)
+        Hl2 = jnp.where(c_ok[:, None, None], Jl_s[c_c], 0.0)
+        HP2, HPHt2 = visual_block_products(P1, Hr2, Hl2, li_s[c_c])
+        post, vinfo2 = ekf_update_factored(
+            post, HP2.T, HPHt2, r2[c_c].reshape(-1), R_all, None, jnp.repeat(c_ok, 2), True,
+            False,
+        )
+        rescued = jnp.zeros((K,), bool).at[c_sel].set(c_ok, mode="drop")
+        v_status_1 = v_status_1 | jnp.where(jnp.any(rescued), vinfo2.status, 0)
+        inlier = inlier | rescued
     any_inl = jnp.any(inlier)
-    v_status = jnp.where(any_inl, vinfo.status, 0)
+    v_status = v_status_1
     v_nis = jnp.where(any_inl, vinfo.mahalanobis, 0.0)
     belief = jax.tree.map(lambda a, b: jnp.where(use_img, a, b), post, Gaussian(x, P))
     belief = normalise_quaternion_block(belief, layout)
+    if stop_after == "update":
+        return state._replace(belief=belief), {"inlier": inlier}
     n_visible = jnp.sum(visible)
     st_step = st_step | jnp.where(
         use_img & (n_visible > 0) & ~any_inl & (jnp.sum(slots.active) > 0), int(Status.LOST), 0
@@ -556,6 +617,7 @@ def slam_step(
     matched_L = jnp.zeros((L,), bool).at[sel].set(matched & use_img)
     inlier_L = jnp.zeros((L,), bool).at[sel].set(inlier & use_img)
     searched_L = jnp.zeros((L,), bool).at[sel].set(searched & use_img)
+    innov_L = jnp.zeros((L, 2), x.dtype).at[sel].set(jnp.where(matched[:, None], r_px, 0.0))
     n_search = slots.n_search + searched_L.astype(jnp.int32)
     n_match = slots.n_match + inlier_L.astype(jnp.int32)
     n_unseen = jnp.where(visible | ~slots.active, 0, slots.n_unseen + 1)
@@ -642,7 +704,7 @@ def slam_step(
 
     # new-landmark candidates from the corners
     C = inp.corners.shape[0]
-    cxy = inp.corners
+    cxy = jnp.round(inp.corners)  # the stored patch is centred on a pixel
     im = config.init_margin_px
     in_img = (
         (cxy[:, 0] >= im)
@@ -873,6 +935,7 @@ def slam_step(
         lm_visible=visible,
         lm_matched=matched_L,
         lm_inlier=inlier_L,
+        lm_innovation=innov_L,
         step_status=st_step,
         sensor_status=sensor_st,
         nis=nis,
@@ -972,6 +1035,7 @@ def run_slam(
     config: SlamConfig = SlamConfig(),
     progress: Callable[[int, int], None] | None = None,
     chunk: int = 64,
+    return_state: bool = False,
 ) -> SlamOutput:
     """Run the EKF-SLAM over a whole flight: chunks of ``chunk`` frames, each one jitted
     ``lax.scan`` carrying the state (one compilation per configuration and chunk length).
@@ -983,6 +1047,7 @@ def run_slam(
         meas: :func:`jvslam.filters.prepare_ins_measurements` of the same steps.
         calib: :class:`CameraCalibration`; config: :class:`SlamConfig`.
         progress: called with ``(steps_done, steps_total)`` after each chunk.
+        return_state: also return the final :class:`SlamState` (``(output, state)``).
 
     Runs in float64 (the caller's x64 setting is restored afterwards).
     """
@@ -1087,7 +1152,7 @@ def run_slam(
         "total_s": time.perf_counter() - t_start,
         "frames_s": frames_s,
     }
-    return SlamOutput(
+    result = SlamOutput(
         t=t,
         pm_xyz=pm_xyz,
         pm_cov=pm_cov,
@@ -1096,6 +1161,7 @@ def run_slam(
         timings=timings,
         **res,
     )
+    return (result, state) if return_state else result
 
 
 def _pad(a: np.ndarray, n: int) -> np.ndarray:

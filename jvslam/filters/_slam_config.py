@@ -38,7 +38,8 @@ class SlamConfig:
         pixel_sigma: std of a matched pixel (px) in the EKF measurement noise.
         patch_size: side of the stored RGB patch (px, odd), matched by ZNCC.
         max_search: at most this many visible landmarks are searched per frame (the most
-            uncertain first, MonoSLAM's information order); also bounds the update size.
+            uncertain first, MonoSLAM's information order); 0 switches the visual update off
+            (prediction and map management still run: an ablation).
         max_update: at most this many RANSAC inliers enter the EKF update per frame (the
             most uncertain first); the update costs O(n^2 max_update).
         n_sigma: search region = the n_sigma ellipse of the 2x2 innovation covariance.
@@ -49,6 +50,11 @@ class SlamConfig:
         gate_chi2: per-match Mahalanobis gate on the pixel innovation (2 dof; 13.8 = 0.999).
         ransac_threshold_px: 1-point RANSAC inlier threshold on the residual after the
             hypothesis' update (px, Civera et al. 2010).
+        rescue_chi2: second RANSAC stage (Civera et al. 2010): matches outside the consensus
+            whose innovation, re-predicted after the inlier update, passes this 2-dof
+            Mahalanobis gate enter a second update (e.g. 9.21 = 0.99); 0 (default) disables it:
+            on the 30 s default flight it admitted inconsistent matches (NIS of the GPS velocity
+            x30).
         min_ransac_support: a RANSAC hypothesis must explain at least this many matches,
             otherwise no visual update is made in the frame.
     Landmarks:
@@ -96,6 +102,7 @@ class SlamConfig:
     gate_chi2: float = 13.8
     ransac_threshold_px: float = 2.5
     min_ransac_support: int = 2
+    rescue_chi2: float = 0.0
     depth_prior: str = "ground"
     d_min_m: float = 5.0
     ground_sigma_m: float = 8.0
@@ -132,9 +139,12 @@ class SlamConfig:
             raise ValueError(f"depth_prior must be one of {DEPTH_PRIORS}, got {self.depth_prior!r}")
         if self.patch_size < 5 or self.patch_size % 2 == 0:
             raise ValueError(f"patch_size must be odd and >= 5, got {self.patch_size}")
-        for name in ("map_capacity", "persistent_capacity", "max_search", "max_new_per_step"):
+        for name in ("map_capacity", "persistent_capacity", "max_new_per_step", "max_update"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_search < 0:
+            msg = f"max_search must be >= 0 (0: no visual update), got {self.max_search}"
+            raise ValueError(msg)
         if self.max_search > self.map_capacity:
             object.__setattr__(self, "max_search", int(self.map_capacity))
 
