@@ -56,6 +56,15 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default=6,
         help="number of consecutive frame pairs for the flow evaluation (default 6)",
     )
+    p.add_argument(
+        "--calibration",
+        choices=("estimate", "truth"),
+        default="estimate",
+        help="camera calibration for the EKF-SLAM: 'estimate' (default) finds the clock offset "
+        "and mount rotation from the flight with jvslam.calibration, as for a real flight; "
+        "'truth' uses the simulator's recorded values (ablation)",
+    )
+    p.add_argument("--no-slam", action="store_true", help="skip the EKF-SLAM part")
     p.add_argument("--regenerate", action="store_true", help="re-simulate even if cached")
     p.add_argument("--no-plots", action="store_true", help="skip writing PNG plots")
     add_common_flags(p)
@@ -440,6 +449,95 @@ def _flow_plot(path: Path, img0, res, i: int, g, has_gt, scale: float = 3.0) -> 
     return path
 
 
+def _run_slam(ds, args: argparse.Namespace) -> dict:
+    """Calibration from the flight (or the recorded truth), then EKF-SLAM with INS-only, GPS
+    and flight-controller references, scored through jvslam.eval (jvslam.pipeline)."""
+    import json
+
+    import numpy as np
+
+    from jvslam.pipeline import run_flight
+
+    truth = json.loads(ds.metadata["jvslam.sim.truth"])
+    cal_info: dict = {"source": args.calibration}
+    if args.calibration == "estimate":
+        from jvslam.calibration import calibrate_flight, rotation_error_deg
+
+        info("  calibrating the camera against the gyro (time offset, mount rotation) ...")
+        t = time.perf_counter()
+        fc = calibrate_flight(ds)
+        R_true = np.asarray(truth["R_body_from_cam"], float).T
+        cal_info.update(
+            {
+                "seconds": time.perf_counter() - t,
+                "t_offset_cam_to_imu_s": fc.t_offset_cam_to_imu,
+                "t_offset_std_s": fc.t_offset_std,
+                "t_offset_true_s": truth["t_offset_cam_to_imu"],
+                "t_offset_error_ms": 1e3 * (fc.t_offset_cam_to_imu - truth["t_offset_cam_to_imu"]),
+                "rotation_error_deg": float(rotation_error_deg(fc.R_cam_from_body, R_true)),
+                "warnings": list(fc.warnings),
+            }
+        )
+        calibration = fc
+    else:
+        calibration = "truth"
+    s = run_flight(
+        ds,
+        calibration=calibration,
+        out_dir=args.out / "slam",
+        plots=not args.no_plots,
+        progress=not args.quiet,
+        log=(lambda m: None) if args.quiet else (lambda m: info("  " + m)),
+    )
+    s["calibration_check"] = cal_info
+    return s
+
+
+def _print_slam(s: dict, pr) -> None:
+    c = s.get("calibration_check", {})
+    if c.get("source") == "estimate":
+        pr(
+            f"  calibration from the flight in {c['seconds']:.1f} s: camera clock offset "
+            f"{1e3 * c['t_offset_cam_to_imu_s']:.1f} ms (true {1e3 * c['t_offset_true_s']:.1f}, "
+            f"error {c['t_offset_error_ms']:+.2f} ms), mount rotation error "
+            f"{c['rotation_error_deg']:.3f} deg"
+        )
+    else:
+        pr("  calibration: the simulator's recorded truth (--calibration truth)")
+    tm, mp = s.get("timings", {}), s.get("map", {})
+    hz = 1e3 / tm["step_ms_median"] if tm.get("step_ms_median") else float("nan")
+    pr(
+        f"  EKF-SLAM over {s['frames']} frames: {hz:.0f} frames/s (median step "
+        f"{tm.get('step_ms_median', float('nan')):.1f} ms) after a {tm.get('compile_s', 0):.1f} s "
+        f"compile; median {mp.get('active_median', 0):.0f} active landmarks, "
+        f"{mp.get('n_reobserved', 0)} re-observed from the persistent map"
+    )
+    m = s.get("metrics", {})
+
+    def g(name, key):
+        try:
+            return m[name][key]["rmse"]
+        except (KeyError, TypeError):
+            return float("nan")
+
+    pr(
+        f"    position error after SE(3) alignment: SLAM {g('slam', 'ate_se3'):.2f} m, INS only "
+        f"{g('ins', 'ate_se3'):.2f} m, GPS alone {g('gps', 'ate_se3'):.2f} m"
+    )
+    att = {k: m.get(k, {}).get("attitude_rmse_deg", float("nan")) for k in m}
+    pr(
+        f"    attitude: SLAM {att.get('slam', float('nan')):.2f} deg, INS only "
+        f"{att.get('ins', float('nan')):.2f} deg, flight controller "
+        f"{att.get('flight_controller', float('nan')):.2f} deg"
+    )
+    c = s.get("consistency", {}).get("pose")
+    if c:
+        pr(
+            f"    pose NEES inside its 95% band {100 * c['inside_band_frac']:.0f}% of frames; "
+            f"status: {s['status'].get('ok_steps', 0)} clean steps of {s['frames']}"
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -471,6 +569,7 @@ def run(args: argparse.Namespace) -> int:
     with report_compiles(say, min_s=2.0) as compiles:
         ins, tracks = _run_ins(ds, steps, args.quiet)
         flow, flow_last = _run_flow(ds, cfg, args.flow_pairs, args.quiet)
+        slam = None if args.no_slam else _run_slam(ds, args)
     if not args.quiet:
         info(
             f"  {compiles['n']} XLA compilations ({compiles['n_cached']} from the cache) took "
@@ -486,6 +585,7 @@ def run(args: argparse.Namespace) -> int:
         "compilations": dict(compiles),
         "ins": ins,
         "flow": flow,
+        "slam": slam,
         "plots": plots,
         "total_s": time.perf_counter() - t_all,
     }
@@ -525,6 +625,9 @@ def run(args: argparse.Namespace) -> int:
         f"(OpenCV LK on the same windows {flow['lk_epe_mean_px']:.3f} px in "
         f"{flow['lk_ms_per_pair_median']:.1f} ms)"
     )
+    if slam is not None:
+        _print_slam(slam, pr)
+        plots = plots + [f"{args.out}/slam/ (trajectory.tum, slam.mcap, plots)"]
     pr(f"  outputs: {args.out}/summary.json" + "".join(f", {p}" for p in plots))
     _ = np
     return 0

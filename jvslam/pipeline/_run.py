@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -58,6 +59,8 @@ def resolve_calibration(ds, spec: str | Path | None, log: Callable[[str], None] 
     """
     from jvslam.filters import CameraCalibration
 
+    if spec is not None and not isinstance(spec, str | Path):  # an object: convert it
+        return _calibration_from_file(spec, ds), f"given ({type(spec).__name__})"
     if spec is not None and str(spec) == "truth":
         if "jvslam.sim.truth" not in ds.metadata:
             raise RunError(
@@ -90,15 +93,71 @@ def resolve_calibration(ds, spec: str | Path | None, log: Callable[[str], None] 
 
 
 def _calibration_from_file(cal: Any, ds) -> Any:
-    """Map a jvslam.calibration result to the filter's CameraCalibration."""
+    """The filter's CameraCalibration from a :class:`jvslam.calibration.Calibration` (a YAML
+    file) or a :class:`jvslam.calibration.FlightCalibration` (estimated from the flight).
+
+    A file without a mount rotation or clock offset gets the flight's camera_info defaults
+    (forward camera, no offset), with a warning on stderr; a flight calibration keeps the
+    file's camera_info intrinsics unless it refined the focal length.
+    """
+    from jvslam.calibration import Calibration, FlightCalibration
     from jvslam.filters import CameraCalibration
 
     if isinstance(cal, CameraCalibration):
         return cal
-    conv = getattr(cal, "to_camera_calibration", None)
-    if conv is not None:
-        return conv()
-    raise RunError(f"{ds.source}: cannot use calibration of type {type(cal).__name__}")
+    if isinstance(cal, FlightCalibration):
+        cam_info = _camera_info(ds)
+        base = CameraCalibration.from_camera_info(cam_info)
+        s = float(cal.focal_scale)
+        return dataclasses.replace(
+            base,
+            fx=base.fx * s,
+            fy=base.fy * s,
+            R_cam_from_body=np.asarray(cal.R_cam_from_body, float),
+            t_offset_cam_to_imu=float(cal.t_offset_cam_to_imu),
+        )
+    if isinstance(cal, Calibration):
+        missing = [k for k in ("R_cam_from_body", "t_offset_cam_to_imu") if getattr(cal, k) is None]
+        if missing:
+            _log(
+                f"warning: calibration file has no {' / '.join(missing)}; using a forward "
+                "camera and no clock offset for those (run 'jvslam calibrate flight')"
+            )
+        K = np.asarray(cal.K, float)
+        kw = {}
+        if cal.R_cam_from_body is not None:
+            kw["R_cam_from_body"] = np.asarray(cal.R_cam_from_body, float)
+        if cal.p_cam_in_body is not None:
+            kw["p_cam_in_body"] = np.asarray(cal.p_cam_in_body, float)
+        cam = ds.images.get("camera") if ds.images else None
+        if cam is not None and (cam.width, cam.height) != (int(cal.width), int(cal.height)):
+            raise RunError(
+                f"{ds.source}: frames are {cam.width}x{cam.height} but the calibration is for "
+                f"{cal.width}x{cal.height}"
+            )
+        return CameraCalibration(
+            width=int(cal.width),
+            height=int(cal.height),
+            fx=float(K[0, 0]),
+            fy=float(K[1, 1]),
+            cx=float(K[0, 2]),
+            cy=float(K[1, 2]),
+            distortion_model=str(cal.distortion_model),
+            distortion=tuple(np.asarray(cal.distortion, float).tolist()),
+            t_offset_cam_to_imu=float(cal.t_offset_cam_to_imu or 0.0),
+            **kw,
+        )
+    raise RunError(f"{ds.source}: cannot use a calibration of type {type(cal).__name__}")
+
+
+def _camera_info(ds):
+    info = (getattr(ds, "camera_info", None) or {}).get("camera")
+    if info is None:
+        raise RunError(
+            f"{ds.source}: no camera_info for the camera; give --calibration CALIB.yaml "
+            "(jvslam calibrate camera) with the intrinsics"
+        )
+    return info
 
 
 # --------------------------------------------------------------------------- scoring
