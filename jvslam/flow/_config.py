@@ -81,6 +81,14 @@ class FlowConfig(eqx.Module):
         point_track_iters: :func:`track_point_templates`: at most this many LM iterations at
             pyramid level 0, 1, 2, ... (**finest first**; the last value is reused); the loop
             stops as soon as every point has converged.
+        point_rectify_deg: :func:`track_point_templates`: the current frame is resampled
+            rotated (bilinear, 4 gathers per pixel) around a point only when its rotation
+            estimate exceeds this (deg); below it the rotation is estimated to first order
+            while the shift is searched by slicing a pixel-aligned patch (no per-pixel
+            gathers).
+        point_rounds: :func:`track_point_templates`: at most this many resampling rounds per
+            level (a point that reached the patch margin, or rotated further, is resampled
+            around its new estimate).
         point_min_quality: :func:`track_point_templates`: a match with a lower ``quality``
             is ``LOST`` (0.2: a standard deviation of ~1 px along the weakest direction).
         neighbour_levels: on the finest ``neighbour_levels`` window levels each window
@@ -146,6 +154,8 @@ class FlowConfig(eqx.Module):
     point_capture_px: float = 2.0
     point_track_iters: tuple[int, ...] = (3, 2, 2)
     point_min_quality: float = 0.2
+    point_rectify_deg: float = 1.0
+    point_rounds: int = 2
     neighbour_levels: int = 2
     neighbour_stride: int = 3
     neighbour_margin: float = 0.75

@@ -11,9 +11,15 @@ level-0 px^2):
   n-sigma semi-major axis ``r``, level ``l >= 1`` is used only when
   ``r > FlowConfig.point_capture_px * 2**(l - 1)`` (each level doubles the capture range of the
   finer one); a level no point needs is skipped for the whole batch (``lax.cond``);
-- per level, inverse-compositional Levenberg-Marquardt on ``(tx, ty, alpha)`` (the template
-  may have rotated since it was stored), batched over the points, stopping as soon as every
-  point's step is below ``gn_tol`` (a ``while_loop`` over the batch);
+- per level, inverse-compositional Levenberg-Marquardt on the shift, with the rotation since
+  the template was stored estimated alongside (first order within a round; the grid is
+  rotated by the estimate once it exceeds ``point_rectify_deg``), batched over the points and
+  stopping as soon as every point's step is below ``gn_tol`` (a ``while_loop``). Unrotated
+  points away from the border are read as one block slice per point and iteration with the
+  same bilinear weights for the whole block (as PyrLK does), not by per-pixel gathers, which
+  cost ~5x more on XLA:CPU; rotated and border points use gathers;
+- pyramid levels that are not given are built from the finest given one, inside the branch
+  that needs them (so ``(img,)`` suffices when every ellipse is small);
 - the result is gated: a match outside the n-sigma ellipse of the prediction gets
   :attr:`~jvslam._status.Status.GATED`.
 
@@ -37,7 +43,7 @@ import numpy as np
 
 from .._status import Status
 from ._config import FlowConfig
-from ._inverse_compositional import TemplateJacobian, _compose_inverse, _evaluate_ic
+from ._pyramid import pyr_down
 from ._quality import match_quality, sym2_eigvals
 from ._sampling import bilinear_sample
 from ._search import SearchResult, solve3
@@ -244,40 +250,105 @@ def levels_for_radius(radius: Array, config: FlowConfig = FlowConfig()) -> Array
     return n
 
 
+def _level_image(pyr: tuple[Array, ...], lv: int) -> Array:
+    """Pyramid level ``lv`` (float32), built from the finest given level when ``pyr`` is
+    shorter (so that a level no point needs is never computed: call this inside a branch)."""
+    if lv < len(pyr):
+        return jnp.asarray(pyr[lv], jnp.float32)
+    img = jnp.asarray(pyr[-1], jnp.float32)
+    for _ in range(lv - len(pyr) + 1):
+        img = pyr_down(img)
+    return img
+
+
+def _slice_sampler(img: Array, origin: Array, window: tuple[int, int], m: int):  # noqa: ANN202
+    """Sampler of each point's template grid anchored at ``origin`` (pixel-aligned, ``floor(pos
+    - h) + h`` with ``h`` the half-pixel phase of the template offsets), shifted by ``delta``
+    (N, 2) in [-m, m]: one block slice of the frame per point and the same bilinear weights
+    for all its pixels, no per-pixel gathers. Only for points whose block stays inside the
+    frame (:func:`_near_border` False), so validity is 1."""
+    tw, th = window
+    h, w, _ = img.shape
+    rows = img.reshape(h, w * 3)
+    tl = jnp.round(origin - np.array([(tw - 1) / 2.0, (th - 1) / 2.0], np.float32))
+
+    def one(t: Array, d: Array) -> Array:
+        dd = jnp.clip(d, -float(m), float(m))
+        k = jnp.floor(dd)
+        f = dd - k
+        start = ((t[1] + k[1]).astype(jnp.int32), (3 * (t[0] + k[0])).astype(jnp.int32))
+        b = jax.lax.dynamic_slice(rows, start, (th + 1, 3 * (tw + 1)))
+        bx = b[:, :-3] + f[0] * (b[:, 3:] - b[:, :-3])
+        return bx[:-1] + f[1] * (bx[1:] - bx[:-1])
+
+    return lambda delta: jax.vmap(one)(tl, delta)
+
+
+def _near_border(origin: Array, hw: tuple[int, int], window: tuple[int, int], m: int) -> Array:
+    """(N,) the template block shifted by up to ``m`` px would leave the frame."""
+    tw, th = window
+    tl = jnp.round(origin - np.array([(tw - 1) / 2.0, (th - 1) / 2.0], np.float32))
+    lo = jnp.any(tl - m < 0, axis=1)
+    hi = (tl[:, 0] + m + tw > hw[1] - 1) | (tl[:, 1] + m + th > hw[0] - 1)
+    return lo | hi
+
+
 class _LM(NamedTuple):
-    cand: Array  # (N, 3)
-    best: Array  # (N, 3)
-    ev: Evaluation  # batched, at best
+    delta: Array  # (N, 2) candidate shift of the grid (px of this level, grid frame)
+    best: Array  # (N, 2) best shift so far
+    alpha_x: Array  # (N,) rotation beyond the grid's, estimated at the best shift
+    cand_alpha: Array  # (N,) the same at the candidate
+    ev: Evaluation  # batched, at ``best``
     lam: Array  # (N,)
     active: Array  # (N,)
     last_step: Array  # (N,)
     it: Array  # ()
 
 
-def _lm_level(
-    img: Array,
-    tmpl: Template,
-    tj: TemplateJacobian,
-    init: Array,
+def _lm_patch(
+    sample,  # noqa: ANN001 - (N, 2) shift -> (values, validity), each (N, th, tw * 3)
+    lt: LevelTemplates,
+    w0: Array,
     use: Array,
+    window: tuple[int, int],
     n_iters: int,
     config: FlowConfig,
-) -> tuple[Array, Evaluation, Array]:
-    """Batched IC Levenberg-Marquardt at one level; stops when no point is active.
+    delta0: Array,
+) -> _LM:
+    """Inverse-compositional Levenberg-Marquardt of the shift of every point's template grid.
 
-    ``tmpl``/``tj`` are batched (leading N), ``init`` (N, 3) level px, ``use`` (N,) bool
-    (points that skip this level are inactive from the start). Returns the best params
-    (N, 3), the evaluation there and the last proposed step length (px).
-    """
+    ``sample(delta)`` gives the frame on the grid shifted by ``delta`` (rotated by the round's
+    angle). The rotation beyond that angle is estimated with the shift (the IC Jacobian's
+    third column) but not applied, which is exact to first order in that angle (a new round
+    rotates the grid when it exceeds ``point_rectify_deg``). Stops when no point's shift step
+    is above ``gn_tol``."""
     f32 = jnp.float32
-    n = init.shape[0]
-    scale = jnp.array([1.0, 1.0, config.rot_radius], f32)
-    ev_one = jax.vmap(lambda t, j, p: _evaluate_ic(img, t, j, p, False))
+    n = use.shape[0]
+    tw, th = window
+    t_rows = lt.values.reshape(n, th, tw * 3)
+    gx = lt.grad_x.reshape(n, th, tw * 3)
+    gy = lt.grad_y.reshape(n, th, tw * 3)
+    ga = lt.grad_a.reshape(n, th, tw * 3)
+
+    def evaluate(delta: Array) -> Evaluation:
+        vals, vv = sample(delta)
+        w = vv * w0
+        r = (vals - t_rows) * w
+        grad = jnp.stack(
+            [jnp.sum(gx * r, axis=(1, 2)), jnp.sum(gy * r, axis=(1, 2)),
+             jnp.sum(ga * r, axis=(1, 2))], axis=1)  # fmt: skip
+        r2 = jnp.sum(r * r, axis=(1, 2))
+        n_w = jnp.sum(w, axis=(1, 2)) / 3.0
+        frac = n_w / jnp.maximum(lt.n0, 1.0)
+        ssd = r2 + lt.penalty * jnp.maximum(lt.n0 - n_w, 0.0)
+        return Evaluation(ssd, r2, jnp.round(n_w).astype(jnp.int32), jnp.zeros(n, f32),
+                          lt.hess * frac[:, None, None], grad)  # fmt: skip
 
     def body(st: _LM) -> _LM:
-        ev = ev_one(tmpl, tj, st.cand)
+        ev = evaluate(st.delta)
         accept = st.active & (ev.ssd < st.ev.ssd)
-        best = jnp.where(accept[:, None], st.cand, st.best)
+        best = jnp.where(accept[:, None], st.delta, st.best)
+        alpha_x = jnp.where(accept, st.cand_alpha, st.alpha_x)
         ev_b = jax.tree.map(
             lambda a, b: jnp.where(accept.reshape((n,) + (1,) * (a.ndim - 1)), a, b), ev, st.ev
         )
@@ -285,31 +356,154 @@ def _lm_level(
         d = jnp.diagonal(ev_b.hess, axis1=1, axis2=2)
         eps = 1e-6 * jnp.sum(d, axis=1) / 3.0 + 1e-12
         a = ev_b.hess + jax.vmap(jnp.diag)(lam[:, None] * d + eps[:, None])
-        delta = jax.vmap(solve3)(a, ev_b.grad)
-        step = jnp.sqrt(jnp.sum(jnp.square(delta * scale), axis=1))
+        dp = jax.vmap(solve3)(a, ev_b.grad)
+        # W(p) o W(dp)^-1 for a shift-only warp: the shift moves by -dt; the rotation
+        # estimate is the whole remainder (-dalpha, the grid is not rotated further).
+        step = jnp.sqrt(jnp.sum(jnp.square(dp[:, :2]), axis=1))  # the shift's step only
         last = jnp.where(st.active, step, st.last_step)
         active = st.active & (step >= config.gn_tol)
-        cand = jnp.where(active[:, None], jax.vmap(_compose_inverse)(best, delta), best)
-        return _LM(cand, best, ev_b, lam, active, last, st.it + 1)
+        cand = jnp.where(active[:, None], best - dp[:, :2], best)
+        cand_alpha = jnp.where(st.active, -dp[:, 2], st.cand_alpha)
+        return _LM(cand, best, alpha_x, cand_alpha, ev_b, lam, active, last, st.it + 1)
 
-    ev0 = Evaluation(
-        jnp.full(n, jnp.inf, f32),
-        jnp.zeros(n, f32),
-        jnp.zeros(n, jnp.int32),
-        jnp.zeros(n, f32),
-        jnp.zeros((n, 3, 3), f32),
-        jnp.zeros((n, 3), f32),
-    )
-    st = _LM(init, init, ev0, jnp.full(n, config.gn_lambda0, f32), use, jnp.zeros(n, f32),
+    ev0 = _empty_eval(n)._replace(ssd=jnp.full(n, jnp.inf, f32))
+    d0 = jnp.zeros(n, f32)
+    st = _LM(delta0, delta0, d0, d0, ev0, jnp.full(n, config.gn_lambda0, f32), use, d0,
              jnp.zeros((), jnp.int32))  # fmt: skip
     if n_iters == 1:
         st = body(st)
     else:
         st = jax.lax.while_loop(lambda s: (s.it < n_iters) & jnp.any(s.active), body, st)
-    best = st.best
     if config.gn_final_step:  # the last proposed step, when small, applied unevaluated
-        best = jnp.where((use & (st.last_step < 0.5))[:, None], st.cand, best)
-    return best, st.ev, st.last_step
+        fin = use & (st.last_step < 0.5)
+        st = st._replace(best=jnp.where(fin[:, None], st.delta, st.best),
+                         alpha_x=jnp.where(fin, st.cand_alpha, st.alpha_x))  # fmt: skip
+    return st
+
+
+#: Shift (px of the matched level) searched per round around its start (a point that
+#: reaches it starts a new round from its new position).
+PATCH_MARGIN = 3
+
+
+class _Level(NamedTuple):
+    pos: Array  # (N, 2) level px
+    alpha: Array  # (N,)
+    alpha_r: Array  # (N,) rotation of the last round's grid
+    ev: Evaluation
+    last_step: Array  # (N,)
+    hit: Array  # (N,) bool, at the search margin after the last round
+    rounds: Array  # ()
+
+
+def _track_level(
+    img: Array,
+    lt: LevelTemplates,
+    window: tuple[int, int],
+    pos: Array,
+    alpha: Array,
+    use: Array,
+    n_iters: int,
+    config: FlowConfig,
+) -> _Level:
+    """Track all points at one level in rounds (at most ``point_rounds``): the shift is
+    searched within +-``PATCH_MARGIN`` px of the round's start on a grid rotated by the
+    rotation estimate where that exceeds ``point_rectify_deg`` (else not rotated). Unrotated
+    points away from the border are sampled by block slices; rotated or border points by
+    bilinear gathers (the first ``max(8, N // 4)`` of them next to the slices, or all points
+    by gathers when there are more). A new round starts where a point reached the margin or
+    its rotation estimate moved by more than ``point_rectify_deg`` from the round's.
+    ``pos``/``alpha``: template centre (level px) and rotation to start from."""
+    m = PATCH_MARGIN
+    n = pos.shape[0]
+    tw, th = window
+    w0 = jnp.repeat(lt.valid0.astype(jnp.float32), 3, axis=-1).reshape(n, th, tw * 3)
+    thr = float(np.radians(config.point_rectify_deg))
+
+    def needs(lv: _Level) -> Array:
+        return use & (lv.hit | (jnp.abs(lv.alpha - lv.alpha_r) > thr))
+
+    hw = (int(img.shape[0]), int(img.shape[1]))
+    n_special = max(8, n // 4)  # points resampled by gathers without resampling all
+    ones = jnp.ones((n, th, tw * 3), jnp.float32)
+    h_ = np.array([(tw - 1) / 2.0 % 1.0, (th - 1) / 2.0 % 1.0], np.float32)
+
+    def one_round(lv: _Level) -> _Level:
+        act = jnp.where(lv.rounds == 0, use, needs(lv))
+        a_r = jnp.where(jnp.abs(lv.alpha) > thr, lv.alpha, 0.0)
+        origin = jnp.floor(lv.pos - h_) + h_
+        # rotated or near the border: resampled by gathers; the others are sliced
+        special = act & ((a_r != 0.0) | _near_border(origin, hw, window, m))
+        count = jnp.sum(special)
+
+        def gathered(sel: Array):  # noqa: ANN202 - bilinear gathers at the rotated grid
+            offs = jnp.asarray(template_offsets(window))
+            o, ar = origin[sel], a_r[sel]
+            c, s_ = jnp.cos(ar)[:, None], jnp.sin(ar)[:, None]
+
+            def sample(d: Array) -> tuple[Array, Array]:
+                q = offs[None] + jnp.clip(d[sel], -float(m), float(m))[:, None, :]
+                xy = jnp.stack([o[:, 0:1] + c * q[..., 0] - s_ * q[..., 1],
+                                o[:, 1:2] + s_ * q[..., 0] + c * q[..., 1]], -1)  # fmt: skip
+                v, ok = bilinear_sample(img, xy)
+                k = sel.shape[0]
+                okf = jnp.repeat(ok.astype(jnp.float32), 3, axis=-1)
+                return v.reshape(k, th, tw * 3), okf.reshape(k, th, tw * 3)
+
+            return sample
+
+        def all_gathered():  # noqa: ANN202
+            return gathered(jnp.arange(n))
+
+        def sliced():  # noqa: ANN202
+            sl = _slice_sampler(img, origin, window, m)
+            return lambda d: (sl(d), ones)
+
+        def mixed():  # noqa: ANN202 - slices for all, gathers for the few special ones
+            idx = jnp.nonzero(special, size=n_special, fill_value=n)[0]
+            smp = gathered(jnp.minimum(idx, n - 1))
+            sl = _slice_sampler(img, origin, window, m)
+
+            def sample(d: Array) -> tuple[Array, Array]:
+                v_sp, m_sp = smp(d)
+                v = sl(d).at[idx].set(v_sp, mode="drop")
+                return v, ones.at[idx].set(m_sp, mode="drop")
+
+            return sample
+
+        def search(make):  # noqa: ANN001, ANN202
+            sample = make()
+            c, s_ = jnp.cos(a_r), jnp.sin(a_r)
+            e = lv.pos - origin  # the sub-pixel rest, into the patch frame
+            d_loc = jnp.stack([c * e[:, 0] + s_ * e[:, 1], -s_ * e[:, 0] + c * e[:, 1]], 1)
+            st = _lm_patch(sample, lt, w0, act, window, n_iters, config, d_loc)
+            d = st.best
+            rot_d = jnp.stack([c * d[:, 0] - s_ * d[:, 1], s_ * d[:, 0] + c * d[:, 1]], 1)
+            new_pos = origin + rot_d
+            hit = jnp.any(jnp.abs(d) >= m, axis=1)
+            return new_pos, a_r + st.alpha_x, a_r, st.ev, st.last_step, hit
+
+        branch = jnp.where(count == 0, 0, jnp.where(count <= n_special, 1, 2))
+        out = jax.lax.switch(
+            branch, [lambda: search(sliced), lambda: search(mixed), lambda: search(all_gathered)]
+        )
+        new_pos, new_alpha, alpha_r, ev, last_step, hit = out
+
+        def keep(a: Array, b: Array) -> Array:
+            return jnp.where(act.reshape((n,) + (1,) * (a.ndim - 1)), a, b)
+
+        return _Level(
+            keep(new_pos, lv.pos), keep(new_alpha, lv.alpha), keep(alpha_r, lv.alpha_r),
+            jax.tree.map(keep, ev, lv.ev), keep(last_step, lv.last_step), keep(hit, lv.hit),
+            lv.rounds + 1,
+        )  # fmt: skip
+
+    def more(lv: _Level) -> Array:
+        return (lv.rounds == 0) | ((lv.rounds < config.point_rounds) & jnp.any(needs(lv)))
+
+    z = jnp.zeros(n, jnp.float32)
+    lv0 = _Level(pos, alpha, z, _empty_eval(n), z, jnp.zeros(n, bool), jnp.zeros((), jnp.int32))
+    return jax.lax.while_loop(more, one_round, lv0)
 
 
 @eqx.filter_jit
@@ -320,12 +514,14 @@ def track_point_templates(
     search_cov: Array,
     config: FlowConfig = FlowConfig(),
     n_sigma: float = 3.0,
+    predicted_alpha: Array | None = None,
 ) -> PointTrack:
     """Match stored templates in a frame, each from its prediction, inside its search ellipse.
 
     Args:
-        pyr: pyramid of the current frame (:func:`~jvslam.flow.build_pyramid`, at least
-            ``config.point_levels`` levels).
+        pyr: pyramid of the current frame (:func:`~jvslam.flow.build_pyramid`); levels
+            beyond the ones given are built here, and only when a point needs them (so a
+            1-level ``(img,)`` suffices when predictions are good).
         templates: :class:`PointTemplates` of N points (from :func:`extract_point_templates`).
         predicted_xy: (N, 2) predicted positions in the current frame, level-0 px.
         search_cov: (N, 2, 2) covariance of the prediction (e.g. the EKF innovation
@@ -334,11 +530,12 @@ def track_point_templates(
         config: static settings (``point_levels``, ``point_capture_px``,
             ``point_track_iters``, ``point_min_quality``, LM settings).
         n_sigma: gate and search region, in standard deviations.
+        predicted_alpha: (N,) optional rotation of each patch since it was stored (rad, +x
+            towards +y; e.g. the camera's roll about its optical axis), default 0.
 
     Returns:
         :class:`PointTrack` (float32; ``status`` int32 :class:`~jvslam._status.Status` bits).
     """
-    _check_pyramid(pyr, config, "track_point_templates")
     f32 = jnp.float32
     pred = jnp.asarray(predicted_xy, f32)
     cov_s = jnp.asarray(search_cov, f32)
@@ -353,33 +550,35 @@ def track_point_templates(
     inside0 = (pred[:, 0] >= 0) & (pred[:, 0] <= w - 1) & (pred[:, 1] >= 0) & (pred[:, 1] <= h - 1)
     ok_in = finite & templates.valid & inside0
 
-    params = jnp.zeros((n, 3), f32)  # (tx, ty, alpha) from the prediction, level-0 px
     windows = _level_windows(config)
-    last_step = jnp.zeros(n, f32)
-    ev = None
-    for lv in range(config.point_levels - 1, -1, -1):
+    pos0 = pred
+    alpha0 = (
+        jnp.zeros(n, f32)
+        if predicted_alpha is None
+        else jnp.where(finite, jnp.nan_to_num(jnp.asarray(predicted_alpha, f32)), 0.0)
+    )
+    pos, alpha = pos0, alpha0
+    for lv in range(config.point_levels - 1, 0, -1):  # coarse levels, only where needed
         s = float(2**lv)
-        lt = templates.levels[lv]
-        offs = jnp.asarray(template_offsets(windows[lv]))
-        tmpl = Template(pred / s, lt.values, lt.valid0, lt.penalty,
-                        jnp.broadcast_to(offs, (n,) + offs.shape))  # fmt: skip
-        tj = TemplateJacobian(lt.grad_x, lt.grad_y, lt.grad_a, lt.hess, lt.n0)
-        use = ok_in & (n_lv > lv) if lv > 0 else ok_in
-        init = params * jnp.array([1.0 / s, 1.0 / s, 1.0], f32)
-        iters = config.point_track_iters_at(lv)
+        use = ok_in & (n_lv > lv)
 
-        def run(init=init, tmpl=tmpl, tj=tj, use=use, iters=iters, img=pyr[lv]):
-            return _lm_level(jnp.asarray(img, f32), tmpl, tj, init, use, iters, config)
+        def run(pos=pos, alpha=alpha, use=use, lv=lv, s=s):
+            img = _level_image(pyr, lv)
+            r = _track_level(img, templates.levels[lv], windows[lv], pos / s, alpha, use,
+                             config.point_track_iters_at(lv), config)  # fmt: skip
+            return r.pos * s, r.alpha
 
-        if lv > 0:
-            skip = (init, _empty_eval(n), jnp.zeros(n, f32))
-            best, ev_l, step_l = jax.lax.cond(jnp.any(use), run, lambda skip=skip: skip)
-        else:
-            best, ev_l, step_l = run()
-            ev, last_step, tmpl0 = ev_l, step_l, tmpl
-        params = jnp.where(use[:, None], best * jnp.array([s, s, 1.0], f32), params)
-
-    res = SearchResult(params, ev.ssd, jnp.zeros(n, jnp.int32), last_step > config.gn_fail_step,
+        pos_l, alpha_l = jax.lax.cond(jnp.any(use), run, lambda pos=pos, alpha=alpha: (pos, alpha))
+        pos = jnp.where(use[:, None], pos_l, pos)
+        alpha = jnp.where(use, alpha_l, alpha)
+    fin = _track_level(_level_image(pyr, 0), templates.levels[0], windows[0], pos, alpha, ok_in,
+                       config.point_track_iters_at(0), config)  # fmt: skip
+    ev, last_step = fin.ev, fin.last_step
+    params = jnp.concatenate([fin.pos - pred, fin.alpha[:, None]], axis=1)
+    lt0 = templates.levels[0]
+    tmpl0 = Template(pred, lt0.values, lt0.valid0, lt0.penalty, lt0.values[..., :2])
+    not_conv = (last_step > config.gn_fail_step) | fin.hit
+    res = SearchResult(params, ev.ssd, jnp.zeros(n, jnp.int32), not_conv,
                        jnp.zeros(n, f32), ev)  # fmt: skip
     q = jax.vmap(
         lambda r, t: match_quality(
