@@ -272,8 +272,6 @@ def test_radtan_to_radial_quantifies_large_tangential():
 def test_distortion_fit_checks_optimistix_result_code():
     # Regression: optimistix ran with throw=False and only finiteness was checked, so an
     # unconverged Levenberg-Marquardt refit (e.g. max_steps reached) was returned silently.
-    from jvslam.models._distortion_fit import DistortionFitError
-
     intr = Pinhole(535.9, 535.9, 342.3, 235.6, 640, 480)
     dist = RadialPolynomial(jnp.array([-0.12, 0.02]))
     with pytest.raises(Exception, match="did not converge"):
@@ -283,6 +281,11 @@ def test_distortion_fit_checks_optimistix_result_code():
     np.testing.assert_array_equal(np.asarray(fallback.correction), np.asarray(linear.correction))
     with pytest.raises(ValueError, match="on_failure"):
         fit_correction(dist, intr, on_failure="ignore")
+
+
+def test_radtan_to_radial_checks_optimistix_result_code():
+    # Regression (as above) for the intrinsics refit of radtan_to_radial.
+    from jvslam.models._distortion_fit import DistortionFitError
 
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     cam = Camera.from_opencv(K, np.array([-0.2, 0.05, 0.004, -0.003, 0.0]), 640, 480)

@@ -44,6 +44,7 @@ def test_frame_count():
     assert frame_count(cfg) == Simulation(cfg).t_frames.shape[0]
 
 
+@pytest.mark.slow  # two worker processes (jax import, scene, renders): ~10 s on 2 idle cores
 def test_worker_frames_bit_identical_and_errors():
     """Raw worker frames == Simulation.render(i) (random access and in order, with noise and
     motion blur); a failing job raises WorkerError; close() leaves no live process."""
@@ -68,6 +69,7 @@ def test_worker_frames_bit_identical_and_errors():
     sim.close()
 
 
+@pytest.mark.slow  # renders and writes a flight twice (processes and threads)
 def test_process_and_thread_paths_write_the_same_file(tmp_path):
     cfg = small(duration_s=3.0)
     a = write_simulated_flight(cfg, tmp_path / "p.mcap", workers="processes")
