@@ -415,6 +415,7 @@ def _write_pair(tmp_path):
     return a, b, pair
 
 
+@pytest.mark.slow
 def test_cli_flow_json_out_and_plots(tmp_path, capsys):
     from jvslam.cli import main
 

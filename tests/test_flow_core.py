@@ -442,6 +442,7 @@ def test_neighbour_candidates_fix_low_contrast_sky_edge():
     assert old.mean() > 2 * new.mean()
 
 
+@pytest.mark.slow
 def test_fine_window_larger_templates_lower_low_contrast_error():
     """Overlapping 26x19 templates on the finest level (``fine_window``) against the 20x15
     default on the procedural low-contrast pair (noise-limited): measured 0.053 -> 0.045 px.
@@ -465,6 +466,7 @@ def test_fine_window_larger_templates_lower_low_contrast_error():
         F.FlowConfig(fine_window=(1, 15))
 
 
+@pytest.mark.slow
 def test_zncc_optional_same_flow(warped_real):
     """``FlowConfig.zncc`` only adds the ZNCC: same flow, ZNCC in [-1, 1] and high on a
     textured real image; 0 when off (the default)."""

@@ -78,6 +78,7 @@ def test_nan_aiding_never_enters_state(flight):
     assert flagged[(np.arange(len(steps)) % 7 == 0) & meas.gps_valid].all()
 
 
+@pytest.mark.slow  # the slowest test of the suite (gradient through the whole INS scan)
 def test_likelihood_gradient_matches_finite_differences(flight):
     _, steps, meas, _, _ = flight
     n = 30
