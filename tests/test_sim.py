@@ -469,6 +469,11 @@ def test_mcap_roundtrip(tmp_path):
     f_orig = ds.images["camera"][5].astype(float)
     assert np.abs(f_back - f_orig).mean() < 4.0  # JPEG q85
     np.testing.assert_allclose(back.streams["imu"]["gyro"], ds.streams["imu"]["gyro"], atol=1e-9)
+    # the IMU stamp convention survives the file, so the replay of the file uses it too
+    from jvslam.io import build_replay_steps, imu_stamp_of
+
+    assert imu_stamp_of(back) == "center"
+    assert build_replay_steps(back, cfg.t_offset_cam_to_imu).info.imu_stamp == "center"
     sim.close()
 
 
