@@ -1,0 +1,170 @@
+"""Point tracking for the EKF's active search: jvslam vs cv2.calcOpticalFlowPyrLK, same points.
+
+Pair: a real GoPro MAX photo (../shared/data) warped by 1.5 deg + (3.2, -1.7) px
+(``jvslam.sim._footage.real_warp_pair``), 640x480, exact ground truth at every pixel; without
+the shared data the procedural aerial texture with the same motion. N points uniform in the
+frame (20 px from the border); prediction = truth + U(-1, 1) px per axis; search covariance
+``sigma^2 I``.
+
+Methods, every one timed with its pyramid (the frames arrive as uint8 RGB):
+
+- ``cv2 PyrLK``: RGB -> grey of both frames, ``calcOpticalFlowPyrLK`` (21x21, 3 levels, from
+  the prediction: ``OPTFLOW_USE_INITIAL_FLOW``; builds both pyramids itself);
+- ``track_point_templates standalone``: one jitted call on the uint8 frame (float level 0;
+  coarser levels built inside, only when a search ellipse needs them); the templates were
+  stored from frame 0 beforehand (as the EKF stores them when a landmark is first seen);
+- ``track_point_templates in step``: a jitted step that builds the current frame's 3-level
+  pyramid once (as the EKF step would, for new landmarks too) and tracks;
+- ``flow_at_points standalone``: both 3-level pyramids and ``flow_at_points`` in one jit;
+- ``flow_at_points in step``: the previous frame's pyramid carried, the current one built.
+
+Timing: all methods of one N interleaved round-robin (``--repeats`` rounds after warm-up),
+median and min per method, ratio = median / PyrLK's median in the same rounds.
+
+    nice -n 10 .venv/bin/python experiments/bench_points.py [--points 16 64 128 256]
+        [--sigma 1.0] [--repeats 40] [--json-out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from functools import partial
+from pathlib import Path
+
+os.environ.setdefault(
+    "JVSLAM_SHARED_DATA", str(Path(__file__).resolve().parents[2] / "shared" / "data")
+)
+
+import numpy as np  # noqa: E402
+
+
+def load_pair():  # noqa: ANN201 - FlowPair
+    from jvslam.sim import _footage as syn
+
+    pair = syn.real_warp_pair("gopro", 60)
+    return pair if pair is not None else syn.procedural_pair(0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--points", type=int, nargs="+", default=[16, 64, 128, 256])
+    ap.add_argument("--sigma", type=float, default=1.0, help="search std, px (default 1)")
+    ap.add_argument("--offset", type=float, default=1.0, help="prediction error U(-a, a) px")
+    ap.add_argument("--repeats", type=int, default=40)
+    ap.add_argument("--json-out", type=Path, default=None)
+    args = ap.parse_args(argv)
+
+    import cv2
+    import jax
+
+    import jvslam.flow as F
+    from jvslam._status import Status
+
+    pair = load_pair()
+    img0, img1 = pair.img0, pair.img1
+    h, w = img0.shape[:2]
+    cfg = F.FlowConfig()
+    build = jax.jit(lambda x: F.build_pyramid(x, cfg.point_levels))
+    pyr0 = build(img0)
+    rows = []
+    for n in args.points:
+        rng = np.random.default_rng(n)
+        pts = np.stack([rng.uniform(20, w - 21, n), rng.uniform(20, h - 21, n)], 1)
+        pts = pts.astype(np.float32)
+        iy, ix = np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)
+        gt = pts + pair.flow[iy, ix]
+        pred = (gt + rng.uniform(-args.offset, args.offset, gt.shape)).astype(np.float32)
+        cov = np.tile(np.eye(2, dtype=np.float32) * args.sigma**2, (n, 1, 1))
+        init = np.concatenate([pred - pts, np.zeros((n, 1), np.float32)], 1)
+        tpl = F.extract_point_templates(pyr0, pts, cfg)
+
+        t_alone = jax.jit(
+            lambda im, t, p, c: F.track_point_templates((F.to_float_image(im),), t, p, c, cfg)
+        )
+        t_step = jax.jit(lambda im, t, p, c: F.track_point_templates(build(im), t, p, c, cfg))
+        f_alone = jax.jit(lambda a, b, x, i: F.flow_at_points(build(a), build(b), x, i, cfg))
+        f_step = jax.jit(lambda p0, b, x, i: F.flow_at_points(p0, build(b), x, i, cfg))
+
+        def lk(pts=pts, pred=pred):  # noqa: ANN001, ANN202
+            g0 = cv2.cvtColor(img0, cv2.COLOR_RGB2GRAY)
+            g1 = cv2.cvtColor(img1, cv2.COLOR_RGB2GRAY)
+            return cv2.calcOpticalFlowPyrLK(
+                g0, g1, pts[:, None], pred[:, None].copy(), winSize=(21, 21), maxLevel=2,
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+            )  # fmt: skip
+
+        methods = {
+            "cv2 PyrLK (21x21, 3 levels)": lk,
+            "track_point_templates standalone": partial(t_alone, img1, tpl, pred, cov),
+            "track_point_templates in step": partial(t_step, img1, tpl, pred, cov),
+            "flow_at_points standalone": partial(f_alone, img0, img1, pts, init),
+            "flow_at_points in step": partial(f_step, pyr0, img1, pts, init),
+        }
+        compile_s = {}
+        for name, fn in methods.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn())
+            compile_s[name] = time.perf_counter() - t
+            print(f"  N={n} {name}: first call {compile_s[name]:.1f} s", file=sys.stderr)
+        times = {k: [] for k in methods}
+        for _ in range(args.repeats):
+            for name, fn in methods.items():
+                t = time.perf_counter()
+                jax.block_until_ready(fn())
+                times[name].append(1e3 * (time.perf_counter() - t))
+        p1 = lk()[0][:, 0]
+        tr = t_alone(img1, tpl, pred, cov)
+        fa = f_alone(img0, img1, pts, init)
+        epe = {
+            "cv2 PyrLK (21x21, 3 levels)": np.linalg.norm(p1 - gt, axis=1),
+            "track_point_templates standalone": np.linalg.norm(np.asarray(tr.xy) - gt, axis=1),
+            "flow_at_points standalone": np.linalg.norm(pts + np.asarray(fa.flow) - gt, axis=1),
+        }
+        epe["track_point_templates in step"] = epe["track_point_templates standalone"]
+        epe["flow_at_points in step"] = epe["flow_at_points standalone"]
+        ok = np.asarray(tr.status) == int(Status.OK)
+        ref = float(np.median(times["cv2 PyrLK (21x21, 3 levels)"]))
+        for name in methods:
+            med = float(np.median(times[name]))
+            rows.append(
+                dict(
+                    n=n, method=name, ms_median=med, ms_min=float(np.min(times[name])),
+                    ratio=med / ref, epe_median=float(np.median(epe[name])),
+                    epe_mean=float(np.mean(epe[name])),
+                    first_call_s=compile_s[name] if name.startswith(("track", "flow")) else None,
+                    ok_fraction=float(ok.mean()) if name.startswith("track") else None,
+                    levels=(np.bincount(np.asarray(tr.n_levels), minlength=4).tolist()
+                            if name.startswith("track") else None),
+                )
+            )  # fmt: skip
+    load = os.getloadavg()
+    print(
+        f"\npair {pair.name} {w}x{h}; prediction truth + U(-{args.offset}, {args.offset}) px, "
+        f"search sigma {args.sigma} px; {args.repeats} interleaved rounds; "
+        f"load average {load[0]:.1f} / {os.cpu_count()} cpus; jax {jax.__version__}, "
+        f"OpenCV {cv2.__version__}\n"
+    )
+    print("| points | method | ms median | ms min | ratio to PyrLK | EPE median px | "
+          "EPE mean px | first call s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        fc = "" if r["first_call_s"] is None else f"{r['first_call_s']:.1f}"
+        print(
+            f"| {r['n']} | {r['method']} | {r['ms_median']:.2f} | {r['ms_min']:.2f} | "
+            f"{r['ratio']:.2f} | {r['epe_median']:.3f} | {r['epe_mean']:.3f} | {fc} |"
+        )
+    lv = [r for r in rows if r["method"] == "track_point_templates standalone"]
+    print("\nlevels used per point (1, 2, 3):", {r["n"]: r["levels"][1:] for r in lv},
+          "; status OK:", {r["n"]: round(r["ok_fraction"], 3) for r in lv})  # fmt: skip
+    if args.json_out:
+        args.json_out.parent.mkdir(parents=True, exist_ok=True)
+        args.json_out.write_text(json.dumps(dict(rows=rows, load=load), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
