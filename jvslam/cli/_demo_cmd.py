@@ -465,7 +465,16 @@ def _run_slam(ds, args: argparse.Namespace) -> dict:
 
         info("  calibrating the camera against the gyro (time offset, mount rotation) ...")
         t = time.perf_counter()
-        fc = calibrate_flight(ds)
+        try:
+            fc = calibrate_flight(ds)
+        except Exception as e:  # noqa: BLE001 - the demo goes on with the recorded truth
+            info(
+                f"  calibration from the flight failed ({type(e).__name__}: {e}); the EKF-SLAM "
+                "uses the simulator's recorded calibration instead"
+            )
+            cal_info.update({"source": "truth (estimate failed)", "error": f"{e}"})
+            fc = None
+    if args.calibration == "estimate" and fc is not None:
         R_true = np.asarray(truth["R_body_from_cam"], float).T
         cal_info.update(
             {
