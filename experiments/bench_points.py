@@ -55,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sigma", type=float, default=1.0, help="search std, px (default 1)")
     ap.add_argument("--offset", type=float, default=1.0, help="prediction error U(-a, a) px")
     ap.add_argument("--repeats", type=int, default=40)
+    ap.add_argument("--rectify-deg", type=float, default=None,
+                    help="FlowConfig.point_rectify_deg (default: FlowConfig's)")  # fmt: skip
     ap.add_argument("--json-out", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -68,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     img0, img1 = pair.img0, pair.img1
     h, w = img0.shape[:2]
     cfg = F.FlowConfig()
+    if args.rectify_deg is not None:
+        cfg = F.FlowConfig(point_rectify_deg=args.rectify_deg)
     build = jax.jit(lambda x: F.build_pyramid(x, cfg.point_levels))
     pyr0 = build(img0)
     rows = []
@@ -144,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()
     print(
         f"\npair {pair.name} {w}x{h}; prediction truth + U(-{args.offset}, {args.offset}) px, "
-        f"search sigma {args.sigma} px; {args.repeats} interleaved rounds; "
+        f"search sigma {args.sigma} px; point_rectify_deg {cfg.point_rectify_deg}; "
+        f"{args.repeats} interleaved rounds; "
         f"load average {load[0]:.1f} / {os.cpu_count()} cpus; jax {jax.__version__}, "
         f"OpenCV {cv2.__version__}\n"
     )
