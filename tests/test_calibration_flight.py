@@ -100,7 +100,8 @@ def test_rates_from_attitude_round_trip():
         # relative rotations between the attitude samples are reproduced to second order
         a = np.asarray(relative_rotation(fine, jnp.asarray(tm[5:-5]), jnp.asarray(tm[6:-4])))
         b = np.asarray(relative_rotation(rates, jnp.asarray(tm[5:-5]), jnp.asarray(tm[6:-4])))
-    assert np.max(np.abs(a - b)) < 5e-5
+    # trapezoid error of 30 ms samples of a 1.7 Hz, 0.25 rad/s rate: ~T^3 |d3w/dt3| / 12
+    assert np.max(np.abs(a - b)) < 1e-4
 
 
 def test_pair_fit_recovers_rotation_with_translation_and_outliers():
@@ -192,8 +193,12 @@ def test_degenerate_motion_flagged():
 
 def test_offset_outside_search_range():
     rot, tg, wg, _ = _synthetic(offset=0.5)
-    with pytest.raises(CalibrationError, match="edge of the search range"):
+    # inside the range only a spurious minimum (normalised residual ~0.98 vs 4e-4 at the truth)
+    with pytest.raises(CalibrationError, match="outside the search range"):
         calibrate_from_rotations(rot, tg, wg, "gyro", offset_range=(-0.3, 0.3))
+    # the true offset just beyond the end of the range: the optimum sits at the edge
+    with pytest.raises(CalibrationError, match="edge of the search range"):
+        calibrate_from_rotations(rot, tg, wg, "gyro", offset_range=(-0.49, 0.49))
 
 
 def test_no_rotation_is_an_error():

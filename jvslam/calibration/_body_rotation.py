@@ -12,7 +12,10 @@ smooth jnp function of ``t0, t1`` (the time offset is traced).
 
 When only the flight controller's attitude ``q_ned_from_body`` is logged (e.g. every 30 ms),
 it is turned into rate samples first: ``w = Log(q_i^-1 q_{i+1}) / T`` stamped at the interval
-midpoints (the mean rate over the interval), and then treated like a gyro (bias 0).
+midpoints (the mean rate over the interval), corrected to point values with the second
+difference of the means, and then treated like a gyro (bias 0). Piecewise-linear rates at
+30 ms limit the accuracy for fast motion (trapezoid error ~T^3 |d3w/dt3| / 12: 5e-5 rad per
+interval for 0.25 rad/s at 1.7 Hz), which is why attitude-only telemetry is less precise.
 """
 
 from __future__ import annotations
@@ -112,7 +115,15 @@ def rates_from_attitude(
     dt = np.diff(t)
     keep = dt > 0
     w = _qlog_np(rel[keep]) / dt[keep, None]
-    return 0.5 * (t[:-1] + t[1:])[keep], w
+    tm = 0.5 * (t[:-1] + t[1:])[keep]
+    # interval means -> point values at the midpoints: w(m_i) = mean_i - T^2 w''/24, with w''
+    # from the neighbouring means (exact for a quadratic rate on a uniform grid); without it a
+    # piecewise-linear interpolant of 30 ms means is ~1 % off for 1-2 Hz motion
+    if w.shape[0] >= 3:
+        corr = (w[:-2] - 2.0 * w[1:-1] + w[2:]) / 24.0
+        w = w.copy()
+        w[1:-1] -= corr
+    return tm, w
 
 
 def attitude_at(rates: BodyRates, t: Array) -> Array:

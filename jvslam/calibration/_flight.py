@@ -630,6 +630,13 @@ def calibrate_from_rotations(
             f"{src}: no {kind} overlap for any offset in [{lo:+.3f}, {hi:+.3f}] s"
         )
     kbest = int(np.argmin(scores))
+    if scores[kbest] > 0.5:
+        raise CalibrationError(
+            f"{src}: no time offset in [{lo:+.3f}, {hi:+.3f}] s explains the camera rotation "
+            f"(best normalised residual {scores[kbest]:.2f} at {offsets[kbest]:+.3f} s; < 0.01 "
+            "is typical): the offset is outside the search range (widen it), or the video and "
+            "the telemetry do not belong together"
+        )
     if kbest <= 1 or kbest >= n_c - 2:
         raise CalibrationError(
             f"{src}: the best time offset ({offsets[kbest]:+.3f} s) is at the edge of the "
@@ -693,7 +700,8 @@ def calibrate_from_rotations(
             steps_total += int(sol.stats["num_steps"])
             if sol.result != optx.RESULTS.successful:
                 msg = optx.RESULTS[sol.result]
-                if sol.result == optx.RESULTS.max_steps_reached:
+                if sol.result in (optx.RESULTS.max_steps_reached,
+                                  optx.RESULTS.nonlinear_max_steps_reached):  # fmt: skip
                     warn.append(f"refinement round {rnd}: {msg}")
                 else:
                     raise CalibrationError(f"{src}: refinement failed: {msg}")
