@@ -64,9 +64,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from jvslam.sim import SimConfig, frame_count
-    from jvslam.sim._flight import _write_flight  # also returns the Dataset (for the summary)
-    from jvslam.sim._parallel import choose_mode  # validates $JVSLAM_SIM_WORKERS up front
+    from jvslam.sim import (
+        SimConfig,
+        choose_mode,  # validates $JVSLAM_SIM_WORKERS up front
+        frame_count,
+        write_simulated_flight_dataset,  # also returns the Dataset
+    )
 
     if args.duration <= 0 or args.duration > 1800:
         # the 1 kHz truth and IMU arrays take ~0.4 GB per 1000 s of flight
@@ -96,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         )
     show = not (args.quiet or args.json)
     try:
-        _, ds = _write_flight(cfg, out, progress=show, workers=args.workers)
+        _, ds = write_simulated_flight_dataset(cfg, out, progress=show, workers=args.workers)
     except OSError as e:
         raise _common.CliError(f"cannot write {out}: {e}") from None
     dt = time.perf_counter() - t0

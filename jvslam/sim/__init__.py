@@ -13,6 +13,8 @@ from ._flight import frame_count as frame_count
 from ._flight import make_camera as make_camera
 from ._flight import simulate_flight as simulate_flight
 from ._flight import write_simulated_flight as write_simulated_flight
+from ._flight import write_simulated_flight_dataset as write_simulated_flight_dataset
+from ._parallel import choose_mode as choose_mode
 from ._scene import Scene as Scene
 from ._scene import camera_rays as camera_rays
 from ._scene import ground_truth_flow as ground_truth_flow

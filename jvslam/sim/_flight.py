@@ -543,3 +543,14 @@ def write_simulated_flight(
     "auto". Both give the same file; processes are ~1.4 x faster on 2 cores (docs/simulator.md).
     """
     return _write_flight(config, path, progress, workers)[0]
+
+
+def write_simulated_flight_dataset(
+    config: SimConfig | None = None,
+    path: str | Path = "flight.mcap",
+    progress: bool = False,
+    workers: str | None = None,
+) -> tuple[Path, Dataset]:
+    """:func:`write_simulated_flight`, also returning the :class:`jvslam.io.Dataset` written
+    (its frames render lazily: for summaries without reading the file back)."""
+    return _write_flight(config, path, progress, workers)
