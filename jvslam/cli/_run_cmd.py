@@ -107,7 +107,7 @@ def print_summary(s: dict, pr=print) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jvslam.pipeline._run import RunError, run_flight
+    from jvslam.pipeline import RunError, run_flight
 
     if args.write_config is not None:
         from jvslam.filters import SlamConfig
