@@ -24,7 +24,13 @@ import numpy as np
 
 Array = jax.Array
 
-__all__ = ["match_patches", "match_patches_host", "extract_patches", "half_resolution"]
+__all__ = [
+    "match_patches",
+    "match_patches_host",
+    "extract_patches",
+    "half_resolution",
+    "half_resolution_patches",
+]
 
 _COARSE_ABOVE_PX = 6
 
@@ -55,9 +61,29 @@ def extract_patches(img: Array, centers_xy: Array, size: int) -> Array:
 
 
 def _half_np(img: np.ndarray) -> np.ndarray:
+    """2x2 box means (``cv2.resize`` INTER_AREA: 0.4 ms, numpy's reshape-mean 80 ms, same
+    run)."""
     h, w = img.shape[0] // 2 * 2, img.shape[1] // 2 * 2
-    x = img[:h, :w].astype(np.float32).reshape(h // 2, 2, w // 2, 2, img.shape[2])
-    return np.clip(np.floor(x.mean(axis=(1, 3)) + 0.5), 0, 255).astype(np.uint8)
+    src = np.ascontiguousarray(img[:h, :w])
+    return cv2.resize(src, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+
+
+def half_resolution_patches(img: Array, centers_xy: Array, size: int) -> Array:
+    """(N, size, size, C) half-resolution patches around level-0 centres: the (2 size)^2
+    full-resolution window averaged 2x2 (the same pixels as :func:`half_resolution` for a
+    window on the even grid), without halving the whole frame."""
+    half = size // 2
+    h1, w1 = img.shape[0] // 2, img.shape[1] // 2
+    c1 = jnp.round((centers_xy - 0.5) / 2.0).astype(jnp.int32)  # level-1 pixel
+    x0 = 2 * jnp.clip(c1[:, 0] - half, 0, w1 - size)
+    y0 = 2 * jnp.clip(c1[:, 1] - half, 0, h1 - size)
+
+    def one(x, y):
+        return jax.lax.dynamic_slice(img, (y, x, jnp.int32(0)), (2 * size, 2 * size, img.shape[2]))
+
+    big = jax.vmap(one)(x0, y0)
+    x = big.astype(jnp.float32).reshape(big.shape[0], size, 2, size, 2, big.shape[-1])
+    return jnp.clip(jnp.floor(jnp.mean(x, axis=(2, 4)) + 0.5), 0, 255).astype(jnp.uint8)
 
 
 def _search(img, patch, center, rx, ry, Sinv, n_sigma2, scale, pred):
@@ -76,11 +102,10 @@ def _search(img, patch, center, rx, ry, Sinv, n_sigma2, scale, pred):
     ys = y0 + hh + np.arange(res.shape[0])
     xs = x0 + hw + np.arange(res.shape[1])
     # offsets in level-0 px from the prediction (level-1 pixel centres sit at 2 i + 0.5)
-    dx = (xs * scale + (0.5 if scale == 2 else 0.0)) - pred[0]
-    dy = (ys * scale + (0.5 if scale == 2 else 0.0)) - pred[1]
-    DX, DY = np.meshgrid(dx, dy)
+    dx = ((xs * scale + (0.5 if scale == 2 else 0.0)) - pred[0])[None, :]
+    dy = ((ys * scale + (0.5 if scale == 2 else 0.0)) - pred[1])[:, None]
     slack = 1.0 if scale == 2 else 0.0  # coarse quantisation
-    d2 = Sinv[0, 0] * DX * DX + 2 * Sinv[0, 1] * DX * DY + Sinv[1, 1] * DY * DY
+    d2 = Sinv[0, 0] * dx * dx + 2 * Sinv[0, 1] * dx * dy + Sinv[1, 1] * dy * dy
     lim = n_sigma2 + slack * (Sinv[0, 0] + Sinv[1, 1])
     res = np.where(d2 <= lim, res, -1.0)
     k = int(np.argmax(res))
@@ -123,7 +148,7 @@ def match_patches_host(
     searched = np.zeros(n, bool)
     if not np.any(active):
         return xy, score, searched
-    f1 = _half_np(frame)
+    f1 = None
     n2 = float(n_sigma) ** 2
     for k in np.flatnonzero(active):
         Sk = np.asarray(S[k], np.float64)
@@ -138,6 +163,8 @@ def match_patches_host(
         searched[k] = True
         p = pred[k]
         if max(ex, ey) > _COARSE_ABOVE_PX:
+            if f1 is None:
+                f1 = _half_np(frame)
             c1 = np.round((p - 0.5) / 2.0).astype(int)
             r = _search(
                 f1, patch1[k], c1, ex // 2 + 1, ey // 2 + 1, Sinv, n2, 2, p
@@ -180,10 +207,15 @@ def match_patches(
     dt = pred.dtype
 
     def cb(f, a, b, p, s, m):
-        xy, sc, se = match_patches_host(
-            np.asarray(f), np.asarray(a), np.asarray(b), np.asarray(p, np.float64),
-            np.asarray(s, np.float64), np.asarray(m), n_sigma, radius,
-        )
+        nt = cv2.getNumThreads()
+        cv2.setNumThreads(1)  # tiny images: OpenCV's thread pool only adds overhead
+        try:
+            xy, sc, se = match_patches_host(
+                np.asarray(f), np.asarray(a), np.asarray(b), np.asarray(p, np.float64),
+                np.asarray(s, np.float64), np.asarray(m), n_sigma, radius,
+            )
+        finally:
+            cv2.setNumThreads(nt)
         # float32 out: the callback thread may not see the caller's x64 setting
         return xy.astype(np.float32), sc.astype(np.float32), se
 

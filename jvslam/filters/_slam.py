@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -51,7 +51,7 @@ from jvslam.filters._ins import (
     ins_inputs,
     ins_process,
 )
-from jvslam.filters._matching import extract_patches, half_resolution, match_patches
+from jvslam.filters._matching import extract_patches, half_resolution_patches, match_patches
 from jvslam.filters._slam_config import CameraCalibration, SlamConfig
 from jvslam.filters._state import (
     INS_LAYOUT,
@@ -65,8 +65,9 @@ from jvslam.models._landmark import (
     landmark_to_cam_direction,
     linearity_index,
 )
-from jvslam.models._measurement import camera_pose_in_ned
+from jvslam.models._measurement import attitude_quat_innovation, camera_pose_in_ned
 from jvslam.models._motion import quat_tangent_jacobian
+from jvslam.models._rotation import quat_exp, quat_multiply
 
 Array = jax.Array
 
@@ -200,16 +201,48 @@ class SlamOutput(NamedTuple):
 
 
 def slam_layout(config: SlamConfig) -> StateLayout:
-    """The INS robot blocks plus ``config.map_capacity`` inverse-depth slots."""
-    return INS_LAYOUT.with_landmarks(config.map_capacity, LANDMARK_DIM)
+    """The INS robot blocks (plus the FC attitude error when ``fc_attitude_error_state``)
+    and ``config.map_capacity`` inverse-depth slots."""
+    blocks = INS_LAYOUT.blocks
+    if config.fc_attitude_error_state:
+        blocks = blocks + (("att_error", 3),)
+    return StateLayout(blocks, config.map_capacity, LANDMARK_DIM, INS_LAYOUT.quaternions)
+
+
+class AttitudeErrorUpdater(AttitudeUpdater):
+    """Flight-controller attitude with a slowly wandering error state ``b`` (body side, as the
+    FC's own EKF errs): ``q_fc = q(t - age) exp(b) exp(w)``, ``b`` first-order Gauss-Markov
+    (``fc_att_error_sigma_deg``, ``fc_att_error_tau_s``), ``w`` white
+    (``fc_att_white_sigma``)."""
+
+    columns: ClassVar[tuple[str, ...]] = ("q", "bg", "att_error")
+    white_sigma: float = 0.005
+
+    def noise_cov(self, noise, dtype):
+        return (self.white_sigma**2) * jnp.eye(3, dtype=dtype)
+
+    def residual(self, x, inp, layout):
+        mask = inp.mask
+        last = jnp.clip(jnp.sum(mask) - 1, 0, mask.shape[0] - 1)
+        w_last = jnp.where(jnp.any(mask), inp.gyro[last], jnp.zeros(3, x.dtype))
+        q_then = quat_multiply(
+            x[layout["q"]], quat_exp(-(w_last - x[layout["bg"]]) * inp.attitude_age)
+        )
+        q_fc_pred = quat_multiply(q_then, quat_exp(x[layout["att_error"]]))
+        return attitude_quat_innovation(inp.q_attitude, q_fc_pred)
 
 
 def _updaters(config: SlamConfig):
     u = []
+    att = (
+        AttitudeErrorUpdater(white_sigma=float(config.fc_att_white_sigma))
+        if config.fc_attitude_error_state
+        else AttitudeUpdater()
+    )
     for use, upd in (
         (config.use_gps, GpsPositionUpdater()),
         (config.use_gps_vel, GpsVelocityUpdater()),
-        (config.use_attitude, AttitudeUpdater()),
+        (config.use_attitude, att),
         (config.use_baro, BaroUpdater()),
     ):
         if use:
@@ -377,13 +410,12 @@ def initial_slam_state(
 
 
 def _thumb_shape(hw):
-    return (hw[0] // 8, hw[1] // 8)
+    return ((hw[0] + 7) // 8, (hw[1] + 7) // 8)
 
 
 def _thumb(frame: Array) -> Array:
-    h, w = frame.shape[0] // 8 * 8, frame.shape[1] // 8 * 8
-    f = frame[:h, :w].astype(jnp.float32) / 255.0
-    return f.reshape(h // 8, 8, w // 8, 8, 3).mean(axis=(1, 3))
+    """Every 8th pixel in x and y, in [0, 1] (black / flat and frozen-frame tests)."""
+    return frame[::8, ::8].astype(jnp.float32) / 255.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -468,6 +500,15 @@ def slam_step(
     F = jnp.where(prop_ok, F, jnp.eye(r_dim, dtype=F.dtype))
     Q = jnp.where(prop_ok, Q, 0.0)
     st_step = st_step | jnp.where(prop_ok, 0, int(Status.NONFINITE_INPUT))
+    if config.fc_attitude_error_state:
+        # Gauss-Markov FC attitude error: exact first-order discretisation over the step
+        ia = jnp.asarray(layout.indices("att_error"))
+        dt_tot = jnp.sum(jnp.where(ins.mask & ins.step_valid, ins.dt, 0.0))
+        phi_a = jnp.exp(-dt_tot / config.fc_att_error_tau_s)
+        var_a = jnp.square(jnp.radians(jnp.asarray(config.fc_att_error_sigma_deg, F.dtype)))
+        x_r = x_r.at[ia].set(phi_a * x_r[ia])
+        F = F.at[ia, ia].set(phi_a)
+        Q = Q.at[ia, ia].set(var_a * (1.0 - phi_a**2))
     belief = propagate_robot_block(belief, layout, x_r, F, Q)
     belief = normalise_quaternion_block(belief, layout)
 
@@ -871,9 +912,8 @@ def slam_step(
     euclid = euclid.at[nw_w].set(False, mode="drop")
     ids = ids.at[nw_w].set(new_ids, mode="drop")
     pm_index = pm_index.at[nw_w].set(-1, mode="drop")
-    frame1 = half_resolution(frame)
     patch0 = patch0.at[nw_w].set(extract_patches(frame, uv_new, ps), mode="drop")
-    patch1 = patch1.at[nw_w].set(extract_patches(frame1, (uv_new - 0.5) / 2.0, ps), mode="drop")
+    patch1 = patch1.at[nw_w].set(half_resolution_patches(frame, uv_new, ps), mode="drop")
     n_search = n_search.at[nw_w].set(0, mode="drop")
     n_match = n_match.at[nw_w].set(0, mode="drop")
     n_unseen = n_unseen.at[nw_w].set(0, mode="drop")
@@ -919,8 +959,8 @@ def slam_step(
     sensor_st = jnp.concatenate([full_st, v_status[None]]).astype(jnp.int32)
     nis = jnp.concatenate([full_nis, v_nis[None]])
     out = dict(
-        robot_mean=x[:r_dim],
-        robot_cov_diag=jnp.diagonal(P)[:r_dim],
+        robot_mean=x[: INS_LAYOUT.robot_dim],
+        robot_cov_diag=jnp.diagonal(P)[: INS_LAYOUT.robot_dim],
         pose_cov=_pose_cov(x, P),
         lm_xyz=jnp.where(
             new_state.slots.active[:, None],
@@ -1004,6 +1044,44 @@ def _level_attitude(steps) -> np.ndarray | None:
     return np.array([cr * cp, sr * cp, cr * sp, -sr * sp])
 
 
+def _initial_without_attitude(b0: Gaussian, steps, meas, config: SlamConfig) -> Gaussian:
+    """Initial attitude without an attitude sensor: roll and pitch from the accelerometer, yaw
+    from the first GPS velocity above 3 m/s (else 0). With GPS the yaw gets a 35 deg std; in
+    visual-inertial mode (no GPS) yaw and position are the gauge (0, with 0.01 rad / 0.01 m)."""
+    q = _level_attitude(steps)
+    if q is None:
+        return b0
+    yaw = 0.0
+    v = np.asarray(meas.gps_vel_ned)[np.asarray(meas.gps_vel_valid)]
+    fast = v[np.linalg.norm(v[:, :2], axis=1) > 3.0] if v.size else v
+    if len(fast):
+        yaw = float(np.arctan2(fast[0, 1], fast[0, 0]))
+    qy = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    w1, x1, y1, z1 = qy
+    w2, x2, y2, z2 = q
+    q = np.array([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])  # yaw first (ZYX: q = q_yaw q_roll_pitch)
+    has_gps = bool(np.any(np.asarray(meas.gps_valid)))
+    sd = np.array([0.05, 0.05, 0.6 if has_gps else 0.01])  # roll, pitch, yaw (rad)
+    J = np.asarray(quat_tangent_jacobian(jnp.asarray(q)))
+    P = np.array(b0.cov)
+    P[3:7, :] = 0.0
+    P[:, 3:7] = 0.0
+    # body-side perturbation: the yaw std is about the body z axis (level flight at start)
+    P[3:7, 3:7] = J @ np.diag(sd**2) @ J.T
+    x = np.array(b0.mean)
+    x[3:7] = q
+    if not has_gps:
+        P[0:3, :] = 0.0
+        P[:, 0:3] = 0.0
+        P[0:3, 0:3] = 1e-4 * np.eye(3)
+    return Gaussian(jnp.asarray(x), jnp.asarray(P))
+
+
 _CHUNK_CACHE: dict = {}
 
 
@@ -1066,14 +1144,18 @@ def run_slam(
         )
         b0 = initial_ins_belief(meas_used, noise)
         if not config.use_attitude or not np.any(meas_used.attitude_valid):
-            q = _level_attitude(steps)
-            if q is not None:
-                b0 = Gaussian(b0.mean.at[3:7].set(jnp.asarray(q)), b0.cov)
+            b0 = _initial_without_attitude(b0, steps, meas_used, config)
         geo = _Static(
             calib.camera(),
             jnp.asarray(calib.R_cam_from_body, jnp.float64),
             jnp.asarray(calib.p_cam_in_body, jnp.float64),
         )
+        if config.fc_attitude_error_state:
+            ra = INS_LAYOUT.robot_dim
+            var_a = np.radians(np.asarray(config.fc_att_error_sigma_deg, np.float64)) ** 2
+            x_e = jnp.concatenate([b0.mean, jnp.zeros(3)])
+            P_e = jnp.zeros((ra + 3, ra + 3)).at[:ra, :ra].set(b0.cov)
+            b0 = Gaussian(x_e, P_e.at[ra:, ra:].set(jnp.diag(jnp.asarray(var_a))))
         state = initial_slam_state(b0, config, (calib.height, calib.width))
         outs = []
         compile_s = 0.0

@@ -35,7 +35,10 @@ class SlamConfig:
         init_margin_px: new landmarks at least this far from the image border (px).
         min_separation_px: new landmarks at least this far from every predicted landmark (px).
     Measurement and search:
-        pixel_sigma: std of a matched pixel (px) in the EKF measurement noise.
+        pixel_sigma: std of a matched pixel (px) in the EKF measurement noise. The matcher's
+            error against the simulator's truth is 0.2-1 px median, 2-3 px at the 90th
+            percentile; 2 px gave the better position and attitude on the 30 s flight
+            (1 px: ATE 0.46 m, attitude worse than the INS; 2 px: 0.38 m, 2.08 deg).
         patch_size: side of the stored RGB patch (px, odd), matched by ZNCC.
         max_search: at most this many visible landmarks are searched per frame (the most
             uncertain first, MonoSLAM's information order); 0 switches the visual update off
@@ -80,6 +83,13 @@ class SlamConfig:
             this (0..1) are frozen (a repeated frame) and not used.
     Telemetry (each optional: all False = visual-inertial mode):
         use_gps, use_gps_vel, use_attitude, use_baro: fuse that sensor.
+        fc_attitude_error_state: model the flight controller's attitude error as a robot
+            state (3, body side) following a first-order Gauss-Markov process of std
+            ``fc_att_error_sigma_deg`` (roll, pitch, yaw; deg) and correlation time
+            ``fc_att_error_tau_s`` (s), plus white noise ``fc_att_white_sigma`` (rad), instead
+            of white noise ``ins_sigma_attitude`` (the INS's model). Off by default: on the
+            30 s flight it did not cure the attitude overconfidence (yaw std 0.26 deg for a
+            3.3 deg error, against 0.18 / 2.0 deg without it), see docs/slam.md.
         ins_*: noise levels of :class:`jvslam.filters.InsNoise` (same names and units).
     """
 
@@ -91,7 +101,7 @@ class SlamConfig:
     grid_rows: int = 6
     init_margin_px: float = 20.0
     min_separation_px: float = 20.0
-    pixel_sigma: float = 1.0
+    pixel_sigma: float = 2.0
     patch_size: int = 11
     max_search: int = 64
     max_update: int = 24
@@ -119,6 +129,10 @@ class SlamConfig:
     use_gps_vel: bool = True
     use_attitude: bool = True
     use_baro: bool = True
+    fc_attitude_error_state: bool = False
+    fc_att_error_sigma_deg: tuple[float, ...] = (0.8, 0.8, 1.8)
+    fc_att_error_tau_s: float = 20.0
+    fc_att_white_sigma: float = 0.005
     ins_sigma_accel: float = 2e-2
     ins_sigma_gyro: float = 2e-3
     ins_sigma_accel_bias: float = 1e-3
@@ -208,6 +222,9 @@ class SlamConfig:
         for k, v in data.items():
             default = fields[k].default
             try:
+                if isinstance(default, tuple):
+                    kw[k] = tuple(float(e) for e in v)
+                    continue
                 kw[k] = type(default)(v) if not isinstance(default, bool) else bool(v)
             except (TypeError, ValueError):
                 msg = f"{source}: {k} = {v!r} is not a {type(default).__name__}"

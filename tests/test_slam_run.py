@@ -1,0 +1,153 @@
+"""run_slam on a short simulated flight: the RT-SLAM UAV failures (NaN crash, full map stalls),
+faults (NaN gyro, black frames, GPS dropout, frozen camera) and the black-frame flight.
+
+One small configuration for every run here (one compilation); slow (rendering + compile)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jvslam._status import Status
+from jvslam.filters import (
+    CameraCalibration,
+    SlamConfig,
+    describe_slam_status,
+    prepare_ins_measurements,
+    run_ins,
+    run_slam,
+)
+from jvslam.io import build_replay_steps
+
+pytestmark = pytest.mark.slow
+
+CFG = SlamConfig(
+    map_capacity=12,
+    persistent_capacity=64,
+    max_search=12,
+    max_update=8,
+    max_new_per_step=4,
+    max_reactivate_per_step=2,
+)
+CHUNK = 48
+
+
+@pytest.fixture(scope="module")
+def flight():
+    from jvslam.sim import SimConfig, Simulation
+
+    sim = Simulation(SimConfig(duration_s=7.0, seed=4))
+    ds = sim.dataset()
+    calib = CameraCalibration.from_dataset_truth(ds)
+    steps = build_replay_steps(ds, t_offset_cam_to_imu=calib.t_offset_cam_to_imu)
+    meas = prepare_ins_measurements(steps, ds.reference_lla)
+    cam = ds.images["camera"]
+    frames = np.stack([cam[int(i)] for i in np.asarray(steps.frame_index)])
+    gt = ds.streams["gt_pose"]
+    t_ns = steps.info.t0_ns + np.round(np.asarray(steps.t) * 1e9).astype(np.int64)
+    p_gt = np.stack([np.interp(t_ns, gt.t_ns, gt["p_ned"][:, k]) for k in range(3)], -1)
+    return steps, meas, calib, frames, p_gt
+
+
+@pytest.fixture(scope="module")
+def clean(flight):
+    steps, meas, calib, frames, _ = flight
+    fi = np.asarray(steps.frame_index)
+    table = np.zeros(fi.max() + 1, int)
+    table[fi] = np.arange(len(fi))
+    return run_slam(steps, lambda idx: frames[table[idx]], meas, calib, CFG, chunk=CHUNK)
+
+
+def test_full_map_keeps_accepting_landmarks(clean):
+    """RT-SLAM's map filled after half a circle and stalled; here a full map evicts."""
+    out = clean
+    assert np.all(np.isfinite(out.robot_mean)) and np.all(np.isfinite(out.pose_cov))
+    assert np.all(out.n_active <= CFG.map_capacity)
+    full = (out.step_status & int(Status.MAP_FULL)) != 0
+    assert np.sum(full) >= 5, describe_slam_status(out)["step"]
+    # new landmarks keep arriving while the map is full
+    assert np.sum(out.n_new[full]) >= 5
+    assert np.sum(out.n_new[len(out.t) // 2 :]) > 0
+    assert np.sum(out.n_inliers) > 50
+    # ids are unique among the active slots at every step
+    for k in range(0, len(out.t), 10):
+        ids = out.lm_id[k][out.lm_active[k]]
+        assert len(np.unique(ids)) == len(ids)
+
+
+def test_faults_leave_state_finite_and_status_says_so(flight, clean):
+    steps, meas, calib, frames, p_gt = flight
+    n = len(steps)
+    fi = np.asarray(steps.frame_index)
+    # NaN gyro sample (RT-SLAM's NaN crash), black frames, GPS dropout, frozen camera
+    nan_steps = [20, 21]
+    gyro = np.array(steps.imu_gyro)
+    for k in nan_steps:
+        gyro[k, 0, 1] = np.nan
+    import equinox as eqx
+
+    bad_steps = eqx.tree_at(lambda s: s.imu_gyro, steps, gyro)
+    black = [40, 41, 42]
+    frozen = list(range(90, 96))
+    drop = slice(50, 85)
+    gps_valid = np.array(meas.gps_valid)
+    gps_valid[drop] = False
+    vel_valid = np.array(meas.gps_vel_valid)
+    vel_valid[drop] = False
+    bad_meas = meas._replace(gps_valid=gps_valid, gps_vel_valid=vel_valid)
+    pos = {int(f): k for k, f in enumerate(fi)}
+
+    def load(idx):
+        out = []
+        for i in idx:
+            k = pos[int(i)]
+            if k in black:
+                out.append(np.zeros_like(frames[k]))
+            elif k in frozen:
+                out.append(frames[frozen[0] - 1])
+            else:
+                out.append(frames[k])
+        return np.stack(out)
+
+    out = run_slam(bad_steps, load, bad_meas, calib, CFG, chunk=CHUNK)
+    assert np.all(np.isfinite(out.robot_mean)) and np.all(np.isfinite(out.robot_cov_diag))
+    assert np.all(np.isfinite(out.pose_cov)) and np.all(np.isfinite(out.lm_xyz))
+    st = out.step_status
+    for k in nan_steps:
+        assert st[k] & int(Status.NONFINITE_INPUT), (k, st[k])
+    for k in black:
+        assert st[k] & int(Status.IMAGE_UNUSABLE), (k, st[k])
+        assert out.n_inliers[k] == 0
+    for k in frozen:
+        assert st[k] & int(Status.FROZEN_IMAGE), (k, st[k])
+        assert out.n_inliers[k] == 0
+    assert np.all(out.sensor_status[drop, 0] == 0) and np.all(out.nis[drop, 0] == 0)
+    # through the dropout the position keeps following the flight (IMU + camera): its error
+    # stays at the level of the GPS's own slow error (the absolute error includes it). The
+    # covariance is overconfident there (known issue, docs/slam.md): not asserted.
+    err = out.robot_mean[drop, 0:3] - p_gt[drop]
+    err_clean = clean.robot_mean[drop, 0:3] - p_gt[drop]
+    assert np.max(np.linalg.norm(err, axis=1)) < 10.0
+    assert np.max(np.linalg.norm(err - err_clean, axis=1)) < 5.0
+    # nothing else flagged the clean steps as non-finite
+    others = np.setdiff1d(np.arange(n), nan_steps)
+    assert not np.any(st[others] & int(Status.NONFINITE_STATE))
+
+
+def test_black_flight_follows_telemetry_and_stays_consistent(flight):
+    steps, meas, calib, frames, p_gt = flight
+    out = run_slam(
+        steps, lambda idx: np.zeros((len(idx),) + frames.shape[1:], np.uint8), meas, calib, CFG,
+        chunk=CHUNK,
+    )
+    assert np.all((out.step_status[1:] & int(Status.IMAGE_UNUSABLE)) != 0)
+    assert np.all(out.n_active == 0)
+    ins = run_ins(steps, meas)
+    s = slice(len(steps) // 3, None)
+    e_slam = np.sqrt(np.mean(np.sum((out.robot_mean[s, 0:3] - p_gt[s]) ** 2, 1)))
+    e_ins = np.sqrt(np.mean(np.sum((ins.mean[s, 0:3] - p_gt[s]) ** 2, 1)))
+    # the same sensors as the INS (one stacked update instead of four sequential ones)
+    assert e_slam < 1.2 * e_ins + 0.2, (e_slam, e_ins)
+    err = out.robot_mean[s, 0:3] - p_gt[s]
+    sd = np.sqrt(out.robot_cov_diag[s, 0:3])
+    assert np.mean(np.abs(err) < 3 * sd) > 0.9
