@@ -511,6 +511,11 @@ def _print_slam(s: dict, pr) -> None:
             f"error {c['t_offset_error_ms']:+.2f} ms), mount rotation error "
             f"{c['rotation_error_deg']:.3f} deg"
         )
+    elif "error" in c:
+        pr(
+            f"  calibration from the flight failed ({c['error']}); the EKF-SLAM used the "
+            "simulator's recorded calibration"
+        )
     else:
         pr("  calibration: the simulator's recorded truth (--calibration truth)")
     tm, mp = s.get("timings", {}), s.get("map", {})
