@@ -124,9 +124,14 @@ def recovery(a) -> None:
     t_grad = time.perf_counter() - t0
     print(f"gradient tuning: {len(res.history)} iterations in {t_grad:.0f} s "
           f"(first, compiling: {res.compile_s:.0f} s), stopped: {res.stopped}", flush=True)
-    rs = random_search(train, pset, model=model, loss=loss, time_budget_s=t_grad, seed=0,
-                       objective=obj)
-    print(f"random search: {len(rs.history)} evaluations in {rs.wall_s:.0f} s", flush=True)
+    # same wall clock as the gradient iterations, compilation excluded on both sides (the
+    # gradient's compiled code may come from the persistent cache, the forward's not)
+    budget = t_grad - res.compile_s
+    rs = random_search(train, pset, model=model, loss=loss, time_budget_s=budget, seed=0,
+                       objective=obj, count_compile=False)
+    print(f"random search: {len(rs.history)} evaluations in {rs.wall_s - rs.compile_s:.0f} s "
+          f"after its compilation ({rs.compile_s:.0f} s); gradient iterations "
+          f"{budget:.0f} s", flush=True)
 
     def score(values, fl):
         return evaluate(fl, pset, values, model=model, loss=loss, objective=obj)

@@ -179,8 +179,12 @@ def test_ins_gradient_matches_finite_differences_and_tunes(ins_flight, tmp_path)
         _, _, g, ok = vg(u, batch)
         assert bool(ok)
         g = np.asarray(g)
-        eps = 1e-5
         for i, p in enumerate(ps.free):
+            # the objective is piecewise smooth in the time offset: IMU slot dts are
+            # clip(min(end, t_k) - max(start, t_k - dt_frame)), with a kink wherever a frame time
+            # crosses a hold-segment boundary (5 ms apart at 200 Hz; ~2 of them lie within
+            # 1e-5 s of some frame time in 200 steps): a smaller step for the offset
+            eps = 1e-7 if p.name == "t_offset_cam_to_imu" else 1e-5
             e = jnp.zeros_like(u).at[i].set(eps)
             fd = (float(val(u + e, batch)[0]) - float(val(u - e, batch)[0])) / (2 * eps)
             # a parameter the loss hardly sees has a tiny gradient whose relative FD error is

@@ -283,11 +283,13 @@ def random_search(
     devices: Any = None,
     max_evaluations: int = 100_000,
     objective: tuple | None = None,
+    count_compile: bool = True,
 ) -> TuneResult:
     """The baseline: uniform samples of ``u`` in a box of half-width ``radius`` around the
     initial vector (log-uniform within a factor 30 by default), clipped to the bounds; the best
     by validation (else training) objective within ``time_budget_s`` (compilation included,
-    like :func:`tune`)."""
+    like :func:`tune`, unless ``count_compile`` is False: then the clock starts after the first
+    evaluation)."""
     model = InsModel() if model is None else model
     loss = Loss.named(loss) if isinstance(loss, str) else loss
     rng = np.random.default_rng(seed)
@@ -308,12 +310,13 @@ def random_search(
             if it == 0:
                 compile_s = time.perf_counter() - t_start
                 first, first_val = _floats(m), vm
+                t_clock = t_start if count_compile else time.perf_counter()
             score = vv if vv is not None else v
             history.append({"iteration": it, "loss": v, "validation_loss": vv,
                             "wall_s": time.perf_counter() - t_start})
             if score < best[0]:
                 best = (score, it, u)
-            if time.perf_counter() - t_start > time_budget_s:
+            if time.perf_counter() - t_clock > time_budget_s:
                 break
         _, tm = ev.value(jnp.asarray(best[2]), ev.batch)
         _, vm = ev.val(best[2])
