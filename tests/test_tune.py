@@ -75,6 +75,8 @@ def test_param_set_round_trip_bounds_and_prior():
     assert ps.size == 2 and ps.frozen >= {"sigma_gyro", "t_offset_cam_to_imu"}
     u = ps.to_unconstrained()
     np.testing.assert_allclose(u, np.log([0.25, 0.5]))
+    assert ins_param_set(tune=["t_offset_cam_to_imu"], calibration={
+        "t_offset_cam_to_imu": 0.2}).to_unconstrained()[0] == pytest.approx(200.0)  # ms units
     vals = ps.natural(u)
     assert vals["sigma_gps_h"] == pytest.approx(0.25) and vals["t_offset_cam_to_imu"] == 0.2
     with jax.enable_x64(True):
@@ -183,8 +185,9 @@ def test_ins_gradient_matches_finite_differences_and_tunes(ins_flight, tmp_path)
             # the objective is piecewise smooth in the time offset: IMU slot dts are
             # clip(min(end, t_k) - max(start, t_k - dt_frame)), with a kink wherever a frame time
             # crosses a hold-segment boundary (5 ms apart at 200 Hz; ~2 of them lie within
-            # 1e-5 s of some frame time in 200 steps): a smaller step for the offset
-            eps = 1e-7 if p.name == "t_offset_cam_to_imu" else 1e-5
+            # 1e-5 s of some frame time in 200 steps, which broke a 1e-5 s step): the offset's
+            # u is in ms, so eps = 1e-5 is 10 ns (passed at 1e-7 s before the ms scale)
+            eps = 1e-5
             e = jnp.zeros_like(u).at[i].set(eps)
             fd = (float(val(u + e, batch)[0]) - float(val(u - e, batch)[0])) / (2 * eps)
             # a parameter the loss hardly sees has a tiny gradient whose relative FD error is

@@ -5,7 +5,7 @@ deviation in its unit, a correlation time in s, an offset in s, a rotation matri
 unconstrained coordinate ``u`` the optimiser moves freely (dynamax ``ParameterProperties``):
 
 - ``"log"``: ``value = exp(u)`` for positive scales (noise stds, correlation times, focal);
-- ``"identity"``: ``value = u`` (the camera time offset, s);
+- ``"identity"``: ``value = scale * u`` (the camera time offset, s; scale 1 ms);
 - ``"so3"``: ``value = R0 @ exp(u^)``, ``u`` (3,) a tangent vector at the initial rotation
   ``R0`` (right perturbation; 0 at the start, far from the pi singularity of the chart).
 
@@ -53,6 +53,8 @@ class Param:
         unit: unit of the natural value (for docs and reports).
         lower, upper: bounds on the natural value (``"so3"``: on the tangent norm, rad).
         doc: one sentence.
+        scale: ``identity`` only: ``value = scale * u``, so that one optimiser unit is a
+            sensible move (1 ms for the time offset, not 1 s).
     """
 
     name: str
@@ -61,6 +63,7 @@ class Param:
     lower: float
     upper: float
     doc: str = ""
+    scale: float = 1.0
 
     @property
     def size(self) -> int:
@@ -91,7 +94,7 @@ INS_PARAMS: tuple[Param, ...] = (
 #: Calibration values (used by filters that see the camera; the INS uses the time offset only
 #: through the IMU integration intervals and the aiding samples' ages).
 CALIBRATION_PARAMS: tuple[Param, ...] = (
-    Param("t_offset_cam_to_imu", "identity", "s", -2.0, 2.0, "t_imu = t_cam + offset"),
+    Param("t_offset_cam_to_imu", "identity", "s", -2.0, 2.0, "t_imu = t_cam + offset", 1e-3),
     Param("R_cam_from_body", "so3", "rad", 0.0, 0.5, "camera mount rotation (tangent at R0)"),
     Param("focal_scale", "log", "1", 0.5, 2.0, "factor on fx and fy"),
 )
@@ -176,7 +179,7 @@ class ParamSet:
         if p.transform == "log":
             return np.array([math.log(float(value))])
         if p.transform == "identity":
-            return np.array([float(value)])
+            return np.array([float(value) / p.scale])
         R0 = np.asarray(self.initial[p.name], np.float64)
         from scipy.spatial.transform import Rotation
 
@@ -196,8 +199,8 @@ class ParamSet:
                 lo.append([math.log(p.lower)])
                 hi.append([math.log(p.upper)])
             elif p.transform == "identity":
-                lo.append([p.lower])
-                hi.append([p.upper])
+                lo.append([p.lower / p.scale])
+                hi.append([p.upper / p.scale])
             else:
                 lo.append([-p.upper] * 3)
                 hi.append([p.upper] * 3)
@@ -226,7 +229,7 @@ class ParamSet:
             if p.transform == "log":
                 out[p.name] = jnp.exp(ui[0])
             elif p.transform == "identity":
-                out[p.name] = ui[0]
+                out[p.name] = ui[0] * p.scale
             else:
                 R0 = jnp.asarray(self.initial[p.name], dtype)
                 out[p.name] = R0 @ _so3_exp(ui)
