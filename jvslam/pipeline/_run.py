@@ -298,6 +298,7 @@ def run_flight(
             bar.n = done
             bar.refresh()
 
+    _LOAD = _dev_load()
     t = time.perf_counter()
     out = (
         _LOAD["out"]
@@ -340,10 +341,10 @@ def run_flight(
         a = fc_attitude_track(ds)
         if a is not None:
             tracks["flight_controller"] = {"t_ns": a.t_ns, "p": None, "q": a.q}
-    if _DUMP is not None:
+    if os.environ.get("JVSLAM_RUN_DUMP"):
         import pickle
 
-        with open(_DUMP, "wb") as fh:
+        with open(os.environ["JVSLAM_RUN_DUMP"], "wb") as fh:
             pickle.dump({"out": out, "ins": ins}, fh)
     t = time.perf_counter()
     scores = score_run(ds, t_ns[valid], tracks, settle_s=settle_s)
@@ -420,13 +421,15 @@ def _slam_timings(out) -> dict[str, float]:
 
 # Development hooks (environment): JVSLAM_RUN_DUMP=FILE pickles the filter outputs of a run,
 # JVSLAM_RUN_LOAD=FILE reuses them (scores, files and plots re-made without re-running).
-_DUMP = os.environ.get("JVSLAM_RUN_DUMP")
-_LOAD: dict = {}
-if os.environ.get("JVSLAM_RUN_LOAD"):
+def _dev_load() -> dict:
+    path = os.environ.get("JVSLAM_RUN_LOAD")
+    if not path:
+        return {}
     import pickle
 
-    with open(os.environ["JVSLAM_RUN_LOAD"], "rb") as _fh:
-        _LOAD = pickle.load(_fh)
+    with open(path, "rb") as fh:
+        return pickle.load(fh)
+
 
 _COUNT_FIELDS = ("n_new", "n_deleted", "n_reobserved")
 
@@ -487,10 +490,7 @@ def _consistency(ds, t_ns, valid, out, settle_s: float) -> dict:
         q_est = jnp.asarray(x[:, 3:7])
         q_t = jnp.asarray(q_gt)
         conj = q_t * jnp.array([1.0, -1.0, -1.0, -1.0])
-        if getattr(out, "attitude_error_frame", "body") == "world":
-            dq = jax.vmap(quat_multiply)(q_est, jax.vmap(lambda a: a)(conj))  # q_est q_gt^-1
-        else:
-            dq = jax.vmap(quat_multiply)(conj, q_est)  # q_gt^-1 q_est (body frame)
+        dq = jax.vmap(quat_multiply)(conj, q_est)  # q_gt^-1 q_est: body-side, as pose_cov
         e_a = np.asarray(jax.vmap(quat_log)(dq))
     e = np.concatenate([e_p, e_a], axis=1)
     res = {}
