@@ -13,12 +13,14 @@ without the remat chunks.
 
     nice -n 10 python experiments/bench_tune.py --part recovery
     nice -n 10 python experiments/bench_tune.py --part cost
+    nice -n 10 python experiments/bench_tune.py --part cost --devices 2   # sharded path
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 
 import numpy as np
@@ -165,56 +167,86 @@ def recovery(a) -> None:
 
 
 def _memory(compiled) -> float:
+    """Compiled peak (XLA buffer assignment): temporaries + arguments + outputs, MiB."""
     ma = compiled.memory_analysis()
     if ma is None:
         return float("nan")
     return (ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes) / 2**20
 
 
+def _truncate(fl, S: int):
+    """The flight's first S steps (every leaf with the step axis first)."""
+    import jax
+
+    n = len(fl.t_cam)
+    return jax.tree.map(lambda x: np.asarray(x)[:S] if np.ndim(x) and np.shape(x)[0] == n else x, fl)
+
+
 def cost(a) -> None:
+    """One gradient vs one forward replay (the same objective, value only) for batches of
+    1 / 4 / 16 copies of a short flight, on every device JAX sees (``--devices 2`` forces two
+    host devices, the batch sharded over them)."""
+    import resource
+
     import jax
     import jax.numpy as jnp
 
     from jvslam.tune import InsModel, Loss, ins_param_set, make_objective, put_batch, stack_flights
 
-    print(f"simulating one {a.duration:g} s flight for the cost part")
+    print(f"simulating one {a.duration:g} s flight for the cost part", flush=True)
     (fl,) = flights([a.train[0]], a.duration, a.settle)
-    pset = ins_param_set()
+    S = min(a.cost_steps, len(fl.t_cam))
+    sub = _truncate(fl, S)
+    span = float(sub.t_cam[-1] - sub.t_cam[0])
+    n_imu = int(np.sum(sub.inputs.mask))
+    pset = ins_param_set(tune=list(InsModel.param_names[:13]))
     loss = Loss(nll=1.0, position=1.0)
+    devs = jax.devices()
     with jax.enable_x64(True):
         u = jnp.asarray(pset.to_unconstrained())
+        model = InsModel(chunk=a.chunk)
+        val, vg = make_objective(model, pset, loss)
 
         def timed(fn, batch, reps):
-            c = jax.jit(fn).lower(u, batch).compile()
-            jax.block_until_ready(c(u, batch))
             t = time.perf_counter()
+            c = jax.jit(fn).lower(u, batch).compile()
+            t_compile = time.perf_counter() - t
+            jax.block_until_ready(c(u, batch))  # warm-up
+            ts = []
             for _ in range(reps):
+                t = time.perf_counter()
                 jax.block_until_ready(c(u, batch))
-            return (time.perf_counter() - t) / reps, _memory(c)
+                ts.append(time.perf_counter() - t)
+            return float(np.median(ts)), _memory(c), t_compile
 
+        print(f"\none gradient (value_and_grad of NLL + position, {pset.size} noise levels) vs one "
+              f"forward replay (the same objective's value), float64, {len(devs)} "
+              f"{devs[0].platform} device(s); each flight {S} steps = {span:.1f} s "
+              f"(seed {a.train[0]}, {n_imu} IMU samples), remat chunk {a.chunk}, median of "
+              f"{a.reps} after a warm-up; memory: compiled peak (XLA temporaries + arguments + "
+              f"outputs); machine load {os.getloadavg()[0]:.1f}")
+        print("| devices | flights | forward s | gradient s | gradient / forward | "
+              "forward MiB | gradient MiB | memory ratio | compile fwd / grad s |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for nb in a.batches:
+            batch = put_batch(stack_flights([sub] * nb, a.chunk, len(devs)))
+            tf, mf, cf = timed(lambda u, b: val(u, b)[0], batch, a.reps)
+            tg, mg, cg = timed(lambda u, b: vg(u, b)[2], batch, a.reps)
+            print(f"| {len(devs)} | {nb} | {tf:.3f} | {tg:.3f} | {tg / tf:.2f} | {mf:.1f} | "
+                  f"{mg:.1f} | {mg / mf:.2f} | {cf:.0f} / {cg:.0f} |", flush=True)
+        print(f"process max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB "
+              "(compilation included)")
+        if not a.long:
+            return
+        # a 10-minute flight: the flight tiled to 10800 steps (200 Hz IMU, 18 fps)
         from jvslam.tune import pad_flight
 
         n = len(fl.t_cam)
-
-        def rows(x, f):
-            return f(np.asarray(x)) if np.ndim(x) and np.shape(x)[0] == n else x
-
-        S = min(a.cost_steps, n)
-        sub = jax.tree.map(lambda x: rows(x, lambda y: y[:S]), fl)
-        print(f"\none gradient vs one forward replay, {S}-step flights, remat chunk {a.chunk}")
-        print("| flights | forward s | gradient s | gradient / forward | forward MiB | gradient MiB |")
-        print("|---|---|---|---|---|---|")
-        model = InsModel(chunk=a.chunk)
-        val, vg = make_objective(model, pset, loss)
-        for nb in a.batches:
-            batch = put_batch(stack_flights([sub] * nb, a.chunk))
-            tf, mf = timed(lambda u, b: val(u, b)[0], batch, 2)
-            tg, mg = timed(lambda u, b: vg(u, b)[2], batch, 2)
-            print(f"| {nb} | {tf:.2f} | {tg:.2f} | {tg / tf:.1f} | {mf:.0f} | {mg:.0f} |", flush=True)
-        # a 10-minute flight: the flight tiled to 10800 steps (200 Hz IMU, 18 fps)
         n10 = a.long_steps
         reps = -(-n10 // n)
-        long = jax.tree.map(lambda x: rows(x, lambda y: np.concatenate([y] * reps)[:n10]), fl)
+        long = jax.tree.map(
+            lambda x: np.concatenate([np.asarray(x)] * reps)[:n10]
+            if np.ndim(x) and np.shape(x)[0] == n else x, fl)
         batch = put_batch(stack_flights([pad_flight(long, n10)], a.chunk))
         print(f"\n{n10}-step flight (10 min at 18 fps): compiled peak memory of the gradient")
         print("| remat | gradient MiB | forward MiB |")
@@ -226,14 +258,6 @@ def cost(a) -> None:
             cf = jax.jit(lambda u, b, val=val: val(u, b)[0]).lower(u, batch).compile()
             label = f"chunks of {chunk}" if chunk else "none (whole flight one block)"
             print(f"| {label} | {_memory(cg):.0f} | {_memory(cf):.0f} |", flush=True)
-            if chunk and a.run_long:
-                import resource
-
-                t = time.perf_counter()
-                jax.block_until_ready(cg(u, batch))
-                print(f"  ran the {n10}-step gradient in {time.perf_counter() - t:.0f} s; process "
-                      f"max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB",
-                      flush=True)
 
 
 def main() -> None:
@@ -250,9 +274,16 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=128)
     ap.add_argument("--cost-steps", type=int, default=256)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 16])
+    ap.add_argument("--reps", type=int, default=3, help="timed calls per row (median)")
+    ap.add_argument("--devices", type=int, default=0,
+                    help="force this many host (CPU) devices (XLA_FLAGS) and shard the batch")
+    ap.add_argument("--long", action="store_true",
+                    help="cost: also compile the 10-minute flight's gradient with / without remat")
     ap.add_argument("--long-steps", type=int, default=10800)
-    ap.add_argument("--run-long", action="store_true", help="also run the 10-minute gradient")
     a = ap.parse_args()
+    if a.devices:  # before JAX initialises its backend
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_force_host_platform_device_count={a.devices}")
 
     from jvslam import enable_compilation_cache
 

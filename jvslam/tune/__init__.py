@@ -7,6 +7,10 @@ and calibration values; :class:`Loss` picks innovation NLL / position / attitude
 on held-out flights; :func:`random_search` is the baseline.
 """
 
+from ._camera import InsCameraFlight as InsCameraFlight
+from ._camera import InsCameraModel as InsCameraModel
+from ._camera import camera_pairs_for_steps as camera_pairs_for_steps
+from ._camera import stack_camera_flights as stack_camera_flights
 from ._data import pad_flight as pad_flight
 from ._data import prepare_ins_flight as prepare_ins_flight
 from ._data import stack_flights as stack_flights

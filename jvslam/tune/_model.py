@@ -197,6 +197,11 @@ class InsModel(eqx.Module):
     )
 
     def __call__(self, values: dict[str, Array], flight: InsFlight) -> StepOutputs:
+        return self.replay(values, flight)
+
+    def replay(self, values: dict[str, Array], flight: InsFlight, with_prior: bool = False):
+        """The scan; ``with_prior`` also returns the predicted (pre-update) attitude (S, 4)
+        at each step: ``(StepOutputs, q_prior)``."""
         dtype = flight.x0.dtype
         logs = {k: jnp.log(v) for k, v in values.items() if k in self.param_names[:13]}
         noise = noise_from_values(logs, self.gate_scale)
@@ -210,12 +215,15 @@ class InsModel(eqx.Module):
         def step(belief, inp):
             x_new, F, Q = ins_process(noise, belief.mean[: layout.robot_dim], inp, layout)
             belief = propagate_robot_block(belief, layout, x_new, F, Q)
+            extra = (belief.mean[3:7],) if with_prior else ()  # the predicted attitude
             belief, _, _, ll = apply_robot_updates(noise, belief, layout, INS_UPDATERS, inp)
             ll = jnp.where(inp.step_valid & jnp.isfinite(ll), ll, 0.0)
-            return belief, (ll, belief.mean[0:3], belief.cov[0:3, 0:3], belief.mean[3:7])
+            out = (ll, belief.mean[0:3], belief.cov[0:3, 0:3], belief.mean[3:7])
+            return belief, out + extra
 
-        _, (ll, p, P, q) = scan_checkpointed(step, belief0, inputs, self.chunk)
-        return StepOutputs(ll, p, P, q, inputs.step_valid)
+        _, ys = scan_checkpointed(step, belief0, inputs, self.chunk)
+        out = StepOutputs(*ys[:4], inputs.step_valid)
+        return (out, ys[4]) if with_prior else out
 
     def ground_truth(self, values: dict[str, Array], flight: InsFlight):
         """(p_gt (S, 3), q_gt (S, 4), valid (S,)) at the (possibly moved) frame times: the
