@@ -19,6 +19,7 @@ from jvslam.calibration._flight import (
     CameraRotations,
     calibrate_from_rotations,
     make_residual_fn,
+    parameter_std,
 )
 from jvslam.models import so3_exp
 
@@ -180,6 +181,39 @@ class _no_warn:
 
     def __exit__(self, *a):
         return self.cm.__exit__(*a)
+
+
+def test_degenerate_pair_covariances_are_left_out():
+    # regression (demo flight, seed 7): textureless pairs (0-3 usable windows) carry NaN or
+    # indefinite covariances; whitening every pair raised LinAlgError ("not positive definite")
+    rot, tg, wg, R_cb = _synthetic()
+    indefinite = np.diag([-4.7e7, -2.7e-10, 1.0e7])  # as measured on the demo flight
+    rot.phi[:10], rot.cov[:10], rot.low_texture[:10] = np.nan, np.nan, True
+    rot.cov[10:20], rot.low_texture[10:20] = indefinite, True
+    rot.cov[20:25] = indefinite  # not flagged low-texture: the SPD check drops them
+    with _no_warn():
+        res = calibrate_from_rotations(rot, tg, wg, "gyro")
+    assert any("singular rotation covariance" in w and w.startswith("5 of") for w in res.warnings)
+    assert abs(res.t_offset_cam_to_imu - 0.1234) < 2e-4
+    assert rotation_error_deg(res.R_cam_from_body, R_cb) < 0.05
+    assert np.isfinite(res.t_offset_std) and np.all(np.isfinite(res.rotation_std))
+    assert res.n_used <= rot.phi.shape[0] - 25
+
+
+def test_parameter_std_pseudo_inverse_and_null_directions():
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(60, 4)) * np.array([1e3, 1.0, 1e-2, 10.0])  # mixed units
+    np.testing.assert_allclose(parameter_std(J, 2.0),
+                               np.sqrt(2.0 * np.diag(np.linalg.inv(J.T @ J))), rtol=1e-8)  # fmt: skip
+    # parameters 1 and 2 enter only as p1 + 3 p2: both undetermined (inf), 0 and 3 keep the
+    # std of the reduced problem (estimable: the same for any generalised inverse)
+    J2 = J.copy()
+    J2[:, 2] = 3.0 * J2[:, 1]
+    std = parameter_std(J2)
+    assert np.isinf(std[1]) and np.isinf(std[2])
+    red = np.sqrt(np.diag(np.linalg.inv(J[:, [0, 1, 3]].T @ J[:, [0, 1, 3]])))
+    np.testing.assert_allclose(std[[0, 3]], red[[0, 2]], rtol=1e-6)
+    assert np.all(np.isinf(parameter_std(np.zeros((5, 2)))))
 
 
 def test_degenerate_motion_flagged():

@@ -63,7 +63,8 @@ def fit_rotation_from_rays(
         iters: Gauss-Newton / IRLS iterations (8 converge to ~1e-9 rad here).
         sigma_floor: lower bound on the robust residual scale (rad).
 
-    Returns a dict: ``phi`` (3,) = Log(R_c0_from_c1) rad; ``cov`` (3, 3) rad^2; ``t`` (3,) unit
+    Returns a dict: ``phi`` (3,) = Log(R_c0_from_c1) rad; ``cov`` (3, 3) rad^2 (NaN when
+    fewer than 6 rays carry weight: the fit is then undetermined); ``t`` (3,) unit
     translation direction (frame 1, sign arbitrary); ``sigma`` robust residual scale (rad);
     ``n_inliers`` (points with Cauchy weight > 0.5); ``residuals`` (N,).
     """
@@ -148,6 +149,10 @@ def fit_rotation_from_rays(
     # d(-omega) covariance == omega covariance (linear, sign only); exact for small angles
     cov = cov6[:3, :3]
     cov = 0.5 * (cov + cov.T)
+    # fewer weighted rays than unknowns + 1 (the scale): H is singular and its inverse
+    # arbitrary (indefinite or huge); say so with NaN rather than a number
+    determined = (jnp.sum(W > 0) >= 6) & jnp.all(jnp.isfinite(cov))
+    cov = jnp.where(determined, cov, jnp.nan)
     return {
         "phi": phi,
         "cov": cov,

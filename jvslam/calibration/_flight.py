@@ -380,12 +380,76 @@ def coarse_search(rates, t0, t1, phi, wpair, offsets):  # noqa: ANN001, ANN201
                                            jnp.asarray(offsets))]  # fmt: skip
 
 
-def _whitening(cov: np.ndarray, dt: np.ndarray, sigma_body: float, sigma_model: float):
-    """(P, 3, 3) L with L^T L = (cov + (sigma_body^2 dt + sigma_model^2) I)^-1."""
-    S = cov + (sigma_body**2 * dt + sigma_model**2)[:, None, None] * np.eye(3)
-    Sinv = np.linalg.inv(S)
-    C = np.linalg.cholesky(0.5 * (Sinv + np.swapaxes(Sinv, 1, 2)))
-    return np.swapaxes(C, 1, 2)  # upper: C C^T = Sinv -> L = C^T, L^T L = Sinv
+def _spd(cov: np.ndarray) -> np.ndarray:
+    """(P,) bool: each 3x3 covariance is finite, symmetric to rounding and positive definite.
+
+    A pair fit with fewer usable windows than unknowns (5) has a singular information matrix,
+    and its "covariance" (an inverse of that matrix) is arbitrary: indefinite, huge or NaN."""
+    P = cov.shape[0]
+    ok = np.all(np.isfinite(cov.reshape(P, -1)), axis=1)
+    c = np.where(ok[:, None, None], cov, np.eye(3))
+    sym = 0.5 * (c + np.swapaxes(c, 1, 2))
+    ok &= np.all(np.abs(c - sym) <= 1e-6 * np.abs(sym).max(axis=(1, 2), keepdims=True) + 1e-300,
+                 axis=(1, 2))  # fmt: skip
+    ev = np.linalg.eigvalsh(sym)
+    return ok & (ev[:, 0] > 1e-12 * np.maximum(ev[:, 2], 1e-300)) & (ev[:, 0] > 0)
+
+
+def _whitening(
+    cov: np.ndarray, dt: np.ndarray, sigma_body: float, sigma_model: float, use: np.ndarray
+) -> np.ndarray:
+    """(P, 3, 3) L with L^T L = (cov + (sigma_body^2 dt + sigma_model^2) I)^-1 for the pairs in
+    ``use`` (whose covariances must pass :func:`_spd`); identity for the others (weight 0).
+
+    L = C^-1 with C C^T = S the Cholesky factor of S itself (S is SPD whenever cov is PSD), so
+    no inverse of a possibly ill-conditioned S is factorised."""
+    P = cov.shape[0]
+    c = np.where(use[:, None, None], cov, 0.0)
+    c = 0.5 * (c + np.swapaxes(c, 1, 2))
+    S = c + (sigma_body**2 * dt + sigma_model**2)[:, None, None] * np.eye(3)
+    S = np.where(use[:, None, None], S, np.eye(3))
+    C = np.linalg.cholesky(S)  # lower, C C^T = S
+    L = np.linalg.solve(C, np.broadcast_to(np.eye(3), (P, 3, 3)))  # C^-1
+    return L  # L^T L = C^-T C^-1 = S^-1
+
+
+def _clean_pairs(rot: CameraRotations, use: np.ndarray):  # noqa: ANN202
+    """(phi, cov, dphi) with the pairs outside ``use`` set to 0 / identity, so that their
+    arbitrary values (NaN for a textureless pair) cannot reach a weighted sum as 0 * NaN."""
+    u = use[:, None]
+    phi = np.where(u, np.nan_to_num(rot.phi), 0.0)
+    dphi = np.where(u, np.nan_to_num(rot.dphi_dscale), 0.0)
+    cov = np.where(u[:, :, None], np.nan_to_num(rot.cov), np.eye(3))
+    return phi, cov, dphi
+
+
+def parameter_std(J: np.ndarray, scale2: float = 1.0, rcond: float = 1e-10) -> np.ndarray:
+    """(n,) standard deviations ``sqrt(diag((J^T J)^+ scale2))`` of least-squares parameters,
+    ``inf`` for a parameter that a null direction of ``J`` touches (not determined).
+
+    The columns are first scaled to unit norm (the parameters have different units: s, rad,
+    rad/s, 1), then ``J^T J`` is eigen-decomposed: eigenvalues below ``rcond`` times the largest
+    are null directions (the motion does not determine them; an inverse there would be
+    arbitrary, ``np.linalg.inv`` may return it or raise), the rest give the pseudo-inverse."""
+    J = np.asarray(J, np.float64)
+    n = J.shape[1]
+    if not np.all(np.isfinite(J)):
+        return np.full(n, np.inf)
+    d = np.linalg.norm(J, axis=0)
+    std = np.full(n, np.inf)
+    live = d > 0
+    if not live.any():
+        return std
+    Js = J[:, live] / d[live]
+    ev, V = np.linalg.eigh(Js.T @ Js)
+    good = ev > rcond * max(ev[-1], 1e-300)
+    cov = (V[:, good] / ev[good]) @ V[:, good].T
+    s = np.sqrt(np.clip(np.diag(cov), 0.0, None) * scale2) / d[live]
+    # a parameter with a component > 1e-3 along a null direction is not determined
+    touched = np.any(np.abs(V[:, ~good]) > 1e-3, axis=1) if (~good).any() else np.zeros(
+        live.sum(), bool)  # fmt: skip
+    std[live] = np.where(touched, np.inf, s)
+    return std
 
 
 def make_residual_fn(free: tuple[str, ...]):
@@ -593,13 +657,21 @@ def calibrate_from_rotations(
     timings: dict[str, float] = {}
     P = rot.phi.shape[0]
     use = ~rot.low_texture & np.all(np.isfinite(rot.phi), axis=1)
-    use &= np.all(np.isfinite(rot.cov.reshape(P, -1)), axis=1)
+    use &= np.all(np.isfinite(rot.dphi_dscale), axis=1)
+    bad_cov = use & ~_spd(rot.cov)
+    use &= ~bad_cov
     warn: list[str] = []
     if rot.low_texture.any():
         warn.append(
             f"{int(rot.low_texture.sum())} of {P} frame pairs have too little texture "
             "(fewer than 25 % usable flow windows) and were left out"
         )
+    if bad_cov.any():
+        warn.append(
+            f"{int(bad_cov.sum())} of {P} frame pairs have a singular rotation covariance "
+            "(the flow does not determine their rotation) and were left out"
+        )
+    phi_c, cov_c, dphi_c = _clean_pairs(rot, use)
     if use.sum() < 10:
         raise CalibrationError(
             f"{src}: only {int(use.sum())} usable frame pairs (low texture); need >= 10"
@@ -610,11 +682,11 @@ def calibrate_from_rotations(
     bias0 = np.zeros(3)
     rates = make_body_rates(tb, wb, bias0)
     dt_pair = rot.t1_cam - rot.t0_cam
-    sig_cam = np.sqrt(np.clip(np.trace(rot.cov, axis1=1, axis2=2) / 3.0, 0.0, None))
+    sig_cam = np.sqrt(np.clip(np.trace(cov_c, axis1=1, axis2=2) / 3.0, 0.0, None))
     noise = np.median(sig_cam[use])
     sigma_body = 2e-4 if kind == "gyro" else 5e-4  # rad/sqrt(s) integrated rate noise
     wpair = np.where(use, 1.0 / (sig_cam**2 + noise**2 + sigma_body**2 * dt_pair), 0.0)
-    mag = np.linalg.norm(rot.phi, axis=1)
+    mag = np.linalg.norm(phi_c, axis=1)
     if np.median(mag[use]) < 5.0 * noise:
         raise CalibrationError(
             f"{src}: too little rotation (median {np.median(mag[use]):.2e} rad per frame pair, "
@@ -623,7 +695,7 @@ def calibrate_from_rotations(
         )
     n_c = int(round((hi - lo) / offset_step)) + 1
     offsets = np.linspace(lo, hi, n_c)
-    scores, Rs, ncov = coarse_search(rates, rot.t0_cam, rot.t1_cam, rot.phi, wpair, offsets)
+    scores, Rs, ncov = coarse_search(rates, rot.t0_cam, rot.t1_cam, phi_c, wpair, offsets)
     scores = np.where(ncov >= max(10, 0.2 * use.sum()), scores, np.inf)
     if not np.isfinite(scores).any():
         raise CalibrationError(
@@ -678,12 +750,12 @@ def calibrate_from_rotations(
     with jax.enable_x64(True):
         for rnd in range(4):
             rates = make_body_rates(tb, wb, bias_c)
-            L = _whitening(rot.cov, dt_pair, sigma_body, sigma_model)
+            L = _whitening(cov_c, dt_pair, sigma_body, sigma_model, use)
             cov_ok = (rot.t0_cam + offset_c >= tb[0]) & (rot.t1_cam + offset_c <= tb[-1])
             w_eff = robust_w * cov_ok
             args = {
                 "rates": rates, "t0": jnp.asarray(rot.t0_cam), "t1": jnp.asarray(rot.t1_cam),
-                "phi": jnp.asarray(rot.phi), "dphi": jnp.asarray(rot.dphi_dscale),
+                "phi": jnp.asarray(phi_c), "dphi": jnp.asarray(dphi_c),
                 "L": jnp.asarray(L), "w": jnp.asarray(w_eff), "dt": jnp.asarray(dt_pair),
                 "R0": jnp.asarray(Rc), "offset0": jnp.asarray(offset_c),
                 "bias0": jnp.asarray(bias_c), "s0": jnp.asarray(s_c),
@@ -721,6 +793,10 @@ def calibrate_from_rotations(
                 rot2 = fit_pairs(camera, rot.centers, rot.flow, rot.weight, s_new)
                 rot.phi, rot.cov, rot.dphi_dscale = rot2["phi"], rot2["cov"], rot2["dphi"]
                 rot.focal_scale = s_new
+                # a pair whose refit is degenerate leaves (its robust weight follows `use`)
+                use &= np.all(np.isfinite(rot.phi), axis=1) & _spd(rot.cov)
+                robust_w = robust_w * use
+                phi_c, cov_c, dphi_c = _clean_pairs(rot, use)
             s_c = s_new
         # ---- stage 4: standard deviations at the optimum (last round's problem)
         theta = sol.value
@@ -730,12 +806,7 @@ def calibrate_from_rotations(
     n_res = int(3 * np.sum(np.asarray(args["w"]) > 1e-3))
     dof = max(n_res - theta.shape[0], 1)
     chi2 = float(r @ r) / dof
-    JTJ = J.T @ J
-    try:
-        cov_theta = np.linalg.inv(JTJ) * max(chi2, 1.0)
-    except np.linalg.LinAlgError:
-        cov_theta = np.full((theta.shape[0],) * 2, np.inf)
-    std = np.sqrt(np.clip(np.diag(cov_theta), 0, None))
+    std = parameter_std(J, max(chi2, 1.0))
     i = 0
     t_std = float(std[0])
     i = 1
@@ -755,12 +826,14 @@ def calibrate_from_rotations(
         pb = np.asarray(relative_rotation(rates, jnp.asarray(rot.t0_cam + offset_c),
                                           jnp.asarray(rot.t1_cam + offset_c)))  # fmt: skip
     pb = pb - (bias_c - np.asarray(rates.bias_ref))[None] * dt_pair[:, None]
-    e = rot.phi + rot.dphi_dscale * (s_c - rot.focal_scale) - pb @ Rc.T
+    e = phi_c + dphi_c * (s_c - rot.focal_scale) - pb @ Rc.T
     used = np.asarray(args["w"]) > 0.5 * np.max(np.asarray(args["w"]))
     rms = float(np.sqrt(np.mean(np.sum(e[used] ** 2, 1)))) if used.any() else float("nan")
 
     # ---- warnings: what the motion does not determine
-    if t_std > 5e-4:
+    if not np.isfinite(t_std):
+        warn.append("time offset not determined: the flight needs angular acceleration")
+    elif t_std > 5e-4:
         warn.append(
             f"time offset poorly determined (std {t_std * 1e3:.2f} ms): the flight needs "
             "more angular acceleration"
@@ -768,7 +841,12 @@ def calibrate_from_rotations(
     pbw = pb[used]
     ev, evec = np.linalg.eigh(pbw.T @ pbw / max(len(pbw), 1))
     for k in range(3):
-        if rot_std[k] > np.radians(0.1):
+        if not np.isfinite(rot_std[k]):
+            warn.append(
+                f"mount rotation about camera axis {_AXES[k]} not determined (the motion has "
+                "no rotation that separates it)"
+            )
+        elif rot_std[k] > np.radians(0.1):
             warn.append(
                 f"mount rotation about camera axis {_AXES[k]} poorly determined "
                 f"(std {np.degrees(rot_std[k]):.2f} deg)"
@@ -781,7 +859,14 @@ def calibrate_from_rotations(
             f"{np.sqrt(max(ev[0], 0)):.1e} vs {np.sqrt(ev[2]):.1e} rad): the mount rotation "
             "about it is not determined"
         )
-    if "focal" in free_t and s_std > 0.005:
+    if "bias" in free_t and not np.all(np.isfinite(b_std)):
+        warn.append(
+            "gyro bias not determined about body axes "
+            + ", ".join(_AXES[k] for k in range(3) if not np.isfinite(b_std[k]))
+        )
+    if "focal" in free_t and not np.isfinite(s_std):
+        warn.append("focal length not determined")
+    elif "focal" in free_t and s_std > 0.005:
         warn.append(f"focal length poorly determined (std {100 * s_std:.2f} %)")
     edge = min(offset_c - lo, hi - offset_c)
     if edge < 5 * offset_step:
