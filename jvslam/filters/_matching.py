@@ -27,6 +27,7 @@ Array = jax.Array
 __all__ = [
     "match_patches",
     "match_patches_host",
+    "match_patches_xla",
     "extract_patches",
     "half_resolution",
     "half_resolution_patches",
@@ -226,3 +227,220 @@ def match_patches(
     )
     xy, sc, se = jax.pure_callback(cb, shapes, frame, patch0, patch1, pred, S, active)
     return xy.astype(dt), sc.astype(dt), se
+
+
+# --- in-scan matcher (XLA) ----------------------------------------------------------------
+
+
+def _fft_size(n: int) -> int:
+    """Smallest 2^a 3^b 5^c >= n (fast FFT lengths)."""
+    m = n
+    while True:
+        k = m
+        for f in (2, 3, 5):
+            while k % f == 0:
+                k //= f
+        if k == 1:
+            return m
+        m += 1
+
+
+def _band(nb: int, p: int) -> np.ndarray:
+    """(nb - p + 1, nb) float32 band of ones: ``A @ x`` sums every p consecutive rows."""
+    d = np.arange(nb)[None, :] - np.arange(nb - p + 1)[:, None]
+    return ((d >= 0) & (d < p)).astype(np.float32)
+
+
+def _zncc_blocks(blocks: Array, tmpl: Array) -> Array:
+    """TM_CCOEFF_NORMED of ``tmpl`` (K, p, p, 3) at every offset of ``blocks`` (K, nb, nb, 3)
+    -> (K, n, n), n = nb - p + 1 (per-channel means, one norm over the channels, as
+    ``cv2.matchTemplate``). The correlation is a batched FFT product, the window sums two
+    products with a band of ones (~5x faster than sums of shifted slices on XLA:CPU, same
+    run); windows or templates without variance score 0."""
+    nb, p = blocks.shape[1], tmpl.shape[1]
+    n = nb - p + 1
+    b = jnp.moveaxis(blocks, -1, 1)  # (K, 3, nb, nb)
+    t = jnp.moveaxis(tmpl, -1, 1)
+    b = b - jnp.mean(b, axis=(2, 3), keepdims=True)  # float32 range
+    t = t - jnp.mean(t, axis=(2, 3), keepdims=True)
+    tn2 = jnp.sum(t * t, axis=(1, 2, 3))
+    f = _fft_size(nb)
+    bf = jnp.fft.rfft2(b, s=(f, f))
+    tf = jnp.fft.rfft2(t, s=(f, f))
+    num = jnp.fft.irfft2(jnp.sum(bf * jnp.conj(tf), axis=1), s=(f, f))[:, :n, :n]
+    a = jnp.asarray(_band(nb, p))
+    q = jnp.concatenate([b, jnp.sum(b * b, axis=1, keepdims=True)], axis=1)
+    ws = jnp.einsum("ij,kcjl,ml->kcim", a, q, a)  # (K, 4, n, n) window sums
+    wvar = ws[:, 3] - jnp.sum(ws[:, :3] ** 2, axis=1) / float(p * p)
+    den2 = tn2[:, None, None] * wvar
+    ok = (wvar > 0.5) & (tn2[:, None, None] > 0.5)  # integer images: a real variance is >= ~1
+    score = num * jax.lax.rsqrt(jnp.where(ok, den2, 1.0))
+    return jnp.where(ok, jnp.clip(score, -1.0, 1.0), 0.0)
+
+
+def _blocks(frame: Array, x0: Array, y0: Array, nb: int, scale: int) -> Array:
+    """(K, nb, nb, 3) float32 blocks at level-``scale`` origins (x0, y0) (level px): slices of
+    the frame, or for ``scale == 2`` 2x2 box means of (2 nb)^2 slices (the pixels of
+    :func:`half_resolution`)."""
+    s = nb * scale
+
+    def one(x, y):
+        return jax.lax.dynamic_slice(frame, (scale * y, scale * x, jnp.int32(0)), (s, s, 3))
+
+    b = jax.vmap(one)(x0, y0).astype(jnp.float32)
+    if scale == 2:  # strided slices: a reshape-mean costs ~3x more on XLA:CPU
+        q = b[:, 0::2, 0::2] + b[:, 1::2, 0::2] + b[:, 0::2, 1::2] + b[:, 1::2, 1::2]
+        b = jnp.floor(0.25 * q + 0.5)
+    return b
+
+
+def _search_xla(frame, patch, center, rx, ry, R, Sinv, lim, scale, pred):  # noqa: ANN001, ANN202
+    """Batched :func:`_search`: ZNCC of ``patch`` (K, p, p, 3) within +-``rx``/``ry`` (K,) of
+    integer ``center`` (K, 2) (level px), static half-size ``R >= max(rx, ry)``, masked to the
+    box, the frame and the ellipse. Returns (best x, best y (level px), score (-1 when
+    nothing was searchable), 3x3 neighbourhood of the best (K, 3, 3), -1 outside)."""
+    p = patch.shape[1]
+    hw = p // 2
+    nb, n = 2 * R + p, 2 * R + 1
+    hl, wl = frame.shape[0] // scale, frame.shape[1] // scale
+    if hl < nb or wl < nb:
+        raise ValueError(f"frame {frame.shape[1]}x{frame.shape[0]} is smaller than a search "
+                         f"block of {nb * scale} px")  # fmt: skip
+    x0 = jnp.clip(center[:, 0] - R - hw, 0, wl - nb)
+    y0 = jnp.clip(center[:, 1] - R - hw, 0, hl - nb)
+    res = _zncc_blocks(_blocks(frame, x0, y0, nb, scale), patch.astype(jnp.float32))
+    ar = jnp.arange(n, dtype=jnp.int32)
+    xs = x0[:, None] + hw + ar  # (K, n) window centres, level px
+    ys = y0[:, None] + hw + ar
+    box = (jnp.abs(ys - center[:, 1:2]) <= ry[:, None])[:, :, None] & (
+        jnp.abs(xs - center[:, 0:1]) <= rx[:, None]
+    )[:, None, :]
+    dt = pred.dtype
+    off = 0.5 if scale == 2 else 0.0
+    dx = (xs.astype(dt) * scale + off - pred[:, 0:1])[:, None, :]
+    dy = (ys.astype(dt) * scale + off - pred[:, 1:2])[:, :, None]
+    s00, s01, s11 = (Sinv[:, i, j, None, None] for i, j in ((0, 0), (0, 1), (1, 1)))
+    d2 = s00 * dx * dx + 2 * s01 * dx * dy + s11 * dy * dy
+    valid = box & (d2 <= lim[:, None, None])
+    res = jnp.where(valid, res, -1.0)
+    kbest = jnp.argmax(res.reshape(res.shape[0], -1), axis=1)
+    iy, ix = kbest // n, kbest % n
+    pad = jnp.pad(res, ((0, 0), (1, 1), (1, 1)), constant_values=-1.0)
+    nbh = jax.vmap(lambda r, y, x: jax.lax.dynamic_slice(r, (y, x), (3, 3)))(pad, iy, ix)
+    best = nbh[:, 1, 1]
+    best = jnp.where(jnp.any(valid, axis=(1, 2)), best, -1.0)
+    bx = jnp.take_along_axis(xs, ix[:, None], 1)[:, 0]
+    by = jnp.take_along_axis(ys, iy[:, None], 1)[:, 0]
+    return bx, by, best, nbh
+
+
+def _parabola_xla(a: Array, b: Array, c: Array) -> Array:
+    """Sub-pixel peak offset of three samples (0 when not a maximum or a neighbour is -1)."""
+    den = a - 2.0 * b + c
+    ok = (den < 0.0) & (a > -1.0) & (c > -1.0)
+    return jnp.where(ok, jnp.clip(0.5 * (a - c) / jnp.where(ok, den, -1.0), -0.5, 0.5), 0.0)
+
+
+def _radius_buckets(r_max: int, sizes: tuple[int, ...]) -> tuple[int, ...]:
+    return tuple(sorted({s for s in sizes if s < r_max} | {r_max}))
+
+
+def _switch_radius(need: Array, buckets: tuple[int, ...], fn, skip):  # noqa: ANN001, ANN202
+    """``fn(R)`` for the smallest static bucket ``R >= need`` (``skip()`` when need <= 0)."""
+    idx = jnp.int32(0)
+    for b in buckets[:-1]:
+        idx = idx + (need > b).astype(jnp.int32)
+    idx = jnp.where(need > 0, idx + 1, 0)
+    return jax.lax.switch(idx, [skip] + [lambda R=R: fn(R) for R in buckets])
+
+
+def match_patches_xla(
+    frame: Array,
+    patch0: Array,
+    patch1: Array,
+    pred: Array,
+    S: Array,
+    active: Array,
+    n_sigma: float = 3.0,
+    radius: int = 24,
+) -> tuple[Array, Array, Array]:
+    """:func:`match_patches_host` in XLA (no host callback; jit/scan friendly): the same
+    coarse-to-fine ZNCC search, outputs and rules, with the ZNCC maps of all patches computed
+    at once (per-patch blocks cut from the frame by ``dynamic_slice``, batched FFT
+    correlation). Every search uses the smallest of a few static block sizes that covers the
+    largest box of its group (``lax.switch``; the coarse search in two groups: the
+    ``max(8, K // 4)`` largest boxes and the others), a level is skipped when no ellipse
+    needs it. Differences to the host: float32 ZNCC (scores agree to ~1e-5), a window without
+    variance scores 0 (OpenCV also 0) and a constant template 0 (OpenCV 1); a landmark whose
+    box holds no searchable offset keeps its prediction (score -1 on both)."""
+    dt = pred.dtype
+    n2 = float(n_sigma) ** 2
+    h, w = frame.shape[0], frame.shape[1]
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+    det = a * c - b * b
+    ok = active & jnp.all(jnp.isfinite(S), axis=(1, 2)) & jnp.all(jnp.isfinite(pred), -1)
+    ok = ok & (det > 0)
+    safe = jnp.where(ok, det, 1.0)
+    Sinv = jnp.stack([jnp.stack([c, -b], -1), jnp.stack([-b, a], -1)], -2) / safe[:, None, None]
+    Sinv = jnp.where(ok[:, None, None], Sinv, jnp.eye(2, dtype=dt))
+    p = jnp.where(ok[:, None], pred, 0.0)
+    ex = jnp.ceil(n_sigma * jnp.sqrt(jnp.where(ok, jnp.maximum(a, 0.0), 0.0)))
+    ey = jnp.ceil(n_sigma * jnp.sqrt(jnp.where(ok, jnp.maximum(c, 0.0), 0.0)))
+    ex = jnp.minimum(ex, radius).astype(jnp.int32)
+    ey = jnp.minimum(ey, radius).astype(jnp.int32)
+    coarse = ok & (jnp.maximum(ex, ey) > _COARSE_ABOVE_PX)
+    # very far predictions: keep the integer arithmetic in range (nothing there to match)
+    p_cl = jnp.clip(p, -4.0 * (radius + w + h), 4.0 * (radius + w + h))
+    kk = pred.shape[0]
+    lim0 = jnp.full((kk,), n2, dt)
+
+    # coarse level (half resolution)
+    rx1, ry1 = ex // 2 + 1, ey // 2 + 1
+    c1 = jnp.round((p_cl - 0.5) / 2.0).astype(jnp.int32)
+    lim1 = n2 + 1.0 * (Sinv[:, 0, 0] + Sinv[:, 1, 1])
+
+    # two tiers: the t largest coarse boxes, then the others, each with its own block size
+    need1 = jnp.where(coarse, jnp.maximum(rx1, ry1), 0)
+    t = min(kk, max(8, kk // 4))
+    order = jnp.argsort(-need1)
+    buckets1 = _radius_buckets(radius // 2 + 1, (4, 6, 10))
+    c0c = jnp.zeros((kk, 2), jnp.int32)
+    s1 = jnp.full((kk,), -1.0, jnp.float32)
+    for sel in (order[:t], order[t:]):
+        if sel.shape[0] == 0:
+            continue
+        m = sel.shape[0]
+
+        def coarse_search(R: int, sel=sel):  # noqa: ANN202
+            bx, by, s, _ = _search_xla(frame, patch1[sel], c1[sel], rx1[sel], ry1[sel], R,
+                                       Sinv[sel], lim1[sel], 2, p_cl[sel])  # fmt: skip
+            c = jnp.stack([2 * bx + 0.5, 2 * by + 0.5], -1).astype(dt)
+            return jnp.round(c).astype(jnp.int32), s
+
+        def no_coarse(m=m):  # noqa: ANN202
+            return jnp.zeros((m, 2), jnp.int32), jnp.full((m,), -1.0, jnp.float32)
+
+        cc, ss = _switch_radius(need1[sel[0]], buckets1, coarse_search, no_coarse)
+        c0c = c0c.at[sel].set(cc)
+        s1 = s1.at[sel].set(ss)
+    fine_ok = ok & (~coarse | (s1 >= 0.3))
+    c0 = jnp.where(coarse[:, None], c0c, jnp.round(p_cl).astype(jnp.int32))
+    rx = jnp.where(coarse, 2, jnp.maximum(ex, 2))
+    ry = jnp.where(coarse, 2, jnp.maximum(ey, 2))
+
+    def fine_search(R: int):  # noqa: ANN202
+        bx, by, s, nbh = _search_xla(frame, patch0, c0, rx, ry, R, Sinv, lim0, 1, p_cl)
+        sx = _parabola_xla(nbh[:, 1, 0], nbh[:, 1, 1], nbh[:, 1, 2])
+        sy = _parabola_xla(nbh[:, 0, 1], nbh[:, 1, 1], nbh[:, 2, 1])
+        return jnp.stack([bx + sx, by + sy], -1).astype(dt), s
+
+    def no_fine():  # noqa: ANN202
+        return p, jnp.full((kk,), -1.0, jnp.float32)
+
+    need0 = jnp.max(jnp.where(fine_ok, jnp.maximum(rx, ry), 0))
+    r0_max = max(_COARSE_ABOVE_PX, 2)
+    xy, s0 = _switch_radius(need0, _radius_buckets(r0_max, (2,)), fine_search, no_fine)
+    found = fine_ok & (s0 > -1.0)
+    xy = jnp.where(found[:, None], xy, pred)
+    score = jnp.where(found, s0, -1.0).astype(dt)
+    return xy, score, ok
