@@ -51,7 +51,12 @@ from jvslam.filters._ins import (
     ins_inputs,
     ins_process,
 )
-from jvslam.filters._matching import extract_patches, half_resolution_patches, match_patches
+from jvslam.filters._matching import (
+    extract_patches,
+    half_resolution_patches,
+    match_patches,
+    match_patches_xla,
+)
 from jvslam.filters._slam_config import CameraCalibration, SlamConfig
 from jvslam.filters._state import (
     INS_LAYOUT,
@@ -567,7 +572,8 @@ def slam_step(
     sel_ok = searchable[sel]
     if stop_after == "predict":
         return state._replace(belief=belief), {"S": S[sel], "uv": uv[sel], "ok": sel_ok}
-    z, zncc, searched = match_patches(
+    matcher = match_patches_xla if config.matcher == "xla" else match_patches  # host
+    z, zncc, searched = matcher(
         frame, slots.patch0[sel], slots.patch1[sel], uv[sel], S[sel], sel_ok,
         config.n_sigma, config.search_radius_px,
     )

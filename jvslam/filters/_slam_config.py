@@ -18,6 +18,7 @@ import numpy as np
 __all__ = ["SlamConfig", "CameraCalibration", "DEPTH_PRIORS"]
 
 DEPTH_PRIORS = ("ground", "single")
+MATCHERS = ("host", "xla")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +51,9 @@ class SlamConfig:
             ``n_sigma`` ellipse exceeds ``kill_search_px`` is deleted (unbounded search area).
         kill_search_px: see above (px).
         min_zncc: a match needs a ZNCC score of at least this (-1..1).
+        matcher: active-search implementation, ``"host"`` (``cv2.matchTemplate`` through a
+            host callback) or ``"xla"`` (the same search inside the compiled step,
+            ``match_patches_xla``); same matches (docs/slam.md, "In-scan matcher").
         gate_chi2: per-match Mahalanobis gate on the pixel innovation (2 dof; 13.8 = 0.999).
         ransac_threshold_px: 1-point RANSAC inlier threshold on the residual after the
             hypothesis' update (px, Civera et al. 2010).
@@ -109,6 +113,7 @@ class SlamConfig:
     search_radius_px: int = 24
     kill_search_px: float = 80.0
     min_zncc: float = 0.8
+    matcher: str = "host"
     gate_chi2: float = 13.8
     ransac_threshold_px: float = 2.5
     min_ransac_support: int = 2
@@ -151,6 +156,8 @@ class SlamConfig:
     def __post_init__(self) -> None:
         if self.depth_prior not in DEPTH_PRIORS:
             raise ValueError(f"depth_prior must be one of {DEPTH_PRIORS}, got {self.depth_prior!r}")
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
         if self.patch_size < 5 or self.patch_size % 2 == 0:
             raise ValueError(f"patch_size must be odd and >= 5, got {self.patch_size}")
         for name in ("map_capacity", "persistent_capacity", "max_new_per_step", "max_update"):
