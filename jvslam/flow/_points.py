@@ -284,6 +284,66 @@ def _slice_sampler(img: Array, origin: Array, window: tuple[int, int], m: int): 
     return lambda delta: jax.vmap(one)(tl, delta)
 
 
+#: Extra rows/columns of a sheared block (:func:`_shear_sampler`): the per-column (per-row)
+#: integer offsets of a rotation of at most :func:`_shear_max_rad` stay within 0..SHEAR_PAD.
+SHEAR_PAD = 3
+
+
+def _shear_max_rad(window: tuple[int, int]) -> float:
+    """Largest rotation (rad) :func:`_shear_sampler` handles for a template of ``window``."""
+    side = max(window) + 2 + SHEAR_PAD
+    return float(np.arctan((SHEAR_PAD - 1) / side))
+
+
+def _shear_sampler(img: Array, origin: Array, window: tuple[int, int], m: int, alpha: Array):  # noqa: ANN202
+    """Like :func:`_slice_sampler` for a grid rotated by small ``alpha`` (N,) rad (at most
+    :func:`_shear_max_rad`): the rotation is applied as a vertical shear per block column
+    followed by a horizontal shear per row (two passes of linear interpolation with one
+    weight per column / row), on one block slice per point, so rotated points need no
+    per-pixel gathers. Exact for ``alpha = 0``; for ``alpha != 0`` the sample positions are
+    ``o + (ux - sin(a) uy, uy + tan(a) (X - ox))`` instead of ``o + R(a) u``: a scale error of
+    order ``a^2`` about the template centre (< 0.01 px at 2 deg over a 20 px template), no
+    shift bias. Only for points whose block stays inside the frame (``_near_border`` with
+    margin ``m + SHEAR_PAD + 1``)."""
+    tw, th = window
+    e = SHEAR_PAD
+    hb, wb = th + 1 + e, tw + 1 + e
+    h, w, _ = img.shape
+    rows = img.reshape(h, w * 3)
+    half = np.array([(tw - 1) / 2.0, (th - 1) / 2.0], np.float32)
+    qy = np.arange(th, dtype=np.float32) - half[1]
+
+    def one(o: Array, a: Array, d: Array) -> Array:
+        dd = jnp.clip(d, -float(m), float(m))
+        sn, t = jnp.sin(a), jnp.tan(a)
+        # pass 2 (rows): X of row j's first pixel
+        xl = o[0] - half[0] + dd[0] - sn * (qy + dd[1])  # (th,)
+        ic = jnp.floor(xl)
+        c0 = jnp.min(ic)
+        e2 = jnp.clip(ic - c0, 0, e).astype(jnp.int32)
+        fc = xl - ic
+        # pass 1 (columns X = c0 .. c0 + wb - 1): Y of row 0
+        xs = c0 + jnp.arange(wb, dtype=jnp.float32)
+        yt = o[1] - half[1] + dd[1] + t * (xs - o[0])  # (wb,)
+        ib = jnp.floor(yt)
+        r0 = jnp.min(ib)
+        e1 = jnp.clip(ib - r0, 0, e).astype(jnp.int32)
+        fb = yt - ib
+        b = jax.lax.dynamic_slice(rows, (r0.astype(jnp.int32), 3 * c0.astype(jnp.int32)),
+                                  (hb, 3 * wb)).reshape(hb, wb, 3)  # fmt: skip
+        k = b[0 : th + 1]
+        for i in range(1, e + 1):
+            k = jnp.where((e1 == i)[None, :, None], b[i : i + th + 1], k)
+        k = k[:-1] + fb[None, :, None] * (k[1:] - k[:-1])  # (th, wb, 3)
+        ll = k[:, 0 : tw + 1]
+        for i in range(1, e + 1):
+            ll = jnp.where((e2 == i)[:, None, None], k[:, i : i + tw + 1], ll)
+        out = ll[:, :-1] + fc[:, None, None] * (ll[:, 1:] - ll[:, :-1])  # (th, tw, 3)
+        return out.reshape(th, tw * 3)
+
+    return lambda delta: jax.vmap(one)(origin, alpha, delta)
+
+
 def _near_border(origin: Array, hw: tuple[int, int], window: tuple[int, int], m: int) -> Array:
     """(N,) the template block shifted by up to ``m`` px would leave the frame."""
     tw, th = window
@@ -427,13 +487,16 @@ def _track_level(
     n_special = max(8, n // 4)  # points resampled by gathers without resampling all
     ones = jnp.ones((n, th, tw * 3), jnp.float32)
     h_ = np.array([(tw - 1) / 2.0 % 1.0, (th - 1) / 2.0 % 1.0], np.float32)
+    shear_max = _shear_max_rad(window)
+    m_b = m + SHEAR_PAD + 1
 
     def one_round(lv: _Level) -> _Level:
         act = jnp.where(lv.rounds == 0, use, needs(lv))
         a_r = jnp.where(jnp.abs(lv.alpha) > thr, lv.alpha, 0.0)
         origin = jnp.floor(lv.pos - h_) + h_
-        # rotated or near the border: resampled by gathers; the others are sliced
-        special = act & ((a_r != 0.0) | _near_border(origin, hw, window, m))
+        # rotated beyond the shears' range or near the border: resampled by gathers; the
+        # others are sliced (rotated ones by shears)
+        special = act & ((jnp.abs(a_r) > shear_max) | _near_border(origin, hw, window, m_b))
         count = jnp.sum(special)
 
         def gathered(sel: Array):  # noqa: ANN202 - bilinear gathers at the rotated grid
@@ -455,14 +518,16 @@ def _track_level(
         def all_gathered():  # noqa: ANN202
             return gathered(jnp.arange(n))
 
+        a_sl = jnp.where(jnp.abs(a_r) <= shear_max, a_r, 0.0)
+
         def sliced():  # noqa: ANN202
-            sl = _slice_sampler(img, origin, window, m)
+            sl = _shear_sampler(img, origin, window, m, a_sl)
             return lambda d: (sl(d), ones)
 
         def mixed():  # noqa: ANN202 - slices for all, gathers for the few special ones
             idx = jnp.nonzero(special, size=n_special, fill_value=n)[0]
             smp = gathered(jnp.minimum(idx, n - 1))
-            sl = _slice_sampler(img, origin, window, m)
+            sl = _shear_sampler(img, origin, window, m, a_sl)
 
             def sample(d: Array) -> tuple[Array, Array]:
                 v_sp, m_sp = smp(d)
