@@ -53,10 +53,16 @@ def main() -> None:
     ap.add_argument("--pair-sigma-mrad", type=float, default=0.2)
     ap.add_argument("--start-offset-ms", type=float, default=20.0, help="start error (ms)")
     ap.add_argument("--start-mount-deg", type=float, default=2.0, help="start error (deg)")
-    ap.add_argument("--iterations", type=int, default=40)
-    ap.add_argument("--lr-ms", type=float, default=2.0)
+    ap.add_argument("--iterations", type=int, default=15, help="Adam iterations (coarse)")
+    ap.add_argument("--lr-ms", type=float, default=3.0)
     ap.add_argument("--lr-rad", type=float, default=0.01)
-    ap.add_argument("--decay", type=float, default=0.9)
+    ap.add_argument("--decay", type=float, default=0.85)
+    ap.add_argument("--newton", type=int, default=3,
+                    help="Newton steps after Adam (Hessian: central differences of the gradient)")
+    ap.add_argument("--ins-weight", type=float, default=0.0,
+                    help="weight of the INS's own NLL in the objective (0: camera term only; the "
+                    "INS NLL carries no offset information and jumps where an aiding sample "
+                    "changes step)")
     ap.add_argument("--chunk", type=int, default=128)
     ap.add_argument("--ins-profile-ms", type=float, nargs="*", default=[-20, -5, 0, 5, 20])
     a = ap.parse_args()
@@ -146,7 +152,7 @@ def main() -> None:
         ph, cv, ok = camera_pairs_for_steps(steps.frame_index, np.arange(1, P + 1), phi, cov)
         return InsCameraFlight(ins, ph, np.linalg.inv(cv), ok, np.asarray(1.0))
 
-    model = InsCameraModel(chunk=a.chunk)
+    model = InsCameraModel(chunk=a.chunk, ins_weight=a.ins_weight)
     with jax.enable_x64(True):
         _, vg = make_objective(model, pset, Loss.named("nll"))
         u = np.asarray(pset.to_unconstrained())
@@ -167,22 +173,59 @@ def main() -> None:
                   f"{hist[-1][2]:.4f} deg, NLL/step {float(v):.5f}", flush=True)
             upd, st = adam.update(g, st)
             u = np.asarray(pset.project(jnp.asarray(u - lr * (a.decay**it) * np.asarray(upd))))
+        # Newton steps: H from central differences of the exact gradient (the flight rebuilt
+        # at the base point only; the steps stay within the held sample assignment)
+        hs = np.array([0.2, 1e-3, 1e-3, 1e-3])
+        H_tot = None
+        for it in range(a.newton):
+            off = float(u[0]) * 1e-3
+            batch = put_batch(stack_camera_flights([flight_at(off)], a.chunk, K, S + 8))
+            v, m, g, _ = vg(jnp.asarray(u), batch)
+            n = float(m["n_steps"])
+            H = np.zeros((4, 4))
+            for i in range(4):
+                e = np.zeros(4)
+                e[i] = hs[i]
+                gp = np.asarray(vg(jnp.asarray(u + e), batch)[2])
+                gm = np.asarray(vg(jnp.asarray(u - e), batch)[2])
+                H[i] = (gp - gm) / (2 * hs[i])
+            H = 0.5 * (H + H.T)
+            H_tot = H * n
+            w, V = np.linalg.eigh(H)  # a non-convex direction: its curvature's magnitude
+            w = np.maximum(np.abs(w), 1e-6 * np.abs(w).max())
+            step = -(V / w) @ (V.T @ np.asarray(g))
+            step[0] = np.clip(step[0], -5.0, 5.0)
+            R = np.asarray(pset.from_unconstrained(jnp.asarray(u))["R_cam_from_body"])
+            print(f"  Newton {it}: offset error {(off - off_true) * 1e3:+8.3f} ms, mount error "
+                  f"{rotation_error_deg(R, R_true):.4f} deg, NLL/step {float(v):.5f}", flush=True)
+            u = np.asarray(pset.project(jnp.asarray(u + step)))
         t_grad = time.perf_counter() - t0
+        std = np.sqrt(np.diag(np.linalg.inv(H_tot))) if H_tot is not None else np.full(4, np.nan)
         off_g = float(u[0]) * 1e-3
         R_g = np.asarray(pset.from_unconstrained(jnp.asarray(u))["R_cam_from_body"])
 
         # ---- the pure INS along the offset (no camera term)
         pins = ins_param_set(values, tune=["t_offset_cam_to_imu"],
                              calibration={"t_offset_cam_to_imu": off_true})
-        _, vg_ins = make_objective(InsModel(chunk=a.chunk), pins, Loss(nll=1.0, position=1.0))
+        val_ins, _ = make_objective(InsModel(chunk=a.chunk), pins, Loss(nll=1.0, position=1.0))
         prof = []
-        for d in a.ins_profile_ms:
+        for d in a.ins_profile_ms:  # each offset rebuilt (the forward objective only)
             off = off_true + d * 1e-3
             steps = build_replay_steps(ds, t_offset_cam_to_imu=off, max_imu_per_step=K)
             b = put_batch(stack_flights([prepare_ins_flight(ds, steps, settle_s=5.0)], a.chunk))
-            v, m, g, _ = vg_ins(jnp.asarray([off * 1e3]), b)
+            _, m = val_ins(jnp.asarray([off * 1e3]), b)
             prof.append((d, float(m["nll_per_step"]) * float(m["n_steps"]),
-                         float(m["position_rmse_m"]), float(g[0]) * float(m["n_steps"])))
+                         float(m["position_rmse_m"])))
+        # the camera term's total NLL along the offset at the gradient's mount (the same rebuilt
+        # flights): its curvature is the offset's information from the pairs
+        prof_cam = []
+        for d in a.ins_profile_ms:
+            off = off_true + d * 1e-3
+            uu = u.copy()
+            uu[0] = off * 1e3
+            b = put_batch(stack_camera_flights([flight_at(off)], a.chunk, K, S + 8))
+            v, m, _, _ = vg(jnp.asarray(uu), b)
+            prof_cam.append(float(v) * float(m["n_steps"]))
 
     print(f"\nseed {a.seed}, {a.duration:g} s flight, {P} pairs with {a.pair_sigma_mrad} mrad white "
           f"noise; start {a.start_offset_ms:+g} ms / {a.start_mount_deg:g} deg off")
@@ -194,14 +237,21 @@ def main() -> None:
               f"{rotation_error_deg(R_cal, R_true):.4f} | {t_cal:.1f} |")
     else:
         print(f"| offline calibrate_from_rotations | failed | failed | {t_cal:.1f} |")
-    print(f"| gradient through the INS replay ({a.iterations} it.) | {(off_g - off_true) * 1e3:+.3f} "
-          f"| {rotation_error_deg(R_g, R_true):.4f} | {t_grad:.0f} (first {t_compile:.0f}) |")
-    print("\npure INS (no camera term) along the offset: total NLL (nats), position RMSE, "
-          "d(total NLL)/d offset (nats per ms)")
-    print("| offset - true ms | total NLL | position RMSE m | dNLL/doffset per ms |")
+    print(f"| gradient through the INS replay ({a.iterations} Adam + {a.newton} Newton) | "
+          f"{(off_g - off_true) * 1e3:+.3f} (std {std[0]:.3f}) | "
+          f"{rotation_error_deg(R_g, R_true):.4f} (std {np.degrees(std[1:]).round(4).tolist()}) | "
+          f"{t_grad:.0f} (first {t_compile:.0f}) |")
+    print(f"objective: camera term + {a.ins_weight:g} x INS NLL; std from the Newton Hessian "
+          "(the last one, at the step before the final)")
+    print("\nalong the offset (flight rebuilt at each): the pure INS (no camera term) total NLL "
+          "and position RMSE vs ground truth, and the INS + camera term total NLL (gradient's "
+          "mount); differences to the true offset's row, nats")
+    print("| offset - true ms | INS NLL - NLL(true) | INS position RMSE m | "
+          "INS + camera NLL - NLL(true) |")
     print("|---|---|---|---|")
-    for d, nll, pos, g in prof:
-        print(f"| {d:+g} | {nll:.2f} | {pos:.4f} | {g:+.3g} |")
+    i0 = [d for d, *_ in prof].index(0.0) if 0.0 in [d for d, *_ in prof] else 0
+    for (d, nll, pos), c in zip(prof, prof_cam, strict=True):
+        print(f"| {d:+g} | {nll - prof[i0][1]:+.3f} | {pos:.4f} | {c - prof_cam[i0]:+.1f} |")
 
 
 if __name__ == "__main__":

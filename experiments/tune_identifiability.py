@@ -40,8 +40,10 @@ def main() -> None:
     ap.add_argument("--fc-att-deg", type=float, default=1.0, help="white FC attitude std per axis")
     ap.add_argument("--h", type=float, default=0.05, help="finite-difference step in log sigma")
     ap.add_argument("--profile", default="sigma_gyro,sigma_gyro_bias")
-    ap.add_argument("--factors", type=float, nargs="+", default=[0.1, 0.3, 3, 10, 30, 100])
+    ap.add_argument("--factors", type=float, nargs="+", default=[0.1, 0.3, 0.7, 1.5, 3, 10, 100])
     ap.add_argument("--chunk", type=int, default=128)
+    ap.add_argument("--subset", default="", help="Hessian rows for these names only (comma list; "
+                    "the bound is then with every other level known)")
     a = ap.parse_args()
 
     import dataclasses
@@ -80,6 +82,7 @@ def main() -> None:
     for i, nm in enumerate(names):
         start[nm] = truth[nm] * (10.0 if i % 2 == 0 else 0.1)
     pset = ins_param_set(start, tune=names)
+    names = [p.name for p in pset.free]  # the order of u (the set's, not DEFAULT_PARAMS')
     with jax.enable_x64(True):
         _, vg = make_objective(InsModel(chunk=a.chunk), pset, Loss.named("nll"))
         batch = put_batch(stack_flights(fl, a.chunk))
@@ -90,17 +93,22 @@ def main() -> None:
         print(f"gradient at the truth: {time.perf_counter() - t:.0f} s (compiling); {n:.0f} steps",
               flush=True)
         g_tot = np.asarray(g0) * n
-        k = len(u0)
+        rows = [names.index(x) for x in a.subset.split(",")] if a.subset else range(len(u0))
+        rows = list(rows)
+        k = len(rows)
         H = np.zeros((k, k))
         t = time.perf_counter()
-        for i in range(k):
-            du = np.zeros(k)
+        for j, i in enumerate(rows):
+            du = np.zeros(len(u0))
             du[i] = a.h
             gp = np.asarray(vg(jnp.asarray(u0 + du), batch)[2])
             gm = np.asarray(vg(jnp.asarray(u0 - du), batch)[2])
-            H[i] = (gp - gm) / (2 * a.h) * n
+            H[j] = ((gp - gm) / (2 * a.h) * n)[rows]
         H = 0.5 * (H + H.T)
         print(f"Hessian: {2 * k} gradients in {time.perf_counter() - t:.0f} s", flush=True)
+        g_tot = g_tot[rows]
+        u_names = names
+        names = [names[i] for i in rows]
         ev = np.linalg.eigvalsh(H)
         cov = np.linalg.inv(H) if ev.min() > 0 else np.linalg.pinv(H)
         newton = -cov @ g_tot
@@ -116,7 +124,7 @@ def main() -> None:
             print(f"| {nm} | {truth[nm]:.3g} | {g_tot[i]:+.3g} | {H[i, i]:.3g} | {s_known:.3g} | "
                   f"{s_joint:.3g} | {math.exp(2 * s_joint):.3g}x | {math.exp(newton[i]):.3g} |")
         for nm in [p for p in a.profile.split(",") if p]:
-            i = names.index(nm)
+            i = u_names.index(nm)
             print(f"\nNLL profile along {nm} (others at the truth): total NLL - NLL(truth), nats")
             print("| factor on true | " + " | ".join(f"{f:g}" for f in a.factors) + " |")
             print("|---|" + "---|" * len(a.factors))
