@@ -226,6 +226,14 @@ def _body_samples(ds, source: str, t_ref_ns: int):  # noqa: ANN001, ANN202
 
 
 # ----------------------------------------------------------------------------- stage 1
+CALIBRATION_GN_ITERS: tuple[int, ...] = (6, 6, 5, 4, 4, 4)
+"""Flow LM iterations per window level (coarsest first) of the calibration's flow. The flow
+module's default ends in (..., 2, 1): one LM step on the finest level leaves most windows
+"failed" (last step > 1/4 px); 4 there doubles the usable windows (87 -> 197 of 256 per pair on
+seed 1, 20-32 s) and cut the mount error on seed 1 (60 s, true lens) 0.32 -> 0.24 deg
+(docs/calibration.md)."""
+
+
 def camera_rotations(
     images,  # noqa: ANN001 - jvslam.io.ImageStream
     camera,  # noqa: ANN001 - jvslam.models.Camera
@@ -235,13 +243,18 @@ def camera_rotations(
     focal_scale: float = 1.0,
     progress: ProgressFn | None = None,
     min_used_fraction: float = 0.25,
+    gn_iters: tuple[int, ...] | None = None,
 ) -> CameraRotations:
-    """Flow between consecutive frames of ``frame_index`` and the camera rotation per pair."""
+    """Flow between consecutive frames of ``frame_index`` and the camera rotation per pair.
+
+    ``gn_iters``: LM iterations per window level, coarsest first (default
+    :data:`CALIBRATION_GN_ITERS`, the last ``flow_levels`` entries)."""
     import jax.numpy as jnp
 
     from ..flow import FlowConfig, build_pyramid, hierarchical_flow_pyr
 
-    cfg = FlowConfig(n_levels=flow_levels, gn_iters=(6, 6, 5, 4, 2, 1)[-flow_levels:])
+    its = tuple(CALIBRATION_GN_ITERS if gn_iters is None else gn_iters)
+    cfg = FlowConfig(n_levels=flow_levels, gn_iters=(its[:1] * 6 + its)[-flow_levels:])
     n = len(frame_index)
     if n < 3:
         raise CalibrationError(f"need at least 3 camera frames, got {n}")
@@ -350,9 +363,12 @@ def eqx_is_array(x) -> bool:  # noqa: ANN001
 
 
 # ----------------------------------------------------------------------------- stage 2-4
-def coarse_search(rates, t0, t1, phi, wpair, offsets):  # noqa: ANN001, ANN201
-    """Normalised Kabsch residual per candidate offset (vmapped): ``(score (C,), R (C, 3, 3),
-    n_covered (C,))``."""
+_COARSE = None
+
+
+def _coarse_fn():  # noqa: ANN202
+    """The jitted coarse search, built once per process (a jit inside ``coarse_search`` would
+    recompile on every call: 10-15 s of each calibration)."""
     import jax
     import jax.numpy as jnp
 
@@ -374,10 +390,22 @@ def coarse_search(rates, t0, t1, phi, wpair, offsets):  # noqa: ANN001, ANN201
 
         return jax.lax.map(one, offsets, batch_size=64)
 
+    return run
+
+
+def coarse_search(rates, t0, t1, phi, wpair, offsets):  # noqa: ANN001, ANN201
+    """Normalised Kabsch residual per candidate offset (vmapped): ``(score (C,), R (C, 3, 3),
+    n_covered (C,))``."""
+    global _COARSE
+    import jax
+    import jax.numpy as jnp
+
+    if _COARSE is None:
+        _COARSE = _coarse_fn()
     with jax.enable_x64(True):
-        return [np.asarray(x) for x in run(rates, jnp.asarray(t0), jnp.asarray(t1),
-                                           jnp.asarray(phi), jnp.asarray(wpair),
-                                           jnp.asarray(offsets))]  # fmt: skip
+        return [np.asarray(x) for x in _COARSE(rates, jnp.asarray(t0), jnp.asarray(t1),
+                                               jnp.asarray(phi), jnp.asarray(wpair),
+                                               jnp.asarray(offsets))]  # fmt: skip
 
 
 def _spd(cov: np.ndarray) -> np.ndarray:
@@ -514,6 +542,26 @@ def _solve(free: tuple[str, ...]):  # noqa: ANN202
 
         _SOLVERS[free] = solve
     return _SOLVERS[free]
+
+
+_JACS: dict = {}
+
+
+def _jac_fn(free: tuple[str, ...], jac: bool = True):  # noqa: ANN202
+    """Jitted ``(jacfwd(residuals), residuals)`` at theta, or (``jac=False``) the residuals
+    alone; one per free set."""
+    if (free, jac) not in _JACS:
+        import equinox as eqx
+        import jax
+
+        residuals, _ = make_residual_fn(free)
+
+        @eqx.filter_jit
+        def jr(theta, args):  # noqa: ANN001, ANN202
+            return jax.jacfwd(residuals)(theta, args), residuals(theta, args)
+
+        _JACS[(free, jac)] = jr if jac else eqx.filter_jit(residuals)
+    return _JACS[(free, jac)]
 
 
 def calibrate_flight(
@@ -783,7 +831,7 @@ def calibrate_from_rotations(
             bias_new = np.asarray(p["bias"], np.float64)
             s_new = float(p["focal"][0])
             # robust pair weights (Cauchy on the whitened pair residual norm)
-            r = np.asarray(residuals(sol.value, args)).reshape(P, 3)
+            r = np.asarray(_jac_fn(free_t, jac=False)(sol.value, args)).reshape(P, 3)
             rn = np.linalg.norm(r, axis=1) / np.sqrt(np.maximum(w_eff, 1e-300))
             med = np.median(rn[w_eff > 0]) if (w_eff > 0).any() else 1.0
             c = 2.385 * 1.4826 * med / 0.83  # median of a 3-dof chi norm ~ 1.54 sigma
@@ -800,8 +848,8 @@ def calibrate_from_rotations(
             s_c = s_new
         # ---- stage 4: standard deviations at the optimum (last round's problem)
         theta = sol.value
-        J = np.asarray(jax.jacfwd(residuals)(theta, args))
-        r = np.asarray(residuals(theta, args))
+        J, r = _jac_fn(free_t)(theta, args)
+        J, r = np.asarray(J), np.asarray(r)
     timings["refine"] = time.perf_counter() - t3_
     n_res = int(3 * np.sum(np.asarray(args["w"]) > 1e-3))
     dof = max(n_res - theta.shape[0], 1)
