@@ -1,6 +1,7 @@
 """Tuning by gradient through whole-flight replays (``jvslam tune``; docs/tuning.md).
 
 A filter plugs in as a *tunable model* ``(values, flight) -> StepOutputs`` (:class:`InsModel`,
+:class:`InsCameraModel` (the INS plus a camera-rotation term: time offset and mount),
 :class:`RandomWalkModel`); :class:`ParamSet` maps an unconstrained vector to its noise levels
 and calibration values; :class:`Loss` picks innovation NLL / position / attitude / NEES terms;
 :func:`tune` runs optax Adam over a vmapped, device-sharded batch of flights with early stopping

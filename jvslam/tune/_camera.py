@@ -129,7 +129,7 @@ class InsCameraModel(eqx.Module):
 def stack_camera_flights(
     flights: list[InsCameraFlight], chunk: int, n_imu: int | None = None, n_steps: int | None = None
 ) -> InsCameraFlight:
-    """Stack :class:`InsCameraFlight` s on a leading axis, padded with inert steps to a common
+    """Stack :class:`InsCameraFlight` objects on a leading axis, padded with inert steps to a common
     step count (a multiple of ``chunk``, at least ``n_steps``) and IMU width (at least
     ``n_imu``; fixed sizes keep one compilation across rebuilds). Numpy leaves."""
     S = max([int(f.phi.shape[0]) for f in flights] + [n_steps or 0])
