@@ -22,6 +22,7 @@ class Status(enum.IntFlag):
     DIVERGED = 256  # the covariance exceeded its bounds (or the state was reset to the prior)
     IMAGE_UNUSABLE = 512  # black / flat frame: no visual update
     FROZEN_IMAGE = 1024  # the frame repeats the previous one: no visual update
+    LOW_ALTITUDE = 2048  # camera too close to the ground plane: vision paused (EKF-SLAM)
 
 
 def describe(status: int) -> str:

@@ -45,6 +45,14 @@ def test_run_writes_every_output_and_scores_through_eval(short_flight, tmp_path,
     d = np.load(out / "diagnostics.npz")
     assert np.all(np.isfinite(d["robot_mean"]))
     assert s["status"].get("nonfinite_state", 0) == 0
+    # the 12 s flight is the take-off roll and the start of the climb: by default vision waits
+    # until the camera is 5 m above the ground plane (LOW_ALTITUDE) and makes no update,
+    # creates no landmark before that
+    from jvslam._status import Status
+
+    low = (d["step_status"] & int(Status.LOW_ALTITUDE)) != 0
+    assert s["status"]["low_altitude"] == int(np.sum(low[d["step_valid"]])) > 0
+    assert np.all(d["n_inliers"][low] == 0) and np.all(d["n_new"][low] == 0)
     # the TUM file is what evo reads, and the ATE printed is evo's number on it
     from evo.core import metrics, sync
     from evo.tools import file_interface

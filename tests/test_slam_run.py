@@ -28,6 +28,9 @@ CFG = SlamConfig(
     max_update=8,
     max_new_per_step=4,
     max_reactivate_per_step=2,
+    # the 7 s flight is the take-off roll: vision from the first frame (the default pauses it
+    # below 5 m above the ground plane) so the map machinery is exercised
+    min_vision_agl_m=0.0,
 )
 CHUNK = 48
 

@@ -543,6 +543,14 @@ def slam_step(
     unusable = img_std < config.min_image_std
     frozen = jnp.mean(jnp.abs(thumb - state.prev_thumb)) < config.frozen_threshold
     use_img = valid_step & ~unusable & ~frozen
+    if config.min_vision_agl_m > 0:
+        # camera height above the ground plane from the propagated, telemetry-updated mean
+        p_c, _ = camera_pose_in_ned(
+            belief.mean[0:3], belief.mean[3:7], geo.R_cam_from_body, geo.p_cam_in_body
+        )
+        low = (state.ground_down - p_c[2]) < config.min_vision_agl_m
+        st_step = st_step | jnp.where(valid_step & low, int(Status.LOW_ALTITUDE), 0)
+        use_img = use_img & ~low
     st_step = st_step | jnp.where(valid_step & unusable, int(Status.IMAGE_UNUSABLE), 0)
     st_step = st_step | jnp.where(valid_step & frozen & ~unusable, int(Status.FROZEN_IMAGE), 0)
 
@@ -859,7 +867,8 @@ def slam_step(
     nw_slot = jnp.where(c_sel_ok & (nw_rank < n_free), free_idx[jnp.clip(nw_rank, 0, Ke - 1)], L)
     nw_ok = nw_slot < L
 
-    # re-entry: Euclidean with the stored (inflated) marginal, no cross-correlations
+    # re-entry: Euclidean with the stored (inflated) marginal; no cross-correlations
+    # ("independent") or the robot position's ("relative")
     re_idx = jnp.where(re_ok[:, None], layout.landmark_indices(jnp.clip(re_slot, 0, L - 1)), n)
     pm_pts = pm_xyz[pm_sel]
     re_mean = jnp.concatenate([pm_pts, jnp.zeros_like(pm_pts)], 1)
@@ -869,7 +878,24 @@ def slam_step(
     blk = jnp.zeros((Kr, 6, 6), x.dtype).at[:, 0:3, 0:3].set(
         config.reentry_inflation * pm_cov[pm_sel]
     )
-    P = P.at[re_idx[:, :, None], re_idx[:, None, :]].set(blk, mode="drop")
+    if config.reentry == "relative":
+        # l = p_body + n, n ~ N(0, inflation * stored marginal) independent of the state: the
+        # landmark shares the robot's absolute position error, so re-observing it informs the
+        # pose relative to the map (attitude, relative position), not the absolute position
+        # again (the stored marginal already holds the absolute uncertainty of its time)
+        ip = jnp.asarray(layout.indices("p"))
+        re3 = re_idx[:, 0:3]
+        p_rows = P[ip, :]  # (3, n), zero in the re-entered columns
+        rows = jnp.tile(p_rows, (Kr, 1))
+        P = P.at[re3.reshape(-1), :].set(rows, mode="drop")
+        P = P.at[:, re3.reshape(-1)].set(rows.T, mode="drop")
+        P_pp = P[ip[:, None], ip[None, :]]
+        P = P.at[re3[:, None, :, None], re3[None, :, None, :]].set(
+            jnp.broadcast_to(P_pp, (Kr, Kr, 3, 3)), mode="drop"
+        )
+        P = P.at[re_idx[:, :, None], re_idx[:, None, :]].add(blk, mode="drop")
+    else:
+        P = P.at[re_idx[:, :, None], re_idx[:, None, :]].set(blk, mode="drop")
     re_w = jnp.where(re_ok, re_slot, L)
     active = active.at[re_w].set(True, mode="drop")
     euclid = euclid.at[re_w].set(True, mode="drop")

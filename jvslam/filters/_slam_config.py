@@ -63,7 +63,10 @@ class SlamConfig:
             on the 30 s default flight it admitted inconsistent matches (NIS of the GPS velocity
             x30).
         min_ransac_support: a RANSAC hypothesis must explain at least this many matches,
-            otherwise no visual update is made in the frame.
+            otherwise no visual update is made in the frame. 5: on the 30 s flight a
+            consensus of 2-3 among 10-20 matches (new landmarks during the climb) pulled the
+            pitch 1 deg off at 0.3 deg std; with 5 the attitude error fell from 1.06 to 0.94
+            deg and the pose NEES was inside its 95 % band 100 % of the time (58 % with 2).
     Landmarks:
         depth_prior: ``"ground"`` (rays below the horizon: inverse depth from the camera
             height over a ground plane, with ``ground_sigma_m``; above: the single guess) or
@@ -71,7 +74,14 @@ class SlamConfig:
         d_min_m: nearest landmark distance considered at initialisation (m).
         ground_sigma_m: std of the ground height around the plane (hills, trees) (m).
         initial_agl_m: height of the body above the ground plane at the first step (m;
-            0.5 for a take-off from the ground); the plane follows the converged landmarks.
+            0.5 for a take-off from the ground; set it for a log that starts in the air);
+            the plane follows the converged landmarks.
+        min_vision_agl_m: vision (search, update, new landmarks) only while the camera is at
+            least this high above the ground plane (m); below, the step sets
+            ``LOW_ALTITUDE``. On the take-off roll the ground 1-5 m ahead breaks the
+            landmark model (``d_min_m``, the depth prior): on the 30 s flight, vision from
+            the first frame turned a +4.5 deg initial yaw error into -3.0 deg at 0.7 deg
+            std during the roll. 0 = always (indoor flights, EuRoC).
         reparam_threshold: inverse depth -> Euclidean when the linearity index is below this
             (Civera et al. 2008: 0.1).
         kill_ratio: delete after ``kill_min_searches`` searches when matched/searched < this.
@@ -81,6 +91,11 @@ class SlamConfig:
         persist_min_matches: see above.
         reentry_inflation: factor on the stored 3x3 marginal covariance at re-entry
             (cross-correlations with the robot are lost there; > 1 compensates).
+        reentry: ``"independent"`` (the stored marginal, no cross-covariance: the landmark
+            re-enters as independent absolute information) or ``"relative"`` (the landmark
+            shares the robot's current absolute position error: ``l = p + n``, ``n`` of the
+            inflated stored marginal, so it informs the pose relative to the map only).
+            See docs/slam.md, "Map beyond the covariance".
     Image checks:
         min_image_std: frames whose RGB std (0..1) is below this are unusable (black, flat).
         frozen_threshold: frames whose mean absolute change from the previous frame is below
@@ -91,9 +106,10 @@ class SlamConfig:
             state (3, body side) following a first-order Gauss-Markov process of std
             ``fc_att_error_sigma_deg`` (roll, pitch, yaw; deg) and correlation time
             ``fc_att_error_tau_s`` (s), plus white noise ``fc_att_white_sigma`` (rad), instead
-            of white noise ``ins_sigma_attitude`` (the INS's model). Off by default: on the
-            30 s flight it did not cure the attitude overconfidence (yaw std 0.26 deg for a
-            3.3 deg error, against 0.18 / 2.0 deg without it), see docs/slam.md.
+            of white noise ``ins_sigma_attitude`` (the INS's model). On by default: fusing
+            a slowly wandering attitude as white noise at the telemetry rate made the
+            attitude std 0.2 deg for a 1.5 deg error (telemetry only, 5-minute flight;
+            with the state 0.45 deg error at a consistent std), see docs/slam.md.
         ins_*: noise levels of :class:`jvslam.filters.InsNoise` (same names and units).
     """
 
@@ -116,25 +132,27 @@ class SlamConfig:
     matcher: str = "host"
     gate_chi2: float = 13.8
     ransac_threshold_px: float = 2.5
-    min_ransac_support: int = 2
+    min_ransac_support: int = 5
     rescue_chi2: float = 0.0
     depth_prior: str = "ground"
     d_min_m: float = 5.0
     ground_sigma_m: float = 8.0
     initial_agl_m: float = 0.5
+    min_vision_agl_m: float = 5.0
     reparam_threshold: float = 0.1
     kill_ratio: float = 0.5
     kill_min_searches: int = 10
     out_of_view_steps: int = 10
     persist_min_matches: int = 5
     reentry_inflation: float = 2.0
+    reentry: str = "independent"
     min_image_std: float = 0.01
     frozen_threshold: float = 1e-4
     use_gps: bool = True
     use_gps_vel: bool = True
     use_attitude: bool = True
     use_baro: bool = True
-    fc_attitude_error_state: bool = False
+    fc_attitude_error_state: bool = True
     fc_att_error_sigma_deg: tuple[float, ...] = (0.8, 0.8, 1.8)
     fc_att_error_tau_s: float = 20.0
     fc_att_white_sigma: float = 0.005
@@ -156,6 +174,10 @@ class SlamConfig:
     def __post_init__(self) -> None:
         if self.depth_prior not in DEPTH_PRIORS:
             raise ValueError(f"depth_prior must be one of {DEPTH_PRIORS}, got {self.depth_prior!r}")
+        if self.reentry not in ("independent", "relative"):
+            raise ValueError(
+                f"reentry must be 'independent' or 'relative', got {self.reentry!r}"
+            )
         if self.matcher not in MATCHERS:
             raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
         if self.patch_size < 5 or self.patch_size % 2 == 0:

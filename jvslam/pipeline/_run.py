@@ -375,6 +375,14 @@ def run_flight(
         "status": _status_counts(out, valid),
         "timings": {**timings, **_slam_timings(out)},
     }
+    n_low = summary["status"].get("low_altitude", 0)
+    if n_low > 0.5 * max(summary["frames"], 1):
+        log(
+            f"warning: vision paused on {n_low} of {summary['frames']} frames: the camera was "
+            f"estimated less than min_vision_agl_m = {cfg.min_vision_agl_m:g} m above the ground "
+            "plane (set initial_agl_m when the log starts in the air, min_vision_agl_m = 0 for "
+            "indoor flights)"
+        )
     if ins is not None:
         summary["ins_status"] = describe_ins_status(np.asarray(ins.status))
     if out_dir is not None:
@@ -469,7 +477,7 @@ def _ratios(scores: dict) -> dict:
 
 
 def _consistency(ds, t_ns, valid, out, settle_s: float) -> dict:
-    """Pose NEES (position 3 dof and position + attitude 6 dof) and its 95 % band."""
+    """NEES of position (3 dof), attitude (3 dof) and pose (6 dof) and their 95 % bands."""
     gt = ground_truth(ds)
     if gt is None or not hasattr(out, "pose_cov"):
         return {}
@@ -494,7 +502,11 @@ def _consistency(ds, t_ns, valid, out, settle_s: float) -> dict:
         e_a = np.asarray(jax.vmap(quat_log)(dq))
     e = np.concatenate([e_p, e_a], axis=1)
     res = {}
-    for name, sl, dof in (("position", slice(0, 3), 3), ("pose", slice(0, 6), 6)):
+    for name, sl, dof in (
+        ("position", slice(0, 3), 3),
+        ("attitude", slice(3, 6), 3),
+        ("pose", slice(0, 6), 6),
+    ):
         ee = e[keep][:, sl]
         PP = P[keep][:, sl, sl]
         ok = np.all(np.isfinite(PP), axis=(1, 2))

@@ -1,0 +1,186 @@
+"""Attitude accuracy and consistency of the EKF-SLAM: telemetry-only runs of the SLAM step
+(IMU + GPS + FC attitude + baro, no vision) and whole SLAM runs, per configuration variant.
+
+For each variant prints the attitude RMSE per body axis (roll, pitch, yaw; deg), the median
+attitude standard deviation the filter claims, the fraction of frames whose attitude NEES
+(3 dof) lies inside its 95 % band, and for SLAM runs the position / pose NEES and the ATE
+after SE(3) alignment next to INS-only, GPS alone and the flight controller (same run).
+
+Usage::
+
+    python experiments/slam_attitude_consistency.py FLIGHT.mcap --robot-only \\
+        '{"white": {"fc_attitude_error_state": false}, "gauss-markov": {}}'
+    python experiments/slam_attitude_consistency.py FLIGHT.mcap \\
+        '{"default": {}, "support 2": {"min_ransac_support": 2}}'
+
+Variants are JSON: name -> SlamConfig field overrides. The first 5 s are left out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+
+def _att_err(q_est: np.ndarray, q_gt: np.ndarray) -> np.ndarray:
+    """Body-side rotation vector log(q_gt^-1 q_est) (N, 3), rad (the pose_cov convention)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jvslam.models import quat_log, quat_multiply
+
+    with jax.enable_x64(True):
+        conj = jnp.asarray(q_gt) * jnp.array([1.0, -1.0, -1.0, -1.0])
+        return np.asarray(jax.vmap(quat_log)(jax.vmap(quat_multiply)(conj, jnp.asarray(q_est))))
+
+
+def _nees_in_band(e: np.ndarray, P: np.ndarray) -> tuple[float, float]:
+    from scipy.stats import chi2
+
+    nees = np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0])
+    lo, hi = chi2.ppf(0.025, e.shape[1]), chi2.ppf(0.975, e.shape[1])
+    return float(np.mean((nees >= lo) & (nees <= hi))), float(np.mean(nees))
+
+
+def _robot_only(ds, steps, meas, calib, cfg):
+    """Telemetry-only run: the SLAM step stopped after propagation + telemetry."""
+    import jax
+    import jax.numpy as jnp
+
+    from jvslam.filters import _slam as S
+    from jvslam.filters._ekf import Gaussian
+    from jvslam.filters._ins import INS_LAYOUT, initial_ins_belief, ins_inputs
+
+    with jax.enable_x64(True):
+        m_used = S._robot_only_measurements(meas, cfg)
+        noise = cfg.ins_noise()
+        noise = jax.tree.map(
+            lambda a: jnp.asarray(a, jnp.float64) if isinstance(a, jax.Array) else a, noise
+        )
+        b0 = initial_ins_belief(m_used, noise)
+        if cfg.fc_attitude_error_state:
+            ra = INS_LAYOUT.robot_dim
+            var_a = np.radians(np.asarray(cfg.fc_att_error_sigma_deg, np.float64)) ** 2
+            P_e = jnp.zeros((ra + 3, ra + 3)).at[:ra, :ra].set(b0.cov)
+            b0 = Gaussian(
+                jnp.concatenate([b0.mean, jnp.zeros(3)]),
+                P_e.at[ra:, ra:].set(jnp.diag(jnp.asarray(var_a))),
+            )
+        cfg1 = cfg.replace(map_capacity=1)
+        state = S.initial_slam_state(b0, cfg1, (calib.height, calib.width))
+        geo = S._Static(
+            calib.camera(), jnp.asarray(calib.R_cam_from_body), jnp.asarray(calib.p_cam_in_body)
+        )
+        n = len(steps)
+        xs = S.SlamStepInputs(
+            ins_inputs(steps, m_used, jnp.float64),
+            jnp.zeros((n, 1, 1, 3), jnp.uint8),
+            jnp.zeros((n, 1, 2)),
+            jnp.zeros((n, 1), bool),
+        )
+
+        def body(st, inp):
+            st2, _ = S.slam_step(cfg1, noise, geo, st, inp, stop_after="propagate")
+            x, P = st2.belief
+            return st2, (x[:7], S._pose_cov(x, P))
+
+        _, (xo, Po) = jax.jit(lambda s, x: jax.lax.scan(body, s, x))(state, xs)
+        return np.asarray(xo), np.asarray(Po)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("flight")
+    ap.add_argument("variants", nargs="?", default='{"default": {}}')
+    ap.add_argument("--robot-only", action="store_true", help="telemetry only (no vision)")
+    args = ap.parse_intermixed_args()
+    from jvslam._cache import enable_compilation_cache
+    from jvslam.filters import CameraCalibration, SlamConfig, prepare_ins_measurements
+    from jvslam.io import build_replay_steps, read_mcap
+    from jvslam.pipeline._run import run_flight
+    from jvslam.pipeline._truth import fc_attitude_track, ground_truth, interpolate_track
+
+    enable_compilation_cache()
+    variants = json.loads(args.variants)
+    ds = read_mcap(args.flight)
+    calib = CameraCalibration.from_dataset_truth(ds)
+    steps = build_replay_steps(ds, t_offset_cam_to_imu=float(calib.t_offset_cam_to_imu))
+    meas = prepare_ins_measurements(steps, ds.reference_lla)
+    t_ns = steps.info.t0_ns + np.round(np.asarray(steps.t) * 1e9).astype(np.int64)
+    p_gt, q_gt, inside = interpolate_track(ground_truth(ds), t_ns)
+    valid = np.asarray(steps.step_valid)
+    keep = valid & inside & (t_ns >= t_ns[valid][0] + int(5e9))
+    fc = fc_attitude_track(ds)
+    _, q_fc, _ = interpolate_track(fc._replace(p_ned=np.zeros((len(fc.t_ns), 3))), t_ns)
+    e_fc = _att_err(q_fc, q_gt)[keep]
+    print(f"{args.flight}: {int(np.sum(keep))} frames scored")
+    print(
+        f"{'variant':22s} {'roll':>5s} {'pitch':>5s} {'yaw':>5s} {'total':>5s} | "
+        f"{'sd r':>5s} {'sd p':>5s} {'sd y':>5s} | {'attNEES%':>8s} "
+        + ("" if args.robot_only else f"{'poseNEES%':>9s} {'ATE':>5s} {'INS':>5s} {'GPS':>5s} ")
+        + "  s"
+    )
+    rm = np.degrees(np.sqrt(np.mean(e_fc**2, 0)))
+    tot = np.degrees(np.sqrt(np.mean(np.sum(e_fc**2, 1))))
+    print(f"{'flight controller':22s} {rm[0]:5.2f} {rm[1]:5.2f} {rm[2]:5.2f} {tot:5.2f} |")
+    for name, kw in variants.items():
+        cfg = SlamConfig().replace(**kw)
+        t0 = time.perf_counter()
+        extra = ""
+        if args.robot_only:
+            xo, Po = _robot_only(ds, steps, meas, calib, cfg)
+        else:
+            import os
+            import pickle
+            import tempfile
+
+            dump = os.path.join(tempfile.mkdtemp(), "run.pkl")
+            os.environ["JVSLAM_RUN_DUMP"] = dump
+            s = run_flight(
+                ds,
+                calibration="truth",
+                config=cfg,
+                out_dir=None,
+                foxglove=False,
+                plots=False,
+                progress=False,
+                log=lambda m: None,
+            )
+            del os.environ["JVSLAM_RUN_DUMP"]
+            with open(dump, "rb") as fh:
+                out = pickle.load(fh)["out"]
+            xo, Po = np.asarray(out.robot_mean), np.asarray(out.pose_cov)
+            m = s["metrics"]
+
+            def g(k, m=m):
+                return m.get(k, {}).get("ate_se3", {}).get("rmse", float("nan"))
+
+            pose_in, _ = _nees_in_band(
+                np.concatenate(
+                    [xo[keep, 0:3] - p_gt[keep], _att_err(xo[keep, 3:7], q_gt[keep])], 1
+                ),
+                Po[keep],
+            )
+            extra = f"{100 * pose_in:9.0f} {g('slam'):5.2f} {g('ins'):5.2f} {g('gps'):5.2f} "
+        e = _att_err(xo[keep, 3:7], q_gt[keep])
+        Pa = Po[keep][:, 3:6, 3:6]
+        att_in, _ = _nees_in_band(e, Pa)
+        rm = np.degrees(np.sqrt(np.mean(e**2, 0)))
+        tot = np.degrees(np.sqrt(np.mean(np.sum(e**2, 1))))
+        sd = np.degrees(np.sqrt(np.median(np.diagonal(Pa, axis1=1, axis2=2), 0)))
+        print(
+            f"{name:22s} {rm[0]:5.2f} {rm[1]:5.2f} {rm[2]:5.2f} {tot:5.2f} | {sd[0]:5.2f} "
+            f"{sd[1]:5.2f} {sd[2]:5.2f} | {100 * att_in:8.0f} {extra}{time.perf_counter() - t0:5.0f}",
+            flush=True,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
