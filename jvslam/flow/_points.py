@@ -465,6 +465,7 @@ def _track_level(
     use: Array,
     n_iters: int,
     config: FlowConfig,
+    rerotate: bool = True,
 ) -> _Level:
     """Track all points at one level in rounds (at most ``point_rounds``): the shift is
     searched within +-``PATCH_MARGIN`` px of the round's start on a grid rotated by the
@@ -472,7 +473,9 @@ def _track_level(
     points away from the border are sampled by block slices; rotated or border points by
     bilinear gathers (the first ``max(8, N // 4)`` of them next to the slices, or all points
     by gathers when there are more). A new round starts where a point reached the margin or
-    its rotation estimate moved by more than ``point_rectify_deg`` from the round's.
+    its rotation estimate moved by more than ``point_rectify_deg`` from the round's (the
+    latter only with ``rerotate``: coarse levels pass their first-order rotation estimate on
+    to the finer level, whose first round is rotated by it, instead of resampling again).
     ``pos``/``alpha``: template centre (level px) and rotation to start from."""
     m = PATCH_MARGIN
     n = pos.shape[0]
@@ -481,6 +484,8 @@ def _track_level(
     thr = float(np.radians(config.point_rectify_deg))
 
     def needs(lv: _Level) -> Array:
+        if not rerotate:
+            return use & lv.hit
         return use & (lv.hit | (jnp.abs(lv.alpha - lv.alpha_r) > thr))
 
     hw = (int(img.shape[0]), int(img.shape[1]))
@@ -630,7 +635,7 @@ def track_point_templates(
         def run(pos=pos, alpha=alpha, use=use, lv=lv, s=s):
             img = _level_image(pyr, lv)
             r = _track_level(img, templates.levels[lv], windows[lv], pos / s, alpha, use,
-                             config.point_track_iters_at(lv), config)  # fmt: skip
+                             config.point_track_iters_at(lv), config, rerotate=False)  # fmt: skip
             return r.pos * s, r.alpha
 
         pos_l, alpha_l = jax.lax.cond(jnp.any(use), run, lambda pos=pos, alpha=alpha: (pos, alpha))
