@@ -1,0 +1,108 @@
+"""Where ``track_point_templates``' time goes: ablations of one call on the bench_points pair.
+
+Same pair, points, predictions and PyrLK reference as ``experiments/bench_points.py``
+(GoPro warp 1.5 deg + (3.2, -1.7) px, prediction = truth + U(-1, 1) px); each variant
+changes one thing (levels via the search sigma, the rotated/gathered path via
+``point_rectify_deg``, rounds, LM iterations) and is timed standalone (level 0 given, coarser
+levels built inside) interleaved with PyrLK; medians of ``--repeats`` rounds, ratio to
+PyrLK's median in the same rounds, EPE against the exact flow.
+
+    nice -n 10 .venv/bin/python experiments/points_profile.py [--points 1 64 256] [--repeats 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault(
+    "JVSLAM_SHARED_DATA", str(Path(__file__).resolve().parents[2] / "shared" / "data")
+)
+
+import numpy as np  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--points", type=int, nargs="+", default=[1, 64, 256])
+    ap.add_argument("--repeats", type=int, default=30)
+    args = ap.parse_args(argv)
+
+    import cv2
+    import jax
+
+    import jvslam.flow as F
+    from jvslam.sim import _footage as syn
+
+    pair = syn.real_warp_pair("gopro", 60) or syn.procedural_pair(0)
+    img0, img1 = pair.img0, pair.img1
+    h, w = img0.shape[:2]
+    base = F.FlowConfig()
+    variants = {
+        "default (sigma 1: 2 levels, rectify 1 deg)": (base, 1.0),
+        "1 level (sigma 0.6)": (base, 0.6),
+        "no rotated path (rectify 90 deg)": (F.FlowConfig(point_rectify_deg=90.0), 1.0),
+        "1 level, no rotated path": (F.FlowConfig(point_rectify_deg=90.0), 0.6),
+        "1 round per level": (F.FlowConfig(point_rounds=1), 1.0),
+        "1 LM iteration per level": (F.FlowConfig(point_track_iters=(1, 1, 1)), 1.0),
+    }
+    pyr0 = F.build_pyramid(img0, base.point_levels)
+    print(f"pair {pair.name}; load {os.getloadavg()[0]:.1f}", file=sys.stderr)
+    out = []
+    for n in args.points:
+        rng = np.random.default_rng(n)
+        pts = np.stack([rng.uniform(20, w - 21, n), rng.uniform(20, h - 21, n)], 1)
+        pts = pts.astype(np.float32)
+        iy, ix = np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)
+        gt = pts + pair.flow[iy, ix]
+        pred = (gt + rng.uniform(-1, 1, gt.shape)).astype(np.float32)
+        fns = {}
+        for name, (cfg, sig) in variants.items():
+            tpl = F.extract_point_templates(pyr0, pts, cfg)
+            cov = np.tile(np.eye(2, dtype=np.float32) * sig**2, (n, 1, 1))
+            f = jax.jit(lambda im, t, p, c, cfg=cfg: F.track_point_templates(
+                (F.to_float_image(im),), t, p, c, cfg))  # fmt: skip
+            fns[name] = (f, (img1, tpl, pred, cov))
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(img1, tpl, pred, cov))
+            print(f"  N={n} {name}: compiled {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+
+        def lk(pts=pts, pred=pred):  # noqa: ANN202
+            g0 = cv2.cvtColor(img0, cv2.COLOR_RGB2GRAY)
+            g1 = cv2.cvtColor(img1, cv2.COLOR_RGB2GRAY)
+            return cv2.calcOpticalFlowPyrLK(g0, g1, pts[:, None], pred[:, None].copy(),
+                                            winSize=(21, 21), maxLevel=2,
+                                            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)  # fmt: skip
+
+        times = {k: [] for k in ["PyrLK", *fns]}
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            lk()
+            times["PyrLK"].append(time.perf_counter() - t0)
+            for k, (f, a) in fns.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(*a))
+                times[k].append(time.perf_counter() - t0)
+        ref = float(np.median(times["PyrLK"]))
+        epe = {"PyrLK": np.linalg.norm(lk()[0][:, 0] - gt, axis=1)}
+        for k, (f, a) in fns.items():
+            epe[k] = np.linalg.norm(np.asarray(f(*a).xy) - gt, axis=1)
+        for k, v in times.items():
+            out.append((n, k, 1e3 * float(np.median(v)), 1e3 * float(np.min(v)),
+                        float(np.median(v)) / ref, float(np.median(epe[k])),
+                        float(np.mean(epe[k]))))  # fmt: skip
+    print(f"\nload average {os.getloadavg()[0]:.1f} / {os.cpu_count()} cpus; {args.repeats} "
+          f"interleaved rounds; jax {jax.__version__}, OpenCV {cv2.__version__}\n")  # fmt: skip
+    print("| points | variant | ms median | ms min | ratio to PyrLK | EPE median | EPE mean |")
+    print("|---|---|---|---|---|---|---|")
+    for r in out:
+        print(f"| {r[0]} | {r[1]} | {r[2]:.2f} | {r[3]:.2f} | {r[4]:.2f} | {r[5]:.3f} | "
+              f"{r[6]:.3f} |")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
