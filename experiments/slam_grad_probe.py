@@ -87,6 +87,14 @@ def main() -> None:
             lambda x: jnp.asarray(x, jnp.float64) if isinstance(x, jax.Array) else x,
             config.ins_noise())
         b0 = initial_ins_belief(meas, noise)
+        if config.fc_attitude_error_state:  # as run_slam: the FC attitude error block
+            from jvslam.filters import INS_LAYOUT, Gaussian
+
+            ra = INS_LAYOUT.robot_dim
+            var_a = np.radians(np.asarray(config.fc_att_error_sigma_deg, np.float64)) ** 2
+            x_e = jnp.concatenate([b0.mean, jnp.zeros(3)])
+            P_e = jnp.zeros((ra + 3, ra + 3)).at[:ra, :ra].set(b0.cov)
+            b0 = Gaussian(x_e, P_e.at[ra:, ra:].set(jnp.diag(jnp.asarray(var_a))))
         geo = _Static(calib.camera(), jnp.asarray(calib.R_cam_from_body),
                       jnp.asarray(calib.p_cam_in_body))
         state = initial_slam_state(b0, config, (calib.height, calib.width))
