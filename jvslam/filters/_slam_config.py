@@ -95,7 +95,9 @@ class SlamConfig:
             re-enters as independent absolute information) or ``"relative"`` (the landmark
             shares the robot's current absolute position error: ``l = p + n``, ``n`` of the
             inflated stored marginal, so it informs the pose relative to the map only).
-            See docs/slam.md, "Map beyond the covariance".
+            Default ``"relative"``: on a 5-minute flight (seed 101) the position NEES mean
+            fell from 2336 to 9.3 and the aligned position error from 1.68 to 1.32 m. See
+            docs/slam.md, "Map beyond the covariance".
     Image checks:
         min_image_std: frames whose RGB std (0..1) is below this are unusable (black, flat).
         frozen_threshold: frames whose mean absolute change from the previous frame is below
@@ -145,7 +147,7 @@ class SlamConfig:
     out_of_view_steps: int = 10
     persist_min_matches: int = 5
     reentry_inflation: float = 2.0
-    reentry: str = "independent"
+    reentry: str = "relative"
     min_image_std: float = 0.01
     frozen_threshold: float = 1e-4
     use_gps: bool = True
