@@ -262,3 +262,59 @@ def test_calibration_from_simulator_truth():
     assert (cal.width, cal.height) == (640, 480)
     ci = CameraCalibration.from_camera_info(ds.camera_info["camera"])
     assert ci.fx == pytest.approx(float(ds.camera_info["camera"].K[0, 0]))
+
+
+def test_relative_reentry_covariance_is_the_linear_map_and_carries_no_absolute_position():
+    """Re-entry ``l = p + n``: the covariance equals A P A^T + B C B^T built explicitly, stays
+    PSD, and a measurement of ``l - p`` (what the landmark tells about the robot's position
+    relative to it) leaves the robot's absolute position untouched."""
+    from jvslam.filters._slam import reentry_covariance
+
+    rng = np.random.default_rng(3)
+    r, L = 23, 3
+    n = r + 6 * L
+    A0 = rng.standard_normal((n, n))
+    P = A0 @ A0.T / n + 0.1 * np.eye(n)
+    re_slots = [1, 2]
+    idx = np.array([[r + 6 * k + j for j in range(6)] for k in re_slots])
+    P[idx.reshape(-1), :] = 0.0
+    P[:, idx.reshape(-1)] = 0.0
+    C = []
+    for _ in re_slots:
+        a = rng.standard_normal((3, 3))
+        C.append(a @ a.T + 0.5 * np.eye(3))
+    blk = np.zeros((2, 6, 6))
+    blk[:, :3, :3] = np.stack(C)
+    p_idx = np.arange(3)
+    with jax.enable_x64(True):
+        got = np.asarray(
+            reentry_covariance(jnp.asarray(P), jnp.asarray(idx), jnp.asarray(p_idx),
+                               jnp.asarray(blk), True)
+        )
+        ind = np.asarray(
+            reentry_covariance(jnp.asarray(P), jnp.asarray(idx), jnp.asarray(p_idx),
+                               jnp.asarray(blk), False)
+        )
+    # explicit: x_new = A x_old + B [n_1; n_2]
+    A = np.eye(n)
+    B = np.zeros((n, 6))
+    for k, li in enumerate(idx):
+        A[li[:3], :] = 0.0
+        A[np.ix_(li[:3], p_idx)] = np.eye(3)
+        B[np.ix_(li[:3], np.arange(3 * k, 3 * k + 3))] = np.eye(3)
+    Cn = np.zeros((6, 6))
+    Cn[:3, :3], Cn[3:, 3:] = C[0], C[1]
+    want = A @ P @ A.T + B @ Cn @ B.T
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert np.min(np.linalg.eigvalsh(0.5 * (got + got.T))) > -1e-10
+    # a measurement of l - p: innovation covariance C, zero gain on the robot's position
+    H = np.zeros((3, n))
+    H[:, p_idx] = -np.eye(3)
+    H[:, idx[0, :3]] = np.eye(3)
+    S = H @ got @ H.T
+    np.testing.assert_allclose(S, C[0], atol=1e-12)
+    gain_p = (got @ H.T @ np.linalg.inv(S))[p_idx]
+    np.testing.assert_allclose(gain_p, 0.0, atol=1e-12)
+    # the independent form: the stored block, no cross-covariance
+    np.testing.assert_allclose(ind[np.ix_(idx[0], idx[0])], blk[0], atol=0)
+    assert np.all(ind[idx[0][:3]][:, :r] == 0.0)

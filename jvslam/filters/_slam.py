@@ -369,6 +369,32 @@ def visual_block_products(P: Array, H_r: Array, H_l: Array, lm_idx: Array) -> tu
 # Initial state
 
 
+def reentry_covariance(
+    P: Array, re_idx: Array, p_idx: Array, blk: Array, relative: bool
+) -> Array:
+    """Covariance with landmarks re-entering from the persistent map.
+
+    ``re_idx`` (K, 6) state indices of the re-entering slots (``n`` = out of range, dropped),
+    whose rows and columns of ``P`` are zero; ``blk`` (K, 6, 6) their own covariance (the
+    inflated stored 3x3 marginal in the position block); ``p_idx`` (3,) the robot position.
+    ``relative=False``: ``blk`` with no cross-covariance. ``relative=True``: ``l = p + n``,
+    ``n ~ N(0, blk)`` independent of the state, so ``Cov(l) = P_pp + blk``, ``Cov(l, x) =
+    P_px`` and ``Cov(l_i, l_k) = P_pp``: a linear map of the old covariance plus an independent
+    block, positive semi-definite by construction."""
+    if not relative:
+        return P.at[re_idx[:, :, None], re_idx[:, None, :]].set(blk, mode="drop")
+    K = re_idx.shape[0]
+    re3 = re_idx[:, 0:3]
+    rows = jnp.tile(P[p_idx, :], (K, 1))  # (3K, n), zero in the re-entering columns
+    P = P.at[re3.reshape(-1), :].set(rows, mode="drop")
+    P = P.at[:, re3.reshape(-1)].set(rows.T, mode="drop")
+    P_pp = P[p_idx[:, None], p_idx[None, :]]
+    P = P.at[re3[:, None, :, None], re3[None, :, None, :]].set(
+        jnp.broadcast_to(P_pp, (K, K, 3, 3)), mode="drop"
+    )
+    return P.at[re_idx[:, :, None], re_idx[:, None, :]].add(blk, mode="drop")
+
+
 def initial_slam_state(
     belief_robot: Gaussian, config: SlamConfig, image_hw: tuple[int, int]
 ) -> SlamState:
@@ -878,24 +904,9 @@ def slam_step(
     blk = jnp.zeros((Kr, 6, 6), x.dtype).at[:, 0:3, 0:3].set(
         config.reentry_inflation * pm_cov[pm_sel]
     )
-    if config.reentry == "relative":
-        # l = p_body + n, n ~ N(0, inflation * stored marginal) independent of the state: the
-        # landmark shares the robot's absolute position error, so re-observing it informs the
-        # pose relative to the map (attitude, relative position), not the absolute position
-        # again (the stored marginal already holds the absolute uncertainty of its time)
-        ip = jnp.asarray(layout.indices("p"))
-        re3 = re_idx[:, 0:3]
-        p_rows = P[ip, :]  # (3, n), zero in the re-entered columns
-        rows = jnp.tile(p_rows, (Kr, 1))
-        P = P.at[re3.reshape(-1), :].set(rows, mode="drop")
-        P = P.at[:, re3.reshape(-1)].set(rows.T, mode="drop")
-        P_pp = P[ip[:, None], ip[None, :]]
-        P = P.at[re3[:, None, :, None], re3[None, :, None, :]].set(
-            jnp.broadcast_to(P_pp, (Kr, Kr, 3, 3)), mode="drop"
-        )
-        P = P.at[re_idx[:, :, None], re_idx[:, None, :]].add(blk, mode="drop")
-    else:
-        P = P.at[re_idx[:, :, None], re_idx[:, None, :]].set(blk, mode="drop")
+    P = reentry_covariance(
+        P, re_idx, jnp.asarray(layout.indices("p")), blk, config.reentry == "relative"
+    )
     re_w = jnp.where(re_ok, re_slot, L)
     active = active.at[re_w].set(True, mode="drop")
     euclid = euclid.at[re_w].set(True, mode="drop")
