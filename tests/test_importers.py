@@ -315,6 +315,16 @@ def test_euroc_roundtrip_through_mcap(shared_data, tmp_path):
     np.testing.assert_array_equal(back.images["camera"].t_ns, ds.images["camera"].t_ns)
     np.testing.assert_array_equal(back.images["camera"][3], ds.images["camera"][3])
     np.testing.assert_allclose(back.camera_info["camera"].K, ds.camera_info["camera"].K)
+    # `jvslam run` without --calibration uses the dataset's own T_BS (synchronised clocks)
+    from jvslam.pipeline._run import resolve_calibration
+
+    cal, source = resolve_calibration(back, None, log=lambda m: None)
+    assert source.startswith("EuRoC")
+    T = np.array(json.loads(ds.metadata["jvslam.euroc.extrinsics"])["T_BS"])
+    np.testing.assert_allclose(cal.R_cam_from_body, T[:3, :3].T)
+    np.testing.assert_allclose(cal.p_cam_in_body, T[:3, 3])
+    assert cal.t_offset_cam_to_imu == 0.0
+    assert (cal.fx, cal.cy) == (ds.camera_info["camera"].K[0, 0], ds.camera_info["camera"].K[1, 2])
 
 
 # ------------------------------------------------------------------------------------ video

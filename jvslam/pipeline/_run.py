@@ -85,9 +85,27 @@ def resolve_calibration(ds, spec: str | Path | None, log: Callable[[str], None] 
             f"{ds.source}: no --calibration given and jvslam.calibration is not available ({e}); "
             "run 'jvslam calibrate flight' first and pass --calibration CALIB.yaml"
         ) from e
+    euroc = (getattr(ds, "metadata", None) or {}).get("jvslam.euroc.extrinsics")
+    if euroc is not None and "camera" in ds.camera_info:
+        # EuRoC: the dataset's own camera-IMU calibration (sensor.yaml T_BS); the camera and
+        # the IMU are hardware-synchronised, so the clock offset is 0
+        ext = json.loads(euroc)
+        cal = CameraCalibration.from_camera_info(
+            ds.camera_info["camera"],
+            np.asarray(ext["R_cam_from_body"], np.float64),
+            np.asarray(ext["p_cam_in_body"], np.float64),
+            0.0,
+        )
+        return cal, "EuRoC sensor.yaml (T_BS, synchronised clocks)"
     log("no --calibration: estimating the camera-telemetry offset and mount rotation ...")
     t = time.perf_counter()
-    fc = calibrate_flight(ds)
+    try:
+        fc = calibrate_flight(ds)
+    except ValueError as e:  # CalibrationError and the solvers' own value errors
+        raise RunError(
+            f"the calibration from the flight failed: {e}. Give one with --calibration "
+            "CALIB.yaml ('jvslam calibrate flight' with other options, or your own file)"
+        ) from e
     log(f"  calibration from the flight in {time.perf_counter() - t:.1f} s")
     return _calibration_from_file(fc, ds), "estimated from the flight (jvslam.calibration)"
 
