@@ -52,8 +52,7 @@ def _robot_only(ds, steps, meas, calib, cfg):
     import jax.numpy as jnp
 
     from jvslam.filters import _slam as S
-    from jvslam.filters._ekf import Gaussian
-    from jvslam.filters._ins import INS_LAYOUT, initial_ins_belief, ins_inputs
+    from jvslam.filters._ins import ins_inputs
 
     with jax.enable_x64(True):
         m_used = S._robot_only_measurements(meas, cfg)
@@ -61,15 +60,7 @@ def _robot_only(ds, steps, meas, calib, cfg):
         noise = jax.tree.map(
             lambda a: jnp.asarray(a, jnp.float64) if isinstance(a, jax.Array) else a, noise
         )
-        b0 = initial_ins_belief(m_used, noise)
-        if cfg.fc_attitude_error_state:
-            ra = INS_LAYOUT.robot_dim
-            var_a = np.radians(np.asarray(cfg.fc_att_error_sigma_deg, np.float64)) ** 2
-            P_e = jnp.zeros((ra + 3, ra + 3)).at[:ra, :ra].set(b0.cov)
-            b0 = Gaussian(
-                jnp.concatenate([b0.mean, jnp.zeros(3)]),
-                P_e.at[ra:, ra:].set(jnp.diag(jnp.asarray(var_a))),
-            )
+        b0 = S.slam_initial_belief(steps, m_used, noise, cfg)
         cfg1 = cfg.replace(map_capacity=1)
         state = S.initial_slam_state(b0, cfg1, (calib.height, calib.width))
         geo = S._Static(

@@ -405,14 +405,19 @@ class AttitudeUpdater(RobotUpdater):
     def noise_cov(self, noise, dtype):
         return _s2(noise.log_sigma_attitude, dtype) * jnp.eye(3, dtype=dtype)
 
-    def residual(self, x, inp, layout):
+    @staticmethod
+    def attitude_then(x, inp, layout):
+        """The body attitude ``attitude_age`` seconds before the step's end (the FC sample's
+        time), rotated back by the last bias-corrected gyro sample."""
         mask = inp.mask
         last = jnp.clip(jnp.sum(mask) - 1, 0, mask.shape[0] - 1)
         w_last = jnp.where(jnp.any(mask), inp.gyro[last], jnp.zeros(3, x.dtype))
-        q_then = quat_multiply(
+        return quat_multiply(
             x[layout["q"]], quat_exp(-(w_last - x[layout["bg"]]) * inp.attitude_age)
         )
-        return attitude_quat_innovation(inp.q_attitude, q_then)
+
+    def residual(self, x, inp, layout):
+        return attitude_quat_innovation(inp.q_attitude, self.attitude_then(x, inp, layout))
 
 
 class BaroUpdater(RobotUpdater):

@@ -227,12 +227,7 @@ class AttitudeErrorUpdater(AttitudeUpdater):
         return (self.white_sigma**2) * jnp.eye(3, dtype=dtype)
 
     def residual(self, x, inp, layout):
-        mask = inp.mask
-        last = jnp.clip(jnp.sum(mask) - 1, 0, mask.shape[0] - 1)
-        w_last = jnp.where(jnp.any(mask), inp.gyro[last], jnp.zeros(3, x.dtype))
-        q_then = quat_multiply(
-            x[layout["q"]], quat_exp(-(w_last - x[layout["bg"]]) * inp.attitude_age)
-        )
+        q_then = self.attitude_then(x, inp, layout)
         q_fc_pred = quat_multiply(q_then, quat_exp(x[layout["att_error"]]))
         return attitude_quat_innovation(inp.q_attitude, q_fc_pred)
 
@@ -1128,6 +1123,22 @@ def _initial_without_attitude(b0: Gaussian, steps, meas, config: SlamConfig) -> 
 _CHUNK_CACHE: dict = {}
 
 
+def slam_initial_belief(steps, meas_used: InsMeasurements, noise: InsNoise, config: SlamConfig):
+    """Initial robot belief: the INS's (attitude from the accelerometer and GPS course when no
+    attitude sensor is used), plus the FC attitude error block at its stationary variance when
+    ``fc_attitude_error_state``."""
+    b0 = initial_ins_belief(meas_used, noise)
+    if not config.use_attitude or not np.any(meas_used.attitude_valid):
+        b0 = _initial_without_attitude(b0, steps, meas_used, config)
+    if config.fc_attitude_error_state:
+        ra = INS_LAYOUT.robot_dim
+        var_a = np.radians(np.asarray(config.fc_att_error_sigma_deg, np.float64)) ** 2
+        x_e = jnp.concatenate([b0.mean, jnp.zeros(3)])
+        P_e = jnp.zeros((ra + 3, ra + 3)).at[:ra, :ra].set(b0.cov)
+        b0 = Gaussian(x_e, P_e.at[ra:, ra:].set(jnp.diag(jnp.asarray(var_a))))
+    return b0
+
+
 def _compiled_chunk(config: SlamConfig, state, xs, noise, geo):
     """The compiled scan over one chunk, cached per configuration and input shapes."""
 
@@ -1185,20 +1196,12 @@ def run_slam(
         noise = jax.tree.map(
             lambda a: jnp.asarray(a, jnp.float64) if isinstance(a, jax.Array) else a, noise
         )
-        b0 = initial_ins_belief(meas_used, noise)
-        if not config.use_attitude or not np.any(meas_used.attitude_valid):
-            b0 = _initial_without_attitude(b0, steps, meas_used, config)
+        b0 = slam_initial_belief(steps, meas_used, noise, config)
         geo = _Static(
             calib.camera(),
             jnp.asarray(calib.R_cam_from_body, jnp.float64),
             jnp.asarray(calib.p_cam_in_body, jnp.float64),
         )
-        if config.fc_attitude_error_state:
-            ra = INS_LAYOUT.robot_dim
-            var_a = np.radians(np.asarray(config.fc_att_error_sigma_deg, np.float64)) ** 2
-            x_e = jnp.concatenate([b0.mean, jnp.zeros(3)])
-            P_e = jnp.zeros((ra + 3, ra + 3)).at[:ra, :ra].set(b0.cov)
-            b0 = Gaussian(x_e, P_e.at[ra:, ra:].set(jnp.diag(jnp.asarray(var_a))))
         state = initial_slam_state(b0, config, (calib.height, calib.width))
         outs = []
         compile_s = 0.0
