@@ -109,6 +109,26 @@ def test_gopro_gravity_matches_accel(gopro):
     assert np.degrees(np.arccos(cosang)) < 5.0
 
 
+def test_gopro_stabilised_video_is_flagged(gopro):
+    """The MAX sample's IORI (stabilised image vs body) is far from identity: the importer
+    warns, and the image orientation CORI x IORI indeed turns far less per frame than the body
+    (the frames do not rotate with the gyro; experiments/gopro_stabilization.py shows the video's
+    own rotation follows CORI x IORI)."""
+    from scipy.spatial.transform import Rotation
+
+    assert any("electronically stabilised" in w for w in gopro.warnings)
+    c = gopro.streams["camera_orientation"]["q_ref_from_body"]
+    r_c = Rotation.from_quat(np.asarray(c, float)[:, [1, 2, 3, 0]])
+    q = np.asarray(gopro.streams["image_orientation"]["q_raw"], float)
+    Rg = Rotation.from_quat(q[:, [1, 3, 2, 0]]).as_matrix()
+    R = im.R_FRD_FROM_GOPRO
+    r_i = Rotation.from_matrix(R @ Rg @ R.T)
+    n = min(len(r_c), len(r_i))
+    body = (r_c[: n - 1].inv() * r_c[1:n]).magnitude()
+    image = ((r_c * r_i)[: n - 1].inv() * (r_c * r_i)[1:n]).magnitude()
+    assert np.median(image) < 0.3 * np.median(body), (np.median(image), np.median(body))
+
+
 def test_gopro_frames_and_video_timing(gopro, shared_data):
     import cv2
 

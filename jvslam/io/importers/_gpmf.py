@@ -903,6 +903,20 @@ def _gpmf_to_dataset(
         ds.streams["image_orientation"] = Stream(
             "image_orientation", t, {"q_raw": v}, "/gopro/iori", "gopro_imu"
         )
+        # IORI = the stabilised image's orientation relative to the camera body: far from
+        # identity means in-camera stabilisation rotated the frames against the gyro
+        # (experiments/gopro_stabilization.py: on the MAX sample the video rotates 0.03 deg per
+        # frame while the body turns 0.33; CORI x IORI predicts the video to 0.016 deg).
+        qn = np.asarray(v, np.float64)
+        qn = qn / np.maximum(np.linalg.norm(qn, axis=1, keepdims=True), 1e-12)
+        ang = np.degrees(2.0 * np.arccos(np.clip(np.abs(qn[:, 0]), 0.0, 1.0)))
+        if ang.size and np.median(ang) > 0.5:
+            ds.warnings.append(
+                f"{source}: the video is electronically stabilised (IORI image orientation "
+                f"{np.median(ang):.1f} deg median, {np.max(ang):.1f} deg max from the camera "
+                "body): its frames do not rotate with the gyro, so flight calibration and SLAM "
+                "will not fit; record with stabilisation (HyperSmooth) off"
+            )
     magn = get("MAGN", is_cam)
     if magn is not None:
         c, t, v = magn
