@@ -110,18 +110,26 @@ def main() -> None:
         [to_cam(img_b[k].inv() * img_b[k + 1]) for k in range(len(tf) - 1)]
     )
     ang = lambda v: np.degrees(np.linalg.norm(v, axis=-1))  # noqa: E731
-    print(f"{a.clip.name}: {len(idx)} frames, {int(ok.sum())} textured pairs, nominal "
-          f"equidistant fx = {a.fx:g} px")
-    print(f"IORI angle from identity (deg): median {np.median(iori.magnitude()) * 57.3:.2f}, "
-          f"max {np.max(iori.magnitude()) * 57.3:.2f}")
+    print(
+        f"{a.clip.name}: {len(idx)} frames, {int(ok.sum())} textured pairs, nominal "
+        f"equidistant fx = {a.fx:g} px"
+    )
+    print(
+        f"IORI angle from identity (deg): median {np.median(iori.magnitude()) * 57.3:.2f}, "
+        f"max {np.max(iori.magnitude()) * 57.3:.2f}"
+    )
     print(f"measured camera rotation per pair (deg): median {np.median(ang(phi_cam[ok])):.3f}")
-    print("\n| prediction | median rotation (deg) | RMS error vs video (deg) | "
-          "median error (deg) | error / video rotation |")
+    print(
+        "\n| prediction | median rotation (deg) | RMS error vs video (deg) | "
+        "median error (deg) | error / video rotation |"
+    )
     print("|---|---|---|---|---|")
     for name, p in preds.items():
         e = ang(phi_cam[ok] - p[ok])
-        print(f"| {name} | {np.median(ang(p[ok])):.3f} | {np.sqrt(np.mean(e**2)):.3f} | "
-              f"{np.median(e):.3f} | {np.median(e) / np.median(ang(phi_cam[ok])):.2f} |")
+        print(
+            f"| {name} | {np.median(ang(p[ok])):.3f} | {np.sqrt(np.mean(e**2)):.3f} | "
+            f"{np.median(e):.3f} | {np.median(e) / np.median(ang(phi_cam[ok])):.2f} |"
+        )
 
 
 if __name__ == "__main__":

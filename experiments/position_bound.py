@@ -108,7 +108,9 @@ def aligned_ate(t: np.ndarray, p: np.ndarray, gt) -> float:
 
     q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
     est = jev.Trajectory(t, p, q, name="estimate")
-    return float(jev.evaluate(est, gt, align="se3", sync="interpolate", rpe_delta=None)["ate_m"]["rmse"])
+    return float(
+        jev.evaluate(est, gt, align="se3", sync="interpolate", rpe_delta=None)["ate_m"]["rmse"]
+    )
 
 
 def main() -> None:
@@ -181,8 +183,10 @@ def main() -> None:
         )
 
     print(f"\nSE(3)-aligned ATE (m), {a.duration:g} s simulated flights, after 5 s settling")
-    print("| seed | GPS | INS | oracle (exact shape) | oracle / INS | 0.5x INS | "
-          "INS, GPS w/o wander | INS w/o GPS velocity |")
+    print(
+        "| seed | GPS | INS | oracle (exact shape) | oracle / INS | 0.5x INS | "
+        "INS, GPS w/o wander | INS w/o GPS velocity |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
