@@ -17,6 +17,7 @@ from jvslam.calibration._body_rotation import (
 from jvslam.calibration._camera_rotation import fit_rotation_from_rays
 from jvslam.calibration._flight import (
     CameraRotations,
+    _jac_fn,
     calibrate_from_rotations,
     make_residual_fn,
     parameter_std,
@@ -130,7 +131,7 @@ def test_pair_fit_recovers_rotation_with_translation_and_outliers():
 
 
 def test_residual_jacobian_vs_finite_differences():
-    rot, tg, wg, R_cb = _synthetic(duration=6.0)
+    rot, tg, wg, R_cb = _synthetic()  # the shapes of the recovery tests: shared compiles
     rates = make_body_rates(tg, wg, np.array([0.001, 0.0, -0.001]))
     free = ("offset", "rotation", "bias", "focal")
     residuals, _ = make_residual_fn(free)
@@ -146,12 +147,15 @@ def test_residual_jacobian_vs_finite_differences():
             "s0": jnp.asarray(1.0), "s_lin": jnp.asarray(1.0),
         }  # fmt: skip
         theta = jnp.asarray([0.1231, 0.01, -0.02, 0.005, 0.003, -0.002, 0.001, 1.01])
-        J = np.asarray(jax.jacfwd(residuals)(theta, args))
-        Jr = np.asarray(jax.jacrev(residuals)(theta, args))
+        # the refinement's own jitted Jacobian and residuals (compiled once, shared with the
+        # focal refinement test below: same shapes); reverse mode as a second opinion
+        J = np.asarray(_jac_fn(free)(theta, args)[0])
+        Jr = np.asarray(jax.jit(jax.jacrev(residuals))(theta, args))
+        res_fn = _jac_fn(free, jac=False)
         h = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
         fd = np.stack([
-            (np.asarray(residuals(theta.at[i].add(h[i]), args))
-             - np.asarray(residuals(theta.at[i].add(-h[i]), args))) / (2 * h[i])
+            (np.asarray(res_fn(theta.at[i].add(h[i]), args))
+             - np.asarray(res_fn(theta.at[i].add(-h[i]), args))) / (2 * h[i])
             for i in range(theta.shape[0])
         ], axis=1)  # fmt: skip
     scale = np.max(np.abs(fd), axis=0)
@@ -269,3 +273,45 @@ def test_bad_input_one_line_errors(tmp_path):
     del ds.streams["imu"]
     with pytest.raises(CalibrationError, match="telemetry"):
         calibrate_flight(ds)
+
+
+@pytest.mark.slow  # ~20 s: compiles the refinement with the focal scale free
+def test_focal_refinement_leaves_the_callers_rotations_alone(monkeypatch):
+    # regression: with refine_focal the pairs are re-fitted at the new focal scale, and that
+    # re-fit used to overwrite the caller's rot.phi / cov / dphi_dscale / focal_scale in place
+    # (a second call on the same rotations, e.g. the benchmark's next row, started from them)
+    import jvslam.calibration._flight as fl
+
+    rot, tg, wg, R_cb = _synthetic()  # the shapes of the tests above: shared compiles
+    # measured rotations 3 % short: phi(s) = phi_true (1 - 0.03) + phi_true (s - 1)
+    true_scale = 1.03
+    phi_true = rot.phi.copy()
+    rot.phi = phi_true * (2.0 - true_scale)
+    rot.dphi_dscale = phi_true.copy()
+    P = rot.phi.shape[0]
+    rot.centers, rot.flow, rot.weight = np.zeros((4, 2)), np.zeros((P, 4, 2)), np.ones((P, 4))
+    calls = []
+
+    def refit(camera, centers, flow, weight, s=1.0, progress=None):
+        # the pair fit as a function of the focal scale, linear as the refinement assumes
+        calls.append(float(s))
+        return {"phi": phi_true * (2.0 - true_scale) + phi_true * (s - 1.0), "cov": rot.cov.copy(),
+                "dphi": phi_true.copy(), "n_used": np.full(P, 200)}  # fmt: skip
+
+    monkeypatch.setattr(fl, "fit_pairs", refit)
+    from jvslam.models import Camera
+
+    cam = Camera.from_opencv(np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]]), np.zeros(5), 64,
+                             48, "radtan")  # fmt: skip
+    before = {k: np.array(getattr(rot, k), copy=True) for k in ("phi", "cov", "dphi_dscale")}
+    with _no_warn():
+        res = calibrate_from_rotations(rot, tg, wg, "gyro", camera=cam, refine_focal=True,
+                                       keep_rotations=True)  # fmt: skip
+    assert calls, "the focal moved by > 0.2 %: the pairs must have been re-fitted"
+    assert abs(res.focal_scale - true_scale) < 2e-3
+    for k, v in before.items():
+        np.testing.assert_array_equal(getattr(rot, k), v, err_msg=k)
+    assert rot.focal_scale == 1.0
+    assert float(res.camera.intrinsics.fx) == pytest.approx(50.0 * res.focal_scale)
+    # the returned rotations are the re-fitted copy
+    assert res.rotations is not rot and res.rotations.focal_scale == pytest.approx(calls[-1])

@@ -21,7 +21,7 @@ from __future__ import annotations
 import time
 import warnings as _warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -686,7 +686,8 @@ def calibrate_from_rotations(
 ) -> FlightCalibration:
     """Stages 2-5 of :func:`calibrate_flight` on given per-pair camera rotations and body rate
     samples ``t_body`` (N,) s (same time origin as ``rot``), ``w_body`` (N, 3) rad/s; ``kind``
-    "gyro" or "fc_attitude" (rates from :func:`rates_from_attitude`, no bias)."""
+    "gyro" or "fc_attitude" (rates from :func:`rates_from_attitude`, no bias). ``rot`` is not
+    modified (the focal refinement re-fits a copy; ``keep_rotations`` returns that copy)."""
     import jax
     import jax.numpy as jnp
     import optimistix as optx
@@ -695,6 +696,9 @@ def calibrate_from_rotations(
     from ._body_rotation import make_body_rates
 
     src = source
+    # the focal refinement re-fits the pairs: work on a copy, the caller's ``rot`` (e.g. shared
+    # by several calls) keeps its rotations and focal scale
+    rot = replace(rot)
     tb, wb = np.asarray(t_body, np.float64), np.asarray(w_body, np.float64)
     lo, hi = float(offset_range[0]), float(offset_range[1])
     if not hi > lo:
