@@ -341,11 +341,20 @@ def test_flow_at_points_agrees_with_hierarchy(warped_real):
     d = np.linalg.norm(np.asarray(rp.flow) - np.asarray(r.flow)[idx], axis=1)
     ok = np.asarray(r.determinable)[idx]
     assert np.median(d[ok]) < 0.03 and np.mean(d[ok] < 0.1) > 0.9, d
+    # points have no neighbours: failed = not determinable or quality < fail_quality
+    want = ~np.asarray(rp.determinable) | (np.asarray(rp.quality) < HIER_CFG.fail_quality)
+    np.testing.assert_array_equal(np.asarray(rp.failed), want)
 
 
-def test_middlebury_vs_lk_and_ground_truth(middlebury):
+@pytest.fixture(scope="module")
+def middlebury_flow(middlebury):
+    a, b, _ = middlebury
+    return F.hierarchical_flow(a, b, HIER_CFG)
+
+
+def test_middlebury_vs_lk_and_ground_truth(middlebury, middlebury_flow):
     a, b, gt = middlebury
-    r = F.hierarchical_flow(a, b, HIER_CFG)
+    r = middlebury_flow
     c = np.asarray(r.centers)
     ours = np.asarray(r.flow)
     ix, iy = np.round(c[:, 0]).astype(int), np.round(c[:, 1]).astype(int)
@@ -365,9 +374,40 @@ def test_middlebury_vs_lk_and_ground_truth(middlebury):
     assert np.median(epe[m]) < 0.3 and np.median(epe[m]) < 1.5 * np.median(epe_lk[m]) + 0.05
 
 
+def _binary_auc(flag: np.ndarray, positive: np.ndarray) -> float:
+    """ROC AUC of a binary score: (TPR + TNR) / 2."""
+    return 0.5 * (flag[positive].mean() + (~flag[~positive]).mean())
+
+
+def test_failed_flag_separates_large_errors(middlebury, middlebury_flow):
+    """``FlowResult.failed`` (= not determinable or ``combined_quality < fail_quality``) on
+    Middlebury RubberWhale against its exact ground truth (5 levels, 256 windows; not among
+    the pairs the threshold was chosen on): ROC AUC of the flag for EPE > 1 px >= 0.8
+    (measured 0.84, docs/flow.md), well above the former last-LM-step flag (now
+    ``not_converged``, 0.6), and it flags a minority of the windows."""
+    _, _, gt = middlebury
+    r = middlebury_flow
+    c = np.asarray(r.centers)
+    g = gt[np.round(c[:, 1]).astype(int), np.round(c[:, 0]).astype(int)]
+    known = np.all(np.abs(g) < 1e9, axis=1)
+    epe = np.linalg.norm(np.asarray(r.flow) - g, axis=1)[known]
+    failed = np.asarray(r.failed)[known]
+    comb = np.asarray(F.combined_quality(r.quality, r.median_residual))[known]
+    det = np.asarray(r.determinable)[known]
+    np.testing.assert_array_equal(failed, ~det | (comb < HIER_CFG.fail_quality))
+    pos = epe > 1.0
+    assert pos.sum() >= 8 and (~pos).sum() >= 100
+    auc = _binary_auc(failed, pos)
+    auc_old = _binary_auc(np.asarray(r.not_converged)[known], pos)
+    assert auc >= 0.8 and auc > auc_old + 0.1, (auc, auc_old)
+    assert failed.mean() < 0.35
+    assert epe[failed].mean() > 3 * epe[~failed].mean()
+
+
 def test_lm_failed_flag_means_not_converged():
-    """``failed`` is set when the last proposed LM step exceeds ``fail_step`` (default
-    ``FlowConfig.gn_fail_step``): one iteration from 0.7 px away is not converged, eight are."""
+    """The search's ``failed`` (``FlowResult.not_converged``) is set when the last proposed
+    LM step exceeds ``fail_step`` (default ``FlowConfig.gn_fail_step``): one iteration from
+    0.7 px away is not converged, eight are."""
     img0, img1 = textured_pair(params=TRUTHS[0])
     tmpl = F.make_template(img0, CENTER, WIN)
     fs = F.FlowConfig().gn_fail_step

@@ -41,10 +41,16 @@ class FlowConfig(eqx.Module):
         gn_lambda0: initial Marquardt damping (relative to diag(J^T J)).
         gn_tol: convergence threshold on the LM step (px, with rotation scaled by
             ``rot_radius``).
-        gn_fail_step: LM: ``failed`` when the last proposed step (evaluated or not) is
-            longer than this (px). 1/4 px: on the benchmark pairs 0-32 % of windows, with
-            mean EPE 0.05-0.18 px for the others vs 0.3-4 px for the flagged ones (with the
-            descent's 1/8 px, 12-63 % were flagged, most of them fine).
+        gn_fail_step: LM: ``FlowResult.not_converged`` (and the point tracker's
+            ``NOT_CONVERGED``) when the last proposed step (evaluated or not) is longer than
+            this (px). 1/4 px: on the benchmark pairs 0-32 % of windows, with mean EPE
+            0.05-0.18 px for the others vs 0.3-4 px for the flagged ones, but as a predictor
+            of EPE > 1 px only ROC AUC 0.6 (``experiments/flow_failed_flag.py``).
+        fail_quality: ``FlowResult.failed`` = not determinable or ``combined_quality <
+            fail_quality`` (full frame; ``quality < fail_quality`` for
+            :func:`flow_at_points`). Chosen on the benchmark pairs for the flag's ROC AUC
+            for EPE > 1 px and checked on held-out pairs (docs/flow.md, "The `failed`
+            flag").
         max_steps: descent: steps before giving up (then ``failed``).
         stop_step: descent: stop when the step length falls below this (px).
         step0: descent: initial step length (px).
@@ -132,6 +138,7 @@ class FlowConfig(eqx.Module):
     gn_lambda0: float = 1e-3
     gn_tol: float = 1e-3
     gn_fail_step: float = 0.25
+    fail_quality: float = 0.8
     max_steps: int = 50
     stop_step: float = 1.0 / 8.0
     step0: float = 0.5

@@ -198,6 +198,7 @@ _NPZ_FIELDS = (
     "median_residual",
     "cov",
     "failed",
+    "not_converged",
     "determinable",
     "n_steps",
     "ssd",

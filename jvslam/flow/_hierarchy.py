@@ -28,7 +28,7 @@ import numpy as np
 from ._config import FlowConfig
 from ._inverse_compositional import inverse_compositional
 from ._pyramid import build_pyramid, pyramid_shapes
-from ._quality import MatchQuality, match_quality, median_test
+from ._quality import MatchQuality, combined_quality, match_quality, median_test
 from ._search import SearchResult, descent, gauss_newton, particles
 from ._template import Template, make_template, rotation_2d, ssd_of, template_offsets
 
@@ -66,7 +66,14 @@ class FlowResult(eqx.Module):
             (:func:`~._quality.median_test`; > 2 = outlier; 0 for :func:`flow_at_points`).
         cov: (N, 2, 2) flow covariance, level-0 px^2.
         n_steps: (N,) int32 iterations used at the last level.
-        failed: (N,) bool, the search did not converge.
+        failed: (N,) bool, the window's flow is not to be trusted: not ``determinable`` or
+            ``combined_quality(quality, median_residual) < FlowConfig.fail_quality`` (for
+            :func:`flow_at_points`, where there are no neighbours, ``quality <
+            fail_quality``). Chosen to separate windows with EPE > 1 px from the others
+            (docs/flow.md, "The `failed` flag").
+        not_converged: (N,) bool, the last LM step was longer than ``gn_fail_step`` (the
+            descent: it hit ``max_steps``); what ``failed`` meant before: weak evidence of a
+            bad window (ROC AUC 0.6 for EPE > 1 px), most such windows are fine.
         determinable: (N,) bool, the match constrains both flow components.
         levels: per window level (coarsest first) :class:`LevelResult`; empty for
             :func:`flow_at_points`.
@@ -85,6 +92,7 @@ class FlowResult(eqx.Module):
     cov: Array
     n_steps: Array
     failed: Array
+    not_converged: Array
     determinable: Array
     levels: tuple[LevelResult, ...] = ()
     grid_shape: tuple[int, int] = eqx.field(static=True, default=(0, 0))
@@ -302,10 +310,12 @@ def _result(
     scale: float,
     levels: tuple,
     grid_shape: tuple[int, int],
+    fail_quality: float,
     median_residual: Array | None = None,
 ) -> FlowResult:
     if median_residual is None:
         median_residual = jnp.zeros_like(q.quality)
+    failed = ~q.determinable | (combined_quality(q.quality, median_residual) < fail_quality)
     return FlowResult(
         centers=centers0,
         flow=res.params[:, :2] * scale,
@@ -318,7 +328,8 @@ def _result(
         median_residual=median_residual,
         cov=q.cov,
         n_steps=res.n_steps,
-        failed=res.failed,
+        failed=failed,
+        not_converged=res.failed,
         determinable=q.determinable,
         levels=levels,
         grid_shape=grid_shape,
@@ -376,7 +387,16 @@ def _hierarchical_flow_pyr(
         prev_centers = centers0
     flow = res.params[:, :2]
     r = median_test(flow, (n_side, n_side), q.determinable)
-    return _result(jnp.asarray(centers0), res, q, 1.0, tuple(levels), (n_side, n_side), r)
+    return _result(
+        jnp.asarray(centers0),
+        res,
+        q,
+        1.0,
+        tuple(levels),
+        (n_side, n_side),
+        config.fail_quality,
+        r,
+    )
 
 
 @eqx.filter_jit
@@ -467,4 +487,4 @@ def flow_at_points(
             p == 0 and config.zncc,
         )
         params0 = res.params / sv
-    return _result(pts, res, q, 1.0, (), (n, 1))
+    return _result(pts, res, q, 1.0, (), (n, 1), config.fail_quality)
