@@ -90,6 +90,19 @@ def main() -> int:
     ap.add_argument("flight")
     ap.add_argument("variants", nargs="?", default='{"default": {}}')
     ap.add_argument("--robot-only", action="store_true", help="telemetry only (no vision)")
+    ap.add_argument(
+        "--mount-error-deg",
+        default=None,
+        help="run with a WRONG mount: 'r,p,y' rotation vector (deg, body side) e; the filter "
+        "gets R_cam_from_body Exp(-e), so the correct online mount correction is d = e",
+    )
+    ap.add_argument(
+        "--focal-error",
+        type=float,
+        default=0.0,
+        help="run with a WRONG focal length: fx, fy given to the filter times (1 + this); "
+        "the correct online focal scale is then 1 / (1 + this)",
+    )
     args = ap.parse_intermixed_args()
     from jvslam._cache import enable_compilation_cache
     from jvslam.filters import CameraCalibration, SlamConfig, prepare_ins_measurements
@@ -103,6 +116,27 @@ def main() -> int:
     calib = CameraCalibration.from_dataset_truth(ds)
     steps = build_replay_steps(ds, t_offset_cam_to_imu=float(calib.t_offset_cam_to_imu))
     meas = prepare_ins_measurements(steps, ds.reference_lla)
+    run_calib, e_mount = "truth", None
+    if args.mount_error_deg or args.focal_error:
+        from scipy.spatial.transform import Rotation
+
+        from jvslam.calibration import Calibration
+
+        e_mount = np.radians(
+            np.asarray([float(v) for v in (args.mount_error_deg or "0,0,0").split(",")])
+        )
+        R_given = calib.R_cam_from_body @ Rotation.from_rotvec(-e_mount).as_matrix()
+        g = 1.0 + args.focal_error
+        K = np.array([[calib.fx * g, 0, calib.cx], [0, calib.fy * g, calib.cy], [0, 0, 1.0]])
+        run_calib = Calibration(
+            calib.width, calib.height, K, calib.distortion_model,
+            np.asarray(calib.distortion, float), R_cam_from_body=R_given,
+            p_cam_in_body=calib.p_cam_in_body, t_offset_cam_to_imu=calib.t_offset_cam_to_imu,
+        )  # fmt: skip
+        print(
+            f"mount given to the filter is off by e = {np.degrees(e_mount).round(3)} deg, "
+            f"focal by {100 * args.focal_error:+.2f} %"
+        )
     t_ns = steps.info.t0_ns + np.round(np.asarray(steps.t) * 1e9).astype(np.int64)
     p_gt, q_gt, inside = interpolate_track(ground_truth(ds), t_ns)
     valid = np.asarray(steps.step_valid)
@@ -135,7 +169,7 @@ def main() -> int:
             os.environ["JVSLAM_RUN_DUMP"] = dump
             s = run_flight(
                 ds,
-                calibration="truth",
+                calibration=run_calib,
                 config=cfg,
                 out_dir=None,
                 foxglove=False,
@@ -159,6 +193,19 @@ def main() -> int:
                 Po[keep],
             )
             extra = f"{100 * pose_in:9.0f} {g('slam'):5.2f} {g('ins'):5.2f} {g('gps'):5.2f} "
+            if e_mount is not None and cfg.mount_error_state:
+                d, sd_d = np.degrees(out.mount_error[-1]), np.degrees(out.mount_error_std[-1])
+                print(
+                    f"  {name}: final mount correction d = {d.round(3)} +- {sd_d.round(3)} deg "
+                    f"(truth {np.degrees(e_mount).round(3)}; error "
+                    f"{np.degrees(np.linalg.norm(out.mount_error[-1] - e_mount)):.3f} deg)"
+                )
+            if e_mount is not None and cfg.focal_error_state:
+                f_true = 1.0 / (1.0 + args.focal_error)
+                print(
+                    f"  {name}: final focal scale {out.focal_scale[-1]:.4f} +- "
+                    f"{out.focal_scale_std[-1]:.4f} (truth {f_true:.4f})"
+                )
         e = _att_err(xo[keep, 3:7], q_gt[keep])
         Pa = Po[keep][:, 3:6, 3:6]
         att_in, _ = _nees_in_band(e, Pa)

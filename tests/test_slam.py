@@ -32,8 +32,9 @@ from jvslam.filters._slam import (
     _predict_all,
     _project_slot,
     _Static,
+    pose_indices,
 )
-from jvslam.models import euler_to_quat, quat_to_euler
+from jvslam.models import euler_to_quat, idp_to_euclidean, quat_to_euler
 
 
 def _calib() -> CameraCalibration:
@@ -96,6 +97,53 @@ def test_per_block_jacobians_match_finite_differences():
         back, ok = _project_slot(pose, lm, False, geo, 0.0)[0], True
         np.testing.assert_allclose(back, q0, atol=1e-6)
         assert ok
+
+
+def test_mount_and_focal_blocks_match_finite_differences_and_opencv():
+    """The camera vector with the mount correction d and the log focal scale s ([p, q, d, s]):
+    d = s = 0 gives the plain pose's pixels; (d, s) equals projecting with the rotated mount
+    R_cb Exp(d) and fx, fy times exp(s) through OpenCV; the Jacobian columns match central
+    differences; the landmark initialisation Jacobian covers d and s too."""
+    import cv2
+
+    geo = _geo(_calib())
+    pose = _pose()
+    d = jnp.asarray([0.004, -0.007, 0.002])  # ~0.5 deg
+    uv = jnp.asarray([[150.0, 300.0], [320.0, 240.0], [480.0, 350.0]])
+    lms = jnp.stack([_init_landmark(pose, q, 0.01, geo) for q in uv])
+    euclid = jnp.asarray([False, False, False])
+    layout = slam_layout(SlamConfig(map_capacity=4))
+    pidx = pose_indices(layout)
+    assert pidx.shape == (11,)
+    x = jnp.zeros(layout.robot_dim).at[_POSE].set(pose)
+    pred = jax.jit(lambda x_: _predict_all(x_, lms, euclid, geo, 6.0, pidx))
+    uv0, _, _, _, _ = pred(x)
+    np.testing.assert_allclose(uv0, uv, atol=1e-6)  # d = 0: back to the pixels
+    f_scale = 1.02
+    x_d = x.at[pidx[7:10]].set(d).at[pidx[10]].set(np.log(f_scale))
+    uv_d, valid, _, J_r, _ = pred(x_d)
+    assert bool(jnp.all(valid)) and J_r.shape == (3, 2, 11)
+    # OpenCV with the rotated mount: R_cam_from_ned = R_cb Exp(d) R_body_from_ned
+    from jvslam.models import quat_to_rotmat
+    from jvslam.models._rotation import quat_exp
+
+    R_cb = np.asarray(geo.R_cam_from_body) @ np.asarray(quat_to_rotmat(quat_exp(d)))
+    R_nb = np.asarray(quat_to_rotmat(pose[3:7]))
+    p_cam = np.asarray(pose[0:3]) + R_nb @ np.asarray(geo.p_cam_in_body)
+    R_cn = R_cb @ R_nb.T
+    c = _calib()
+    K = np.array([[c.fx * f_scale, 0, c.cx], [0, c.fy * f_scale, c.cy], [0, 0, 1.0]])
+    pts = np.stack([np.asarray(idp_to_euclidean(lm)) for lm in lms])
+    rvec, _ = cv2.Rodrigues(R_cn)
+    tvec = -R_cn @ p_cam
+    ref, _ = cv2.projectPoints(pts, rvec, tvec, K, np.asarray(c.distortion))
+    np.testing.assert_allclose(np.asarray(uv_d), ref[:, 0, :], atol=1e-6)
+    pose10 = x_d[pidx]
+    for k in range(3):
+        f = lambda pp, k=k: _project_slot(pp, lms[k], euclid[k], geo, 6.0)[0]  # noqa: E731
+        np.testing.assert_allclose(J_r[k], _fd_jacobian(f, pose10), rtol=1e-5, atol=1e-4)
+    g = lambda pp: _init_landmark(pp, uv[1], jnp.asarray(0.01), geo)  # noqa: E731
+    np.testing.assert_allclose(jax.jacfwd(g)(pose10), _fd_jacobian(g, pose10), atol=1e-6)
 
 
 def test_block_products_equal_dense_jacobian():

@@ -64,6 +64,7 @@ from jvslam.filters._state import (
     normalise_quaternion_block,
     propagate_robot_block,
 )
+from jvslam.models._camera import Camera, Pinhole
 from jvslam.models._landmark import (
     idp_to_euclidean,
     inverse_depth_from_ray,
@@ -72,7 +73,7 @@ from jvslam.models._landmark import (
 )
 from jvslam.models._measurement import attitude_quat_innovation, camera_pose_in_ned
 from jvslam.models._motion import quat_tangent_jacobian
-from jvslam.models._rotation import quat_exp, quat_multiply
+from jvslam.models._rotation import quat_exp, quat_multiply, quat_to_rotmat
 
 Array = jax.Array
 
@@ -166,6 +167,10 @@ class SlamOutput(NamedTuple):
         nis: (S, 5) normalised innovation squared of those updates (0 when none).
         n_active, n_new, n_matched, n_inliers, n_deleted, n_reobserved, n_searched,
             n_visible, n_to_persistent: (S,) int32 counts.
+        mount_error, mount_error_std: (S, 3) the online mount correction ``d`` (rad, body
+            side: ``R_cam_from_body Exp(d)``) and its std; zeros without ``mount_error_state``.
+        focal_scale, focal_scale_std: (S,) the online focal scale on fx, fy and its std (1, 0
+            without ``focal_error_state``).
         pm_xyz (M, 3), pm_cov (M, 3, 3), pm_id (M,), pm_valid (M,): the persistent map at
             the end (landmarks still in the EKF included, with their final estimate).
         timings: {"compile_s", "step_ms" (S,) per-step wall time (chunk time / steps),
@@ -198,6 +203,10 @@ class SlamOutput(NamedTuple):
     n_searched: np.ndarray
     n_visible: np.ndarray
     n_to_persistent: np.ndarray
+    mount_error: np.ndarray
+    mount_error_std: np.ndarray
+    focal_scale: np.ndarray
+    focal_scale_std: np.ndarray
     pm_xyz: np.ndarray
     pm_cov: np.ndarray
     pm_id: np.ndarray
@@ -211,7 +220,22 @@ def slam_layout(config: SlamConfig) -> StateLayout:
     blocks = INS_LAYOUT.blocks
     if config.fc_attitude_error_state:
         blocks = blocks + (("att_error", 3),)
+    if config.mount_error_state:
+        blocks = blocks + (("mount_error", 3),)
+    if config.focal_error_state:
+        blocks = blocks + (("focal_error", 1),)
     return StateLayout(blocks, config.map_capacity, LANDMARK_DIM, INS_LAYOUT.quaternions)
+
+
+def pose_indices(layout: StateLayout) -> np.ndarray:
+    """State indices of the camera part the pixel measurements depend on: body position (3),
+    attitude quaternion (4) and, when the layout has them, the mount correction (3) and the
+    log focal scale (1), in that order (see :func:`_cam_pose`)."""
+    names = dict(layout.blocks)
+    parts = [_POSE] + [
+        np.asarray(layout.indices(b)) for b in ("mount_error", "focal_error") if b in names
+    ]
+    return np.concatenate(parts).astype(np.int32)
 
 
 class AttitudeErrorUpdater(AttitudeUpdater):
@@ -262,9 +286,31 @@ class _Static(NamedTuple):
 # Geometry per slot
 
 
+def _cam_pose(pose: Array, geo: _Static) -> tuple[Array, Array]:
+    """Camera centre in NED and ``R_cam_from_ned`` of a pose vector ``[p (3), q (4)]``,
+    optionally followed by the mount correction ``d`` (3): ``R_cam_from_body Exp(d)``
+    (length 10 or 11) and the log focal scale (last, length 8 or 11: see :func:`_camera`)."""
+    R_cb = geo.R_cam_from_body
+    if pose.shape[0] >= 10:
+        R_cb = R_cb @ quat_to_rotmat(quat_exp(pose[7:10]))
+    return camera_pose_in_ned(pose[0:3], pose[3:7], R_cb, geo.p_cam_in_body)
+
+
+def _camera(pose: Array, geo: _Static):
+    """The camera of a pose vector: ``geo.camera`` with fx, fy times ``exp(s)`` when the
+    vector carries the log focal scale ``s`` (its last element, length 8 or 11)."""
+    cam = geo.camera
+    if pose.shape[0] not in (8, 11):
+        return cam
+    f = jnp.exp(pose[-1])
+    i = cam.intrinsics
+    intr = Pinhole(i.fx * f, i.fy * f, i.cx, i.cy, i.width, i.height)
+    return Camera(intr, cam.distortion, cam.z_min_rel, cam.max_radius)
+
+
 def _cam_vector(pose: Array, lm: Array, euclid: Array, geo: _Static) -> Array:
     """Homogeneous camera-frame vector of one slot (IDP or Euclidean)."""
-    p_cam, R_cn = camera_pose_in_ned(pose[0:3], pose[3:7], geo.R_cam_from_body, geo.p_cam_in_body)
+    p_cam, R_cn = _cam_pose(pose, geo)
     h_idp = landmark_to_cam_direction(lm, p_cam, R_cn)
     h_euc = R_cn @ (lm[0:3] - p_cam)
     return jnp.where(euclid, h_euc, h_idp)
@@ -272,13 +318,14 @@ def _cam_vector(pose: Array, lm: Array, euclid: Array, geo: _Static) -> Array:
 
 def _project_slot(pose, lm, euclid, geo: _Static, margin):
     h = _cam_vector(pose, lm, euclid, geo)
-    uv, valid = geo.camera.project(h, check_image=True, margin=margin)
+    uv, valid = _camera(pose, geo).project(h, check_image=True, margin=margin)
     return uv, (valid, h)
 
 
-def _predict_all(x, lms, euclid, geo: _Static, margin):
-    """Pixels, validity, camera vectors and per-block Jacobians of all L slots (vmapped)."""
-    pose = x[_POSE]
+def _predict_all(x, lms, euclid, geo: _Static, margin, pose_idx: np.ndarray = _POSE):
+    """Pixels, validity, camera vectors and per-block Jacobians of all L slots (vmapped);
+    ``J_r`` is with respect to ``x[pose_idx]`` (:func:`pose_indices`)."""
+    pose = x[pose_idx]
 
     def one(lm, e):
         def f(pp, ll):
@@ -297,15 +344,15 @@ def _lm_euclidean_point(lm: Array, euclid: Array) -> Array:
 
 
 def _init_landmark(pose, uv, rho, geo: _Static):
-    ray, _ = geo.camera.unproject(uv, check_image=False)
-    p_cam, R_cn = camera_pose_in_ned(pose[0:3], pose[3:7], geo.R_cam_from_body, geo.p_cam_in_body)
+    ray, _ = _camera(pose, geo).unproject(uv, check_image=False)
+    p_cam, R_cn = _cam_pose(pose, geo)
     return inverse_depth_from_ray(ray, p_cam, R_cn, rho)
 
 
 def _depth_prior(pose, uv, ground_down, geo: _Static, config: SlamConfig):
     """(rho0, sigma_rho) for a new ray: ground plane below the horizon, else the single guess."""
-    ray, _ = geo.camera.unproject(uv, check_image=False)
-    p_cam, R_cn = camera_pose_in_ned(pose[0:3], pose[3:7], geo.R_cam_from_body, geo.p_cam_in_body)
+    ray, _ = _camera(pose, geo).unproject(uv, check_image=False)
+    p_cam, R_cn = _cam_pose(pose, geo)
     m = R_cn.T @ ray
     rho_hi_max = 1.0 / config.d_min_m
     rho_single, sig_single = 0.5 * rho_hi_max, 0.25 * rho_hi_max
@@ -340,20 +387,23 @@ def _pose_cov(x: Array, P: Array) -> Array:
     return T @ Pp @ T.T
 
 
-def visual_block_products(P: Array, H_r: Array, H_l: Array, lm_idx: Array) -> tuple[Array, Array]:
+def visual_block_products(
+    P: Array, H_r: Array, H_l: Array, lm_idx: Array, pose_idx: np.ndarray = _POSE
+) -> tuple[Array, Array]:
     """``H P`` (2K, n) and ``H P H^T`` (2K, 2K) of K pixel measurements from the blocks.
 
-    Measurement k depends on the robot pose (p, q: 7 states, Jacobian ``H_r[k]`` (2, 7)) and on
-    its landmark's 6 states ``lm_idx[k]`` (``H_l[k]`` (2, 6)): ``H = [H_r, 0.., H_l, 0..]``
-    without forming it (O(K n) instead of O(K n^2)). Rows of P are gathered (P symmetric).
+    Measurement k depends on the robot's camera-pose states ``pose_idx`` (p, q and the mount
+    correction if estimated: Jacobian ``H_r[k]`` (2, len(pose_idx))) and on its landmark's 6
+    states ``lm_idx[k]`` (``H_l[k]`` (2, 6)): ``H = [H_r, 0.., H_l, 0..]`` without forming it
+    (O(K n) instead of O(K n^2)). Rows of P are gathered (P symmetric).
     """
     K = H_r.shape[0]
     n = P.shape[0]
-    HP = jnp.einsum("kia,an->kin", H_r, P[_POSE, :]) + jnp.einsum(
+    HP = jnp.einsum("kia,an->kin", H_r, P[pose_idx, :]) + jnp.einsum(
         "kib,kbn->kin", H_l, P[lm_idx, :]
     )
     HP = HP.reshape(2 * K, n)
-    HPHt = jnp.einsum("kia,ma->kim", H_r, HP[:, _POSE]) + jnp.einsum(
+    HPHt = jnp.einsum("kia,ma->kim", H_r, HP[:, pose_idx]) + jnp.einsum(
         "kib,mkb->kim", H_l, HP[:, lm_idx]
     )
     HPHt = HPHt.reshape(2 * K, 2 * K)
@@ -579,9 +629,11 @@ def slam_step(
     x, P = belief
     lms = layout.landmarks(x)
     margin = float(half + 1)
-    uv, proj_ok, hcam, J_r, J_l = _predict_all(x, lms, slots.euclidean, geo, margin)
+    pidx = pose_indices(layout)
+    npose = int(pidx.shape[0])
+    uv, proj_ok, hcam, J_r, J_l = _predict_all(x, lms, slots.euclidean, geo, margin, pidx)
     lm_idx = layout.landmark_indices(jnp.arange(L))  # (L, 6)
-    idx13 = jnp.concatenate([jnp.broadcast_to(jnp.asarray(_POSE), (L, 7)), lm_idx], axis=1)
+    idx13 = jnp.concatenate([jnp.broadcast_to(jnp.asarray(pidx), (L, npose)), lm_idx], axis=1)
     Pb = P[idx13[:, :, None], idx13[:, None, :]]  # (L, 13, 13)
     Hb = jnp.concatenate([J_r, J_l], axis=2)  # (L, 2, 13)
     R_px = (config.pixel_sigma**2) * jnp.eye(2, dtype=x.dtype)
@@ -623,7 +675,7 @@ def slam_step(
     Hr_s = jnp.where(matched[:, None, None], Hr_s, 0.0)
     Hl_s = jnp.where(matched[:, None, None], Hl_s, 0.0)
     n = P.shape[0]
-    HP, HPHt = visual_block_products(P, Hr_s, Hl_s, li_s)
+    HP, HPHt = visual_block_products(P, Hr_s, Hl_s, li_s, pidx)
     # 1-point RANSAC, linearised: hypothesis i moves every prediction by HPHt[:, i] S_ii^-1 r_i
     w = jnp.einsum("kij,kj->ki", S_inv, r_px)  # (K, 2)
     D = jnp.einsum("mki,ki->mk", HPHt.reshape(2 * K, K, 2), w)  # (2K, K): change per hyp
@@ -656,7 +708,7 @@ def slam_step(
         x1, P1 = post
         dx = x1 - x
         Jr_s, Jl_s = J_r[sel], J_l[sel]
-        dh = jnp.einsum("kia,a->ki", Jr_s, dx[_POSE]) + jnp.einsum("kib,kb->ki", Jl_s, dx[li_s])
+        dh = jnp.einsum("kia,a->ki", Jr_s, dx[pidx]) + jnp.einsum("kib,kb->ki", Jl_s, dx[li_s])
         r2 = jnp.where(matched[:, None], z - uv[sel] - dh, 0.0)
         i13 = idx13[sel]
         Hb_s = jnp.concatenate([Jr_s, Jl_s], axis=2)
@@ -669,7 +721,7 @@ def slam_step(
         c_c = jnp.clip(c_sel, 0, K - 1)
         Hr2 = jnp.where(c_ok[:, None, None], Jr_s[c_c], 0.0)
         Hl2 = jnp.where(c_ok[:, None, None], Jl_s[c_c], 0.0)
-        HP2, HPHt2 = visual_block_products(P1, Hr2, Hl2, li_s[c_c])
+        HP2, HPHt2 = visual_block_products(P1, Hr2, Hl2, li_s[c_c], pidx)
         post, vinfo2 = ekf_update_factored(
             post, HP2.T, HPHt2, r2[c_c].reshape(-1), R_all, None, jnp.repeat(c_ok, 2), True,
             False,
@@ -701,9 +753,8 @@ def slam_step(
     # 4. map management -----------------------------------------------------------------
     x, P = belief
     lms = layout.landmarks(x)
-    p_cam, R_cn = camera_pose_in_ned(
-        x[0:3], x[3:7], geo.R_cam_from_body, geo.p_cam_in_body
-    )
+    p_cam, R_cn = _cam_pose(x[pidx], geo)
+    cam_now = _camera(x[pidx], geo)
     euclid = slots.euclidean
     # reparametrisation by the linearity index
     sig_rho = jnp.sqrt(jnp.maximum(P[lm_idx[:, 5], lm_idx[:, 5]], 0.0))
@@ -746,7 +797,7 @@ def slam_step(
     R_ = R_cn
 
     def proj_pm(pt):
-        uvp, ok = cam.project(R_ @ (pt - p_cam), check_image=True, margin=margin + 4.0)
+        uvp, ok = cam_now.project(R_ @ (pt - p_cam), check_image=True, margin=margin + 4.0)
         return uvp, ok
 
     uv_pm, ok_pm = jax.vmap(proj_pm)(pm.xyz)
@@ -914,7 +965,7 @@ def slam_step(
     pm_in = pm_in.at[jnp.where(re_ok, pm_sel, M)].set(True, mode="drop")
 
     # new landmarks: inverse depth with the depth prior; covariance from the Jacobian blocks
-    pose = x[_POSE]
+    pose = x[pidx]
     uv_new = cxy[c_sel]
     rho0, sig_rho0 = jax.vmap(lambda q: _depth_prior(pose, q, state.ground_down, geo, config))(
         uv_new
@@ -933,8 +984,8 @@ def slam_step(
         lambda s: jnp.diag(jnp.stack([config.pixel_sigma**2, config.pixel_sigma**2, s * s]))
     )(sig_rho0)
     nw_idx = jnp.where(nw_ok[:, None], layout.landmark_indices(jnp.clip(nw_slot, 0, L - 1)), n)
-    A = jnp.einsum("kia,an->kin", Gr, P[_POSE, :])  # (Kn, 6, n)
-    Ppp = P[_POSE][:, _POSE]
+    A = jnp.einsum("kia,an->kin", Gr, P[pidx, :])  # (Kn, 6, n)
+    Ppp = P[pidx][:, pidx]
     B = jnp.einsum("kia,ab,ljb->kilj", Gr, Ppp, Gr)  # (Kn, 6, Kn, 6)
     B = B + jnp.einsum("kia,kab,kjb->kij", Gz, Sz, Gz)[:, :, None, :] * jnp.eye(
         Kn, dtype=x.dtype
@@ -1027,6 +1078,20 @@ def slam_step(
         n_visible=n_visible.astype(jnp.int32),
         n_to_persistent=jnp.sum(leave).astype(jnp.int32),
     )
+    if config.mount_error_state:
+        im = np.asarray(layout.indices("mount_error"))
+        out["mount_error"] = x[im]
+        out["mount_error_std"] = jnp.sqrt(jnp.maximum(jnp.diagonal(P)[im], 0.0))
+    else:
+        out["mount_error"] = jnp.zeros((3,), x.dtype)
+        out["mount_error_std"] = jnp.zeros((3,), x.dtype)
+    if config.focal_error_state:
+        i_f = layout["focal_error"].start
+        out["focal_scale"] = jnp.exp(x[i_f])
+        out["focal_scale_std"] = jnp.exp(x[i_f]) * jnp.sqrt(jnp.maximum(P[i_f, i_f], 0.0))
+    else:
+        out["focal_scale"] = jnp.ones((), x.dtype)
+        out["focal_scale_std"] = jnp.zeros((), x.dtype)
     return new_state, out
 
 
@@ -1126,16 +1191,23 @@ _CHUNK_CACHE: dict = {}
 def slam_initial_belief(steps, meas_used: InsMeasurements, noise: InsNoise, config: SlamConfig):
     """Initial robot belief: the INS's (attitude from the accelerometer and GPS course when no
     attitude sensor is used), plus the FC attitude error block at its stationary variance when
-    ``fc_attitude_error_state``."""
+    ``fc_attitude_error_state`` and the zero mount correction at ``mount_error_sigma_deg`` when
+    ``mount_error_state``."""
     b0 = initial_ins_belief(meas_used, noise)
     if not config.use_attitude or not np.any(meas_used.attitude_valid):
         b0 = _initial_without_attitude(b0, steps, meas_used, config)
+    extra = []  # zero-mean blocks after the INS's, in slam_layout's order
     if config.fc_attitude_error_state:
-        ra = INS_LAYOUT.robot_dim
-        var_a = np.radians(np.asarray(config.fc_att_error_sigma_deg, np.float64)) ** 2
-        x_e = jnp.concatenate([b0.mean, jnp.zeros(3)])
-        P_e = jnp.zeros((ra + 3, ra + 3)).at[:ra, :ra].set(b0.cov)
-        b0 = Gaussian(x_e, P_e.at[ra:, ra:].set(jnp.diag(jnp.asarray(var_a))))
+        extra.append(np.radians(np.asarray(config.fc_att_error_sigma_deg, np.float64)) ** 2)
+    if config.mount_error_state:
+        extra.append(np.full(3, np.radians(config.mount_error_sigma_deg) ** 2))
+    if config.focal_error_state:
+        extra.append(np.full(1, np.log1p(config.focal_error_sigma) ** 2))
+    for var in extra:
+        ra, k = b0.mean.shape[0], var.shape[0]
+        x_e = jnp.concatenate([b0.mean, jnp.zeros(k)])
+        P_e = jnp.zeros((ra + k, ra + k)).at[:ra, :ra].set(b0.cov)
+        b0 = Gaussian(x_e, P_e.at[ra:, ra:].set(jnp.diag(jnp.asarray(var))))
     return b0
 
 

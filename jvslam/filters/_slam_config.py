@@ -113,6 +113,17 @@ class SlamConfig:
             attitude std 0.2 deg for a 1.5 deg error (telemetry only, 5-minute flight;
             with the state 0.45 deg error at a consistent std), see docs/slam.md.
         ins_*: noise levels of :class:`jvslam.filters.InsNoise` (same names and units).
+    Camera mount:
+        mount_error_state: estimate a small correction ``d`` (3, rad, body side) of the
+            camera mount rotation online: ``v_cam = R_cam_from_body Exp(d) v_body``, a
+            constant state with prior std ``mount_error_sigma_deg`` per axis, observed by
+            the pixel measurements through its own Jacobian block (as OpenVINS refines
+            camera extrinsics). A calibrated mount is only known to a fraction of a degree
+            (flight calibration: 0.3-0.7 deg on held-out seeds) and an unmodelled 0.5 deg
+            makes the attitude over-confident; see docs/slam.md, "Online mount refinement".
+        focal_error_state: estimate the log of a scale ``s`` on fx, fy online (constant
+            state, prior std ``log1p(focal_error_sigma)``): a nominal lens is often a few
+            percent off (the simulator's camera_info: 2.5 %), 8 px at the image edge.
     """
 
     map_capacity: int = 100
@@ -158,6 +169,10 @@ class SlamConfig:
     fc_att_error_sigma_deg: tuple[float, ...] = (0.8, 0.8, 1.8)
     fc_att_error_tau_s: float = 20.0
     fc_att_white_sigma: float = 0.005
+    mount_error_state: bool = True
+    mount_error_sigma_deg: float = 1.0
+    focal_error_state: bool = True
+    focal_error_sigma: float = 0.03
     ins_sigma_accel: float = 2e-2
     ins_sigma_gyro: float = 2e-3
     ins_sigma_accel_bias: float = 1e-3
@@ -192,6 +207,12 @@ class SlamConfig:
             raise ValueError(msg)
         if self.max_search > self.map_capacity:
             object.__setattr__(self, "max_search", int(self.map_capacity))
+        if not (np.isfinite(self.focal_error_sigma) and 0 < self.focal_error_sigma < 1):
+            msg = f"focal_error_sigma must be in (0, 1) (relative), got {self.focal_error_sigma}"
+            raise ValueError(msg)
+        if not (np.isfinite(self.mount_error_sigma_deg) and self.mount_error_sigma_deg > 0):
+            msg = f"mount_error_sigma_deg must be > 0 deg, got {self.mount_error_sigma_deg}"
+            raise ValueError(msg)
 
     def ins_noise(self):
         """The :class:`jvslam.filters.InsNoise` of these settings."""

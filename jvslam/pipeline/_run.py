@@ -178,6 +178,33 @@ def _camera_info(ds):
     return info
 
 
+def _online_calibration(out, calib, cfg, valid) -> dict[str, Any]:
+    """The SLAM's online calibration at the last frame: the mount correction ``d`` (deg, body
+    side) with its std and the refined ``R_cam_from_body Exp(d)``
+    (``SlamConfig.mount_error_state``), the focal scale with its std and the refined fx, fy
+    (``focal_error_state``)."""
+    res: dict[str, Any] = {}
+    if not np.any(valid):
+        return res
+    k = int(np.flatnonzero(valid)[-1])
+    if cfg.mount_error_state and hasattr(out, "mount_error"):
+        from scipy.spatial.transform import Rotation
+
+        d = np.asarray(out.mount_error[k], float)
+        sd = np.asarray(out.mount_error_std[k], float)
+        if np.all(np.isfinite(d)) and np.all(np.isfinite(sd)):
+            R = np.asarray(calib.R_cam_from_body) @ Rotation.from_rotvec(d).as_matrix()
+            res["mount_correction_deg"] = np.degrees(d).tolist()
+            res["mount_correction_std_deg"] = np.degrees(sd).tolist()
+            res["R_cam_from_body_refined"] = R.tolist()
+    if cfg.focal_error_state and hasattr(out, "focal_scale"):
+        f, sf = float(out.focal_scale[k]), float(out.focal_scale_std[k])
+        if np.isfinite(f) and np.isfinite(sf):
+            res["focal_scale"], res["focal_scale_std"] = f, sf
+            res["fx_refined"], res["fy_refined"] = float(calib.fx) * f, float(calib.fy) * f
+    return res
+
+
 # --------------------------------------------------------------------------- scoring
 def _rms(a: np.ndarray) -> float:
     a = np.asarray(a, float)
@@ -380,6 +407,7 @@ def run_flight(
             "source": calib_source,
             "t_offset_cam_to_imu_s": float(calib.t_offset_cam_to_imu),
             "R_cam_from_body": np.asarray(calib.R_cam_from_body).tolist(),
+            **_online_calibration(out, calib, cfg, valid),
         },
         "config": cfg.to_dict(),
         "metrics": scores,
@@ -400,6 +428,20 @@ def run_flight(
             f"estimated less than min_vision_agl_m = {cfg.min_vision_agl_m:g} m above the ground "
             "plane (set initial_agl_m when the log starts in the air, min_vision_agl_m = 0 for "
             "indoor flights)"
+        )
+    mc = summary["calibration"].get("mount_correction_deg")
+    if mc is not None:
+        sd = summary["calibration"]["mount_correction_std_deg"]
+        log(
+            "  online mount correction (roll, pitch, yaw; body side): "
+            + ", ".join(f"{a:+.2f} +- {b:.2f}" for a, b in zip(mc, sd, strict=True))
+            + " deg"
+        )
+    fs = summary["calibration"].get("focal_scale")
+    if fs is not None:
+        log(
+            f"  online focal scale {fs:.4f} +- {summary['calibration']['focal_scale_std']:.4f} "
+            f"(fx {summary['calibration']['fx_refined']:.1f} px)"
         )
     if ins is not None:
         summary["ins_status"] = describe_ins_status(np.asarray(ins.status))
