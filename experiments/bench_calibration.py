@@ -10,6 +10,7 @@
 
     nice -n 10 python experiments/bench_calibration.py --seeds 1 2 3 --window 10:40
     nice -n 10 python experiments/bench_calibration.py --chessboard-only
+    nice -n 10 python experiments/bench_calibration.py --seeds 2 3 4 --no-chessboard --before 1e31b6c
 """
 
 from __future__ import annotations
@@ -114,6 +115,74 @@ def bench_flight(path: Path, window: tuple[float, float] | None) -> list[dict]:
             "focal_err_pct": 100 * (f_est / f_true - 1) if focal else float("nan"),
             "flow_s": t_flow, "estimate_s": t_est, "warnings": len(r.warnings),
         })  # fmt: skip
+    return rows
+
+
+def load_before(commit: str):  # noqa: ANN201
+    """``jvslam.calibration._flight`` as of ``commit`` (git show), importable next to today's
+    (same package, so its relative imports resolve), to time both in the same process. The
+    flow is today's in both; where it has ``FlowResult.not_converged`` the old code's
+    ``res.failed`` reads it (what ``failed`` meant when that code was measured)."""
+    import importlib.util
+    import subprocess
+    import tempfile
+
+    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{commit}:jvslam/calibration/_flight.py"],
+                         check=True, capture_output=True, text=True).stdout  # fmt: skip
+    src = src.replace("np.asarray(res.failed)", "np.asarray(getattr(res, 'not_converged', res.failed))")
+    f = Path(tempfile.mkdtemp()) / "_flight_before.py"
+    f.write_text(src)
+    spec = importlib.util.spec_from_file_location("jvslam.calibration._flight_before", f)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def bench_before_after(paths: list[Path], commit: str, window: tuple[float, float] | None) -> list[dict]:
+    """``calibrate_flight`` end to end (flight's nominal camera_info, gyro, defaults), the code
+    of ``commit`` and today's, alternately on each flight; both warmed up first on 3 s of the
+    first flight (compilation), so the times are per flight on warm processes, except for
+    what a code recompiles per call."""
+    import jvslam.calibration._flight as new
+    from jvslam.calibration import rotation_error_deg
+    from jvslam.io import read_mcap
+
+    old = load_before(commit)
+    rows = []
+    ds0 = read_mcap(paths[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for mod in (old, new):
+            t = time.perf_counter()
+            mod.calibrate_flight(ds0, window_s=(20.0, 23.0))
+            print(f"warm-up {mod.__name__}: {time.perf_counter() - t:.0f} s", file=sys.stderr)
+        for p in paths:
+            ds = read_mcap(p)
+            truth = json.loads(ds.metadata["jvslam.sim.truth"])
+            R_true = np.asarray(truth["R_body_from_cam"]).T
+            for label, mod in ((f"before ({commit[:7]})", old), ("after", new)):
+                t = time.perf_counter()
+                try:
+                    r = mod.calibrate_flight(ds, window_s=window)
+                except Exception as e:  # noqa: BLE001 - reported in the table
+                    rows.append({"flight": p.stem, "code": label, "error": str(e)})
+                    continue
+                tt = time.perf_counter() - t
+                rows.append({
+                    "flight": p.stem, "code": label, "pairs": f"{r.n_used}/{r.n_pairs}",
+                    "offset_err_ms": (r.t_offset_cam_to_imu - truth["t_offset_cam_to_imu"]) * 1e3,
+                    "offset_std_ms": r.t_offset_std * 1e3,
+                    "mount_err_deg": rotation_error_deg(r.R_cam_from_body, R_true),
+                    "mount_std_deg": float(np.degrees(np.max(r.rotation_std))),
+                    "flow_s": r.timings_s.get("flow_and_pairs", float("nan")),
+                    "estimate_s": r.timings_s.get("estimate", float("nan")), "total_s": tt,
+                })  # fmt: skip
+                print(json.dumps(rows[-1], default=float), file=sys.stderr, flush=True)
+            new_t, old_t = rows[-1].get("total_s"), rows[-2].get("total_s")
+            if new_t and old_t:
+                rows.append({"flight": p.stem, "code": "after / before", "total_s": new_t / old_t,
+                             "flow_s": rows[-1]["flow_s"] / rows[-2]["flow_s"]})  # fmt: skip
     return rows
 
 
@@ -290,6 +359,8 @@ def main() -> None:
     ap.add_argument("--chessboard-only", action="store_true")
     ap.add_argument("--no-chessboard", action="store_true")
     ap.add_argument("--real-only", action="store_true", help="only the GoPro / EuRoC data")
+    ap.add_argument("--before", default=None, metavar="COMMIT",
+                    help="time calibrate_flight of COMMIT against today's on the same flights")
     a = ap.parse_args()
     import jax
 
@@ -304,6 +375,11 @@ def main() -> None:
         _table(bench_real())
         return
     window = tuple(float(x) for x in a.window.split(":")) if a.window else None
+    if a.before:
+        paths = [p for s in a.seeds if (p := ensure_flight(s, a.flights, a.render))]
+        print(f"## calibrate_flight before ({a.before}) / after (window {a.window or 'all'})")
+        _table(bench_before_after(paths, a.before, window))
+        return
     rows = []
     a.flights.mkdir(parents=True, exist_ok=True)
     for s in a.seeds:

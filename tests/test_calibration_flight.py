@@ -130,6 +130,40 @@ def test_pair_fit_recovers_rotation_with_translation_and_outliers():
     assert abs(abs(float(np.dot(np.asarray(out["t"]), t_true))) - 1.0) < 1e-3
 
 
+def test_pair_fit_translation_prior():
+    # forward flight over near ground (strong parallax, narrow field of view): the free fit
+    # trades rotation against translation; the true direction as a prior removes that, and a
+    # zero prior vector is the free fit
+    rng = np.random.default_rng(4)
+    n = 256  # the shapes of the test above: its compiled free fit is reused
+    xy = rng.uniform(-0.35, 0.35, (n, 2))
+    z = rng.uniform(20, 60, n)
+    p0 = np.c_[xy * z[:, None], z]
+    phi_true = np.array([0.004, -0.006, 0.002])
+    R01 = np.asarray(so3_exp(jnp.asarray(phi_true)), np.float64)
+    tr = np.array([0.3, 0.2, 1.0])
+    p1 = (p0 - tr) @ R01
+    a = p0 / np.linalg.norm(p0, axis=1, keepdims=True)
+    b = p1 / np.linalg.norm(p1, axis=1, keepdims=True) + rng.normal(0, 3e-4, (n, 3))
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    t_true = -R01.T @ tr
+    t_true /= np.linalg.norm(t_true)
+    fit = jax.jit(lambda a, b, w, t: fit_rotation_from_rays(a, b, w, t_prior=t, t_prior_std=1e-3))
+    free = jax.jit(fit_rotation_from_rays)(jnp.asarray(a), jnp.asarray(b), jnp.ones(n))
+    zero = fit(jnp.asarray(a), jnp.asarray(b), jnp.ones(n), jnp.zeros(3))
+    known = fit(jnp.asarray(a), jnp.asarray(b), jnp.ones(n), jnp.asarray(-t_true))  # sign free
+    np.testing.assert_allclose(np.asarray(zero["phi"]), np.asarray(free["phi"]), atol=1e-12)
+    e_free = np.linalg.norm(np.asarray(free["phi"]) - phi_true)
+    e_known = np.linalg.norm(np.asarray(known["phi"]) - phi_true)
+    assert e_known < e_free, (e_known, e_free)
+    # the prior tightens the rotation covariance (the translation no longer trades with it),
+    # and the error stays within its own (smaller) standard deviation
+    tr_known, tr_free = np.trace(np.asarray(known["cov"])), np.trace(np.asarray(free["cov"]))
+    assert tr_known < 0.8 * tr_free, (tr_known, tr_free)
+    assert e_known < 3 * np.sqrt(tr_known)
+    assert abs(float(np.dot(np.asarray(known["t"]), t_true))) > 1 - 1e-5
+
+
 def test_residual_jacobian_vs_finite_differences():
     rot, tg, wg, R_cb = _synthetic()  # the shapes of the recovery tests: shared compiles
     rates = make_body_rates(tg, wg, np.array([0.001, 0.0, -0.001]))

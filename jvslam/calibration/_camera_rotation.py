@@ -53,7 +53,13 @@ def _weighted_median_abs(e: Array, w: Array) -> Array:
 
 
 def fit_rotation_from_rays(
-    a: Array, b: Array, w: Array, iters: int = 8, sigma_floor: float = 2e-5
+    a: Array,
+    b: Array,
+    w: Array,
+    iters: int = 8,
+    sigma_floor: float = 2e-5,
+    t_prior: Array | None = None,
+    t_prior_std: Array | float = 0.05,
 ) -> dict[str, Array]:
     """Robust epipolar fit of the rotation between two sets of unit rays (pure, vmap-able).
 
@@ -62,6 +68,11 @@ def fit_rotation_from_rays(
         w: (N,) prior weights >= 0 (0 = unusable).
         iters: Gauss-Newton / IRLS iterations (8 converge to ~1e-9 rad here).
         sigma_floor: lower bound on the robust residual scale (rad).
+        t_prior: (3,) translation direction known from elsewhere (frame 1, e.g. the body's
+            velocity through the mount rotation), or None (free, the default). With a prior
+            the fit starts from it and adds ``|v - t_prior|^2 / t_prior_std^2`` (rad^2,
+            in units of the residual variance) to the cost; a zero vector = no prior.
+        t_prior_std: its standard deviation (rad), scalar.
 
     Returns a dict: ``phi`` (3,) = Log(R_c0_from_c1) rad; ``cov`` (3, 3) rad^2 (NaN when
     fewer than 6 rays carry weight: the fit is then undetermined); ``t`` (3,) unit
@@ -89,6 +100,15 @@ def fit_rotation_from_rays(
     v0 = vecs[:, 0]
     v0 = jnp.where(v0[2] < 0, -v0, v0)
     x = jnp.concatenate([jnp.zeros(3, dt), jnp.array([0.0, 0.0, 1.0], dt)])
+    if t_prior is not None:
+        tp = jnp.asarray(t_prior, dt)
+        tn = jnp.sqrt(jnp.sum(tp * tp))
+        has_prior = tn > 0
+        tp = jnp.where(has_prior, tp / jnp.where(has_prior, tn, 1.0), 0.0)
+        x = jnp.where(has_prior, jnp.concatenate([jnp.zeros(3, dt), tp]), x)
+        prior_k = jnp.where(has_prior, 1.0 / jnp.asarray(t_prior_std, dt) ** 2, 0.0)
+    else:
+        tp, prior_k = jnp.zeros(3, dt), jnp.zeros((), dt)
 
     def resid(x_):
         return epipolar_residuals(x_, a, b)
@@ -101,44 +121,50 @@ def fit_rotation_from_rays(
         u = jnp.clip(e / (4.685 * s), -1.0, 1.0)
         return w * (1.0 - u * u) ** 2, s
 
-    def cost(x_, W):
+    def cost(x_, W, kp):
         e = resid(x_)
-        return jnp.sum(W * e * e)
+        dv = x_[3:] - tp
+        return jnp.sum(W * e * e) + kp * jnp.sum(dv * dv)
 
-    def normal_equations(x_, W):
+    def normal_equations(x_, W, kp):
         # the residual does not depend on |v|: a gauge prior along v (scaled like the data
-        # curvature) removes the null direction; steps are retracted to |v| = 1
+        # curvature) removes the null direction; steps are retracted to |v| = 1. kp: weight
+        # of the translation prior (residual variance / prior variance; 0 = none)
         e = resid(x_)
         J = jax.jacfwd(resid)(x_)
         v = x_[3:]
         H = J.T @ (W[:, None] * J)
         jp = jnp.concatenate([jnp.zeros(3, dt), v])
         H = H + jnp.outer(jp, jp) * (jnp.trace(H) / 6.0 + 1e-30)
-        return H, J.T @ (W * e), e
+        g = J.T @ (W * e)
+        H = H.at[3:, 3:].add(kp * jnp.eye(3, dtype=dt))
+        g = g.at[3:].add(kp * (v - tp))
+        return H, g, e
 
     def lm_step(carry, _):
         # Levenberg-Marquardt with accept/reject; weights W fixed within a round
-        x_, lam, W = carry
-        H, g, _e = normal_equations(x_, W)
+        x_, lam, W, kp = carry
+        H, g, _e = normal_equations(x_, W, kp)
         D = jnp.diag(jnp.diag(H)) + 1e-12 * (jnp.trace(H) + 1e-30) * jnp.eye(6, dtype=dt)
         step = jnp.linalg.solve(H + lam * D, g)
         step = jnp.where(jnp.all(jnp.isfinite(step)), step, jnp.zeros_like(step))
         x_new = x_ - step
         x_new = x_new.at[3:].set(x_new[3:] / _safe_norm(x_new[3:]))
-        better = cost(x_new, W) < cost(x_, W)
+        better = cost(x_new, W, kp) < cost(x_, W, kp)
         x_ = jnp.where(better, x_new, x_)
         lam = jnp.where(better, lam * 0.3, lam * 10.0)
         lam = jnp.clip(lam, 1e-10, 1e9)
-        return (x_, lam, W), None
+        return (x_, lam, W, kp), None
 
     lam0 = jnp.asarray(1e-8, dt)
     # graduated robustness: a soft Cauchy scale (5x the MAD of the starting residuals) first,
     # so gross flow errors cannot pull the first round, then the MAD scale twice
     for soften in SOFTEN:
-        W, _s = weights(resid(x), soften)
-        (x, _, _), _ = jax.lax.scan(lm_step, (x, lam0, W), None, length=iters)
+        W, s_ = weights(resid(x), soften)
+        kp = prior_k * (s_ / soften) ** 2  # the prior in units of the residual variance
+        (x, _, _, _), _ = jax.lax.scan(lm_step, (x, lam0, W, kp), None, length=iters)
     W, s = weights(resid(x))
-    H, _g, e = normal_equations(x, W)
+    H, _g, e = normal_equations(x, W, prior_k * s**2)
     v = x[3:]
     sw = jnp.sum(W)
     sigma2 = jnp.sum(W * e * e) / jnp.maximum(sw - 5.0, 1.0)
@@ -178,12 +204,15 @@ def pair_rotation(
     weight: Array,
     focal_scale: Array | float = 1.0,
     iters: int = 8,
+    t_prior: Array | None = None,
+    t_prior_std: Array | float = 0.05,
 ) -> dict[str, Array]:
     """``fit_rotation_from_rays`` on the flow of one frame pair.
 
     Args:
         camera: the (nominal) camera; ``focal_scale`` multiplies its fx, fy.
         uv0: (N, 2) window centres in frame 0, px; flow: (N, 2) px; weight: (N,) >= 0.
+        t_prior, t_prior_std: optional translation direction prior (see the fit).
 
     Returns the fit's dict; points whose rays are invalid (outside the image or the lens'
     invertible region) get weight 0.
@@ -193,17 +222,24 @@ def pair_rotation(
     a, ok0 = cam.unproject(uv0, check_image=True)
     b, ok1 = cam.unproject(uv0 + flow, check_image=True)
     w = jnp.where(ok0 & ok1, weight, 0.0)
-    return fit_rotation_from_rays(a, b, w, iters)
+    return fit_rotation_from_rays(a, b, w, iters, t_prior=t_prior, t_prior_std=t_prior_std)
 
 
 def pair_rotation_with_focal_derivative(
-    camera: Camera, uv0: Array, flow: Array, weight: Array, focal_scale: Array, iters: int = 8
+    camera: Camera,
+    uv0: Array,
+    flow: Array,
+    weight: Array,
+    focal_scale: Array,
+    iters: int = 8,
+    t_prior: Array | None = None,
+    t_prior_std: Array | float = 0.05,
 ) -> tuple[dict[str, Array], Array]:
     """``pair_rotation`` and ``d phi / d focal_scale`` (3,) by forward-mode differentiation
     through the fit (used to linearise the camera rotation in the focal length)."""
 
     def f(s):
-        out = pair_rotation(camera, uv0, flow, weight, s, iters)
+        out = pair_rotation(camera, uv0, flow, weight, s, iters, t_prior, t_prior_std)
         return out["phi"], out
 
     phi, dphi, out = jax.jvp(f, (jnp.asarray(focal_scale),), (jnp.ones_like(focal_scale),),

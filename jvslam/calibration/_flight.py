@@ -40,8 +40,9 @@ class CameraRotations:
 
     t0_cam, t1_cam: (P,) frame times of the pair, s since the time origin, camera clock.
     phi: (P, 3) ``Log(R_c0_from_c1)`` rad; cov: (P, 3, 3) rad^2; dphi_dscale: (P, 3) rad per
-    unit focal scale; n_used: (P,) windows used; low_texture: (P,) bool; focal_scale: the
-    scale they were computed at; frame_index: (P + 1,) frame indices; centers (N, 2),
+    unit focal scale (None when not computed: the focal refinement then re-fits); n_used: (P,)
+    windows used; low_texture: (P,) bool; focal_scale: the scale they were computed at;
+    frame_index: (P + 1,) frame indices; centers (N, 2),
     flow (P, N, 2), weight (P, N) the flow the fits used.
     """
 
@@ -49,7 +50,7 @@ class CameraRotations:
     t1_cam: np.ndarray
     phi: np.ndarray
     cov: np.ndarray
-    dphi_dscale: np.ndarray
+    dphi_dscale: np.ndarray | None
     n_used: np.ndarray
     low_texture: np.ndarray
     focal_scale: float
@@ -244,14 +245,18 @@ def camera_rotations(
     progress: ProgressFn | None = None,
     min_used_fraction: float = 0.25,
     gn_iters: tuple[int, ...] | None = None,
+    focal_derivative: bool = True,
 ) -> CameraRotations:
     """Flow between consecutive frames of ``frame_index`` and the camera rotation per pair.
 
     ``gn_iters``: LM iterations per window level, coarsest first (default
-    :data:`CALIBRATION_GN_ITERS`, the last ``flow_levels`` entries)."""
+    :data:`CALIBRATION_GN_ITERS`, the last ``flow_levels`` entries). ``focal_derivative``:
+    also ``d phi / d focal_scale`` (only the focal refinement needs it; it makes the pair fits
+    ~4x dearer), else ``dphi_dscale`` is None."""
+    import jax
     import jax.numpy as jnp
 
-    from ..flow import FlowConfig, build_pyramid, hierarchical_flow_pyr
+    from ..flow import FlowConfig, hierarchical_flow_pyr
 
     its = tuple(CALIBRATION_GN_ITERS if gn_iters is None else gn_iters)
     cfg = FlowConfig(n_levels=flow_levels, gn_iters=(its[:1] * 6 + its)[-flow_levels:])
@@ -261,41 +266,50 @@ def camera_rotations(
     flows, weights, centers = [], [], None
     pyr_prev = None
     init = jnp.zeros(3, jnp.float32)
+    pyramid = _pyramid_fn(cfg.n_levels)
     from concurrent.futures import ThreadPoolExecutor
 
     def load(i: int):  # noqa: ANN202
         return images[int(i)]
 
+    def collect(res) -> None:  # noqa: ANN001
+        nonlocal centers
+        fl, det, nc, med_r, q = jax.device_get(
+            (res.flow, res.determinable, _not_converged(res), res.median_residual, res.quality)
+        )
+        ok = det & ~nc & (med_r < 3.0)
+        flows.append(np.asarray(fl, np.float64))
+        weights.append(np.where(ok, np.clip(np.asarray(q, np.float64), 0.05, 1.0), 0.0))
+        if centers is None:
+            centers = np.asarray(res.centers, np.float64)
+
     with ThreadPoolExecutor(2) as pool:
         futs = [pool.submit(load, frame_index[j]) for j in range(min(4, n))]
+        pending = None
         for j in range(n):
             img = futs[j].result()
             if j + 4 < n:
                 futs.append(pool.submit(load, frame_index[j + 4]))
             futs[j] = None
-            pyr = build_pyramid(jnp.asarray(img), cfg.n_levels)
+            pyr = pyramid(jnp.asarray(img))
             if pyr_prev is not None:
                 res = hierarchical_flow_pyr(pyr_prev, pyr, cfg, None, init)
-                fl = np.asarray(res.flow, np.float64)
-                ok = (
-                    np.asarray(res.determinable)
-                    & ~np.asarray(res.failed)
-                    & (np.asarray(res.median_residual) < 3.0)
+                # the next pair starts from this pair's median flow, computed on the device
+                # (no host round trip between pairs: the host decodes while the flow runs)
+                init = _median_init(
+                    res.flow, res.determinable & ~_not_converged(res) & (res.median_residual < 3.0)
                 )
-                wq = np.where(ok, np.clip(np.asarray(res.quality, np.float64), 0.05, 1.0), 0.0)
-                flows.append(fl)
-                weights.append(wq)
-                if centers is None:
-                    centers = np.asarray(res.centers, np.float64)
-                med = np.median(fl[ok], axis=0) if ok.any() else np.zeros(2)
-                init = jnp.asarray([med[0], med[1], 0.0], jnp.float32)
+                if pending is not None:
+                    collect(pending)
+                pending = res
             pyr_prev = pyr
             if progress is not None:
                 progress("flow", j + 1, n)
+        collect(pending)
     flow = np.stack(flows)
     weight = np.stack(weights)
     t_cam = (images.t_ns[frame_index] - t_ref_ns) * 1e-9
-    out = fit_pairs(camera, centers, flow, weight, focal_scale, progress)
+    out = fit_pairs(camera, centers, flow, weight, focal_scale, progress, focal_derivative)
     n_win = weight.shape[1]
     low = out["n_used"] < min_used_fraction * n_win
     return CameraRotations(
@@ -304,54 +318,118 @@ def camera_rotations(
     )  # fmt: skip
 
 
+def _not_converged(res):  # noqa: ANN001, ANN202
+    """The flow windows whose last LM step was > ``gn_fail_step`` (``FlowResult.not_converged``
+    where the flow has it, else ``failed``, which meant the same before)."""
+    nc = getattr(res, "not_converged", None)
+    return res.failed if nc is None else nc
+
+
+_PYRAMIDS: dict = {}
+_MEDIAN = None
+
+
+def _pyramid_fn(n_levels: int):  # noqa: ANN202
+    """Jitted ``build_pyramid`` (eagerly, op by op, it cost ~40 ms of each frame)."""
+    if n_levels not in _PYRAMIDS:
+        import jax
+
+        from ..flow import build_pyramid
+
+        _PYRAMIDS[n_levels] = jax.jit(lambda img: build_pyramid(img, n_levels))
+    return _PYRAMIDS[n_levels]
+
+
+def _median_init(flow, ok):  # noqa: ANN001, ANN202
+    """(3,) float32 ``(median dx, median dy, 0)`` of the usable windows' flow (0 if none)."""
+    global _MEDIAN
+    if _MEDIAN is None:
+        import jax
+        import jax.numpy as jnp
+
+        @jax.jit
+        def med(flow, ok):  # noqa: ANN001, ANN202
+            m = jnp.nanmedian(jnp.where(ok[:, None], flow, jnp.nan), axis=0)
+            m = jnp.where(jnp.isfinite(m), m, 0.0)
+            return jnp.concatenate([m, jnp.zeros(1)]).astype(jnp.float32)
+
+        _MEDIAN = med
+    return _MEDIAN(flow, ok)
+
+
 _PAIR_CHUNK = 64
 
 
-def _pair_fn():
+def _pair_fn(derivative: bool = True, prior: bool = False):  # noqa: ANN202
     import equinox as eqx
     import jax
 
-    from ._camera_rotation import pair_rotation_with_focal_derivative
+    from ._camera_rotation import pair_rotation, pair_rotation_with_focal_derivative
 
     @eqx.filter_jit
-    def fit(camera, centers, flow, weight, s):  # noqa: ANN001, ANN202
-        def one(f, w):  # noqa: ANN001, ANN202
-            out, d = pair_rotation_with_focal_derivative(camera, centers, f, w, s)
-            return out["phi"], out["cov"], d, out["n_inliers"]
+    def fit(camera, centers, flow, weight, s, tp, tp_std):  # noqa: ANN001, ANN202
+        def one(f, w, t):  # noqa: ANN001, ANN202
+            t = t if prior else None
+            if derivative:
+                out, d = pair_rotation_with_focal_derivative(camera, centers, f, w, s, 8, t,
+                                                             tp_std)  # fmt: skip
+                return out["phi"], out["cov"], d, out["n_inliers"]
+            out = pair_rotation(camera, centers, f, w, s, 8, t, tp_std)
+            return out["phi"], out["cov"], out["n_inliers"]
 
-        return jax.vmap(one)(flow, weight)
+        return jax.vmap(one)(flow, weight, tp)
 
     return fit
 
 
-_FIT = None
+_FITS: dict = {}
 
 
-def fit_pairs(camera, centers, flow, weight, focal_scale=1.0, progress=None) -> dict:  # noqa: ANN001
-    """Camera rotation of every pair (vmapped in chunks of 64, float64)."""
-    global _FIT
+def fit_pairs(
+    camera,  # noqa: ANN001
+    centers,  # noqa: ANN001
+    flow,  # noqa: ANN001
+    weight,  # noqa: ANN001
+    focal_scale=1.0,  # noqa: ANN001
+    progress=None,  # noqa: ANN001
+    derivative: bool = True,
+    t_prior: np.ndarray | None = None,
+    t_prior_std: float = 0.05,
+) -> dict:
+    """Camera rotation of every pair (vmapped in chunks of 64, float64); ``dphi`` (the focal
+    derivative) is None unless ``derivative``. ``t_prior``: (P, 3) translation direction per
+    pair (camera frame; a zero row = none) with ``t_prior_std`` rad, or None (free)."""
     import jax
     import jax.numpy as jnp
 
-    if _FIT is None:
-        _FIT = _pair_fn()
+    key = (derivative, t_prior is not None)
+    if key not in _FITS:
+        _FITS[key] = _pair_fn(*key)
+    fit = _FITS[key]
     P = flow.shape[0]
+    tpr = np.zeros((P, 3)) if t_prior is None else np.asarray(t_prior, np.float64)
     outs = []
     with jax.enable_x64(True):
         cam = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64) if eqx_is_array(x) else x,
                            camera)  # fmt: skip
         c = jnp.asarray(centers, jnp.float64)
         s = jnp.asarray(focal_scale, jnp.float64)
+        sd = jnp.asarray(t_prior_std, jnp.float64)
         for k in range(0, P, _PAIR_CHUNK):
             fl = np.zeros((_PAIR_CHUNK,) + flow.shape[1:])
             wt = np.zeros((_PAIR_CHUNK,) + weight.shape[1:])
+            tp = np.zeros((_PAIR_CHUNK, 3))
             m = min(_PAIR_CHUNK, P - k)
-            fl[:m], wt[:m] = flow[k : k + m], weight[k : k + m]
-            r = _FIT(cam, c, jnp.asarray(fl), jnp.asarray(wt), s)
+            fl[:m], wt[:m], tp[:m] = flow[k : k + m], weight[k : k + m], tpr[k : k + m]
+            r = fit(cam, c, jnp.asarray(fl), jnp.asarray(wt), s, jnp.asarray(tp), sd)
             outs.append([np.asarray(x)[:m] for x in r])
             if progress is not None:
                 progress("rotation", min(k + m, P), P)
-    phi, cov, d, nin = (np.concatenate([o[i] for o in outs]) for i in range(4))
+    cat = [np.concatenate([o[i] for o in outs]) for i in range(len(outs[0]))]
+    if derivative:
+        phi, cov, d, nin = cat
+    else:
+        (phi, cov, nin), d = cat, None
     return {"phi": phi, "cov": cov, "dphi": d, "n_used": nin.astype(int)}
 
 
@@ -408,6 +486,28 @@ def coarse_search(rates, t0, t1, phi, wpair, offsets):  # noqa: ANN001, ANN201
                                                jnp.asarray(offsets))]  # fmt: skip
 
 
+_PAIR_BUCKET = 256
+_SAMPLE_BUCKET = 4096
+
+
+def _bucket(n: int, q: int) -> int:
+    """``n`` rounded up to a multiple of ``q`` (at least ``q``)."""
+    return max(q, -(-int(n) // q) * q)
+
+
+def _padded_rates(t: np.ndarray, w: np.ndarray, bias: np.ndarray):  # noqa: ANN202
+    """``make_body_rates`` of the samples padded to a bucket length by repeating the last
+    sample: zero-length segments after the end, so the attitude, the relative rotations and
+    the covered span are unchanged, and the jitted stages compile once per bucket."""
+    from ._body_rotation import make_body_rates
+
+    n = t.shape[0]
+    m = _bucket(n, _SAMPLE_BUCKET) - n
+    t = np.concatenate([t, np.full(m, t[-1])])
+    w = np.concatenate([w, np.repeat(w[-1:], m, axis=0)])
+    return make_body_rates(t, w, bias)
+
+
 def _spd(cov: np.ndarray) -> np.ndarray:
     """(P,) bool: each 3x3 covariance is finite, symmetric to rounding and positive definite.
 
@@ -446,7 +546,10 @@ def _clean_pairs(rot: CameraRotations, use: np.ndarray):  # noqa: ANN202
     arbitrary values (NaN for a textureless pair) cannot reach a weighted sum as 0 * NaN."""
     u = use[:, None]
     phi = np.where(u, np.nan_to_num(rot.phi), 0.0)
-    dphi = np.where(u, np.nan_to_num(rot.dphi_dscale), 0.0)
+    if rot.dphi_dscale is None:
+        dphi = np.zeros_like(phi)
+    else:
+        dphi = np.where(u, np.nan_to_num(rot.dphi_dscale), 0.0)
     cov = np.where(u[:, :, None], np.nan_to_num(rot.cov), np.eye(3))
     return phi, cov, dphi
 
@@ -657,7 +760,8 @@ def calibrate_flight(
 
     # ---- stage 1: camera rotations
     t1_ = time.perf_counter()
-    rot = camera_rotations(images, camera, t_ref_ns, idx, flow_levels, 1.0, progress)
+    rot = camera_rotations(images, camera, t_ref_ns, idx, flow_levels, 1.0, progress,
+                           focal_derivative=refine_focal)  # fmt: skip
     timings["flow_and_pairs"] = time.perf_counter() - t1_
     res = calibrate_from_rotations(
         rot, tb, wb, kind, camera=camera, offset_range=offset_range, offset_step=offset_step,
@@ -693,7 +797,6 @@ def calibrate_from_rotations(
     import optimistix as optx
 
     from ..models import so3_exp
-    from ._body_rotation import make_body_rates
 
     src = source
     # the focal refinement re-fits the pairs: work on a copy, the caller's ``rot`` (e.g. shared
@@ -708,8 +811,13 @@ def calibrate_from_rotations(
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     P = rot.phi.shape[0]
+    if refine_focal and rot.dphi_dscale is None:
+        # rotations fitted without the focal derivative: re-fit them with it
+        r2 = fit_pairs(camera, rot.centers, rot.flow, rot.weight, rot.focal_scale)
+        rot.phi, rot.cov, rot.dphi_dscale = r2["phi"], r2["cov"], r2["dphi"]
     use = ~rot.low_texture & np.all(np.isfinite(rot.phi), axis=1)
-    use &= np.all(np.isfinite(rot.dphi_dscale), axis=1)
+    if rot.dphi_dscale is not None:
+        use &= np.all(np.isfinite(rot.dphi_dscale), axis=1)
     bad_cov = use & ~_spd(rot.cov)
     use &= ~bad_cov
     warn: list[str] = []
@@ -732,8 +840,15 @@ def calibrate_from_rotations(
     # ---- stage 2: coarse search
     t2_ = time.perf_counter()
     bias0 = np.zeros(3)
-    rates = make_body_rates(tb, wb, bias0)
+    rates = _padded_rates(tb, wb, bias0)
     dt_pair = rot.t1_cam - rot.t0_cam
+    # the jitted stages see the pairs padded to a bucket (weight 0): one compilation serves
+    # flights of similar length (and JAX's persistent cache serves the next run)
+    Pp = _bucket(P, _PAIR_BUCKET)
+
+    def pad(x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x, np.zeros((Pp - P,) + x.shape[1:], x.dtype)])
+
     sig_cam = np.sqrt(np.clip(np.trace(cov_c, axis1=1, axis2=2) / 3.0, 0.0, None))
     noise = np.median(sig_cam[use])
     sigma_body = 2e-4 if kind == "gyro" else 5e-4  # rad/sqrt(s) integrated rate noise
@@ -747,7 +862,8 @@ def calibrate_from_rotations(
         )
     n_c = int(round((hi - lo) / offset_step)) + 1
     offsets = np.linspace(lo, hi, n_c)
-    scores, Rs, ncov = coarse_search(rates, rot.t0_cam, rot.t1_cam, phi_c, wpair, offsets)
+    scores, Rs, ncov = coarse_search(rates, pad(rot.t0_cam), pad(rot.t1_cam), pad(phi_c),
+                                     pad(wpair), offsets)  # fmt: skip
     scores = np.where(ncov >= max(10, 0.2 * use.sum()), scores, np.inf)
     if not np.isfinite(scores).any():
         raise CalibrationError(
@@ -801,14 +917,15 @@ def calibrate_from_rotations(
     sigma_model = noise
     with jax.enable_x64(True):
         for rnd in range(4):
-            rates = make_body_rates(tb, wb, bias_c)
+            rates = _padded_rates(tb, wb, bias_c)
             L = _whitening(cov_c, dt_pair, sigma_body, sigma_model, use)
             cov_ok = (rot.t0_cam + offset_c >= tb[0]) & (rot.t1_cam + offset_c <= tb[-1])
             w_eff = robust_w * cov_ok
             args = {
-                "rates": rates, "t0": jnp.asarray(rot.t0_cam), "t1": jnp.asarray(rot.t1_cam),
-                "phi": jnp.asarray(phi_c), "dphi": jnp.asarray(dphi_c),
-                "L": jnp.asarray(L), "w": jnp.asarray(w_eff), "dt": jnp.asarray(dt_pair),
+                "rates": rates, "t0": jnp.asarray(pad(rot.t0_cam)),
+                "t1": jnp.asarray(pad(rot.t1_cam)), "phi": jnp.asarray(pad(phi_c)),
+                "dphi": jnp.asarray(pad(dphi_c)), "L": jnp.asarray(pad(L)),
+                "w": jnp.asarray(pad(w_eff)), "dt": jnp.asarray(pad(dt_pair)),
                 "R0": jnp.asarray(Rc), "offset0": jnp.asarray(offset_c),
                 "bias0": jnp.asarray(bias_c), "s0": jnp.asarray(s_c),
                 "s_lin": jnp.asarray(rot.focal_scale),
@@ -835,7 +952,7 @@ def calibrate_from_rotations(
             bias_new = np.asarray(p["bias"], np.float64)
             s_new = float(p["focal"][0])
             # robust pair weights (Cauchy on the whitened pair residual norm)
-            r = np.asarray(_jac_fn(free_t, jac=False)(sol.value, args)).reshape(P, 3)
+            r = np.asarray(_jac_fn(free_t, jac=False)(sol.value, args))[: 3 * P].reshape(P, 3)
             rn = np.linalg.norm(r, axis=1) / np.sqrt(np.maximum(w_eff, 1e-300))
             med = np.median(rn[w_eff > 0]) if (w_eff > 0).any() else 1.0
             c = 2.385 * 1.4826 * med / 0.83  # median of a 3-dof chi norm ~ 1.54 sigma
@@ -879,7 +996,8 @@ def calibrate_from_rotations(
                                           jnp.asarray(rot.t1_cam + offset_c)))  # fmt: skip
     pb = pb - (bias_c - np.asarray(rates.bias_ref))[None] * dt_pair[:, None]
     e = phi_c + dphi_c * (s_c - rot.focal_scale) - pb @ Rc.T
-    used = np.asarray(args["w"]) > 0.5 * np.max(np.asarray(args["w"]))
+    w_used = np.asarray(args["w"])[:P]
+    used = w_used > 0.5 * np.max(w_used)
     rms = float(np.sqrt(np.mean(np.sum(e[used] ** 2, 1)))) if used.any() else float("nan")
 
     # ---- warnings: what the motion does not determine
