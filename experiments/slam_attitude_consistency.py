@@ -103,6 +103,13 @@ def main() -> int:
         help="run with a WRONG focal length: fx, fy given to the filter times (1 + this); "
         "the correct online focal scale is then 1 / (1 + this)",
     )
+    ap.add_argument(
+        "--k1-error",
+        type=float,
+        default=0.0,
+        help="run with the first distortion coefficient given as k1 - this (the correct "
+        "online k1 correction is then this)",
+    )
     args = ap.parse_intermixed_args()
     from jvslam._cache import enable_compilation_cache
     from jvslam.filters import CameraCalibration, SlamConfig, prepare_ins_measurements
@@ -117,7 +124,7 @@ def main() -> int:
     steps = build_replay_steps(ds, t_offset_cam_to_imu=float(calib.t_offset_cam_to_imu))
     meas = prepare_ins_measurements(steps, ds.reference_lla)
     run_calib, e_mount = "truth", None
-    if args.mount_error_deg or args.focal_error:
+    if args.mount_error_deg or args.focal_error or args.k1_error:
         from scipy.spatial.transform import Rotation
 
         from jvslam.calibration import Calibration
@@ -128,14 +135,16 @@ def main() -> int:
         R_given = calib.R_cam_from_body @ Rotation.from_rotvec(-e_mount).as_matrix()
         g = 1.0 + args.focal_error
         K = np.array([[calib.fx * g, 0, calib.cx], [0, calib.fy * g, calib.cy], [0, 0, 1.0]])
+        dist = np.asarray(calib.distortion, float).copy()
+        dist[0] -= args.k1_error
         run_calib = Calibration(
             calib.width, calib.height, K, calib.distortion_model,
-            np.asarray(calib.distortion, float), R_cam_from_body=R_given,
+            dist, R_cam_from_body=R_given,
             p_cam_in_body=calib.p_cam_in_body, t_offset_cam_to_imu=calib.t_offset_cam_to_imu,
         )  # fmt: skip
         print(
             f"mount given to the filter is off by e = {np.degrees(e_mount).round(3)} deg, "
-            f"focal by {100 * args.focal_error:+.2f} %"
+            f"focal by {100 * args.focal_error:+.2f} %, k1 by {-args.k1_error:+.4f}"
         )
     t_ns = steps.info.t0_ns + np.round(np.asarray(steps.t) * 1e9).astype(np.int64)
     p_gt, q_gt, inside = interpolate_track(ground_truth(ds), t_ns)
@@ -204,7 +213,9 @@ def main() -> int:
                 f_true = 1.0 / (1.0 + args.focal_error)
                 print(
                     f"  {name}: final focal scale {out.focal_scale[-1]:.4f} +- "
-                    f"{out.focal_scale_std[-1]:.4f} (truth {f_true:.4f})"
+                    f"{out.focal_scale_std[-1]:.4f} (truth {f_true:.4f}); k1 correction "
+                    f"{out.k1_correction[-1]:+.4f} +- {out.k1_correction_std[-1]:.4f} (truth "
+                    f"{args.k1_error:+.4f})"
                 )
         e = _att_err(xo[keep, 3:7], q_gt[keep])
         Pa = Po[keep][:, 3:6, 3:6]

@@ -100,10 +100,11 @@ def test_per_block_jacobians_match_finite_differences():
 
 
 def test_mount_and_focal_blocks_match_finite_differences_and_opencv():
-    """The camera vector with the mount correction d and the log focal scale s ([p, q, d, s]):
-    d = s = 0 gives the plain pose's pixels; (d, s) equals projecting with the rotated mount
-    R_cb Exp(d) and fx, fy times exp(s) through OpenCV; the Jacobian columns match central
-    differences; the landmark initialisation Jacobian covers d and s too."""
+    """The camera vector with the mount correction d, the log focal scale s and the k1
+    correction dk ([p, q, d, s, dk]): zero corrections give the plain pose's pixels; (d, s, dk)
+    equals projecting with the rotated mount R_cb Exp(d), fx, fy times exp(s) and k1 + dk
+    through OpenCV; the Jacobian columns match central differences; the landmark
+    initialisation Jacobian covers the corrections too."""
     import cv2
 
     geo = _geo(_calib())
@@ -112,17 +113,19 @@ def test_mount_and_focal_blocks_match_finite_differences_and_opencv():
     uv = jnp.asarray([[150.0, 300.0], [320.0, 240.0], [480.0, 350.0]])
     lms = jnp.stack([_init_landmark(pose, q, 0.01, geo) for q in uv])
     euclid = jnp.asarray([False, False, False])
-    layout = slam_layout(SlamConfig(map_capacity=4))
+    assert pose_indices(slam_layout(SlamConfig(map_capacity=4))).shape == (11,)  # default
+    layout = slam_layout(SlamConfig(map_capacity=4, k1_error_state=True))
     pidx = pose_indices(layout)
-    assert pidx.shape == (11,)
+    assert pidx.shape == (12,)
     x = jnp.zeros(layout.robot_dim).at[_POSE].set(pose)
     pred = jax.jit(lambda x_: _predict_all(x_, lms, euclid, geo, 6.0, pidx))
     uv0, _, _, _, _ = pred(x)
     np.testing.assert_allclose(uv0, uv, atol=1e-6)  # d = 0: back to the pixels
     f_scale = 1.02
-    x_d = x.at[pidx[7:10]].set(d).at[pidx[10]].set(np.log(f_scale))
+    dk = 0.01
+    x_d = x.at[pidx[7:10]].set(d).at[pidx[10]].set(np.log(f_scale)).at[pidx[11]].set(dk)
     uv_d, valid, _, J_r, _ = pred(x_d)
-    assert bool(jnp.all(valid)) and J_r.shape == (3, 2, 11)
+    assert bool(jnp.all(valid)) and J_r.shape == (3, 2, 12)
     # OpenCV with the rotated mount: R_cam_from_ned = R_cb Exp(d) R_body_from_ned
     from jvslam.models import quat_to_rotmat
     from jvslam.models._rotation import quat_exp
@@ -136,7 +139,9 @@ def test_mount_and_focal_blocks_match_finite_differences_and_opencv():
     pts = np.stack([np.asarray(idp_to_euclidean(lm)) for lm in lms])
     rvec, _ = cv2.Rodrigues(R_cn)
     tvec = -R_cn @ p_cam
-    ref, _ = cv2.projectPoints(pts, rvec, tvec, K, np.asarray(c.distortion))
+    dist = np.asarray(c.distortion, float).copy()
+    dist[0] += dk
+    ref, _ = cv2.projectPoints(pts, rvec, tvec, K, dist)
     np.testing.assert_allclose(np.asarray(uv_d), ref[:, 0, :], atol=1e-6)
     pose10 = x_d[pidx]
     for k in range(3):

@@ -31,6 +31,7 @@ import time
 from collections.abc import Callable
 from typing import ClassVar, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -170,7 +171,9 @@ class SlamOutput(NamedTuple):
         mount_error, mount_error_std: (S, 3) the online mount correction ``d`` (rad, body
             side: ``R_cam_from_body Exp(d)``) and its std; zeros without ``mount_error_state``.
         focal_scale, focal_scale_std: (S,) the online focal scale on fx, fy and its std (1, 0
-            without ``focal_error_state``).
+            without ``focal_error_state``); k1_correction, k1_correction_std: (S,) the
+            correction added to the first distortion coefficient (0 without
+            ``k1_error_state``).
         pm_xyz (M, 3), pm_cov (M, 3, 3), pm_id (M,), pm_valid (M,): the persistent map at
             the end (landmarks still in the EKF included, with their final estimate).
         timings: {"compile_s", "step_ms" (S,) per-step wall time (chunk time / steps),
@@ -207,6 +210,8 @@ class SlamOutput(NamedTuple):
     mount_error_std: np.ndarray
     focal_scale: np.ndarray
     focal_scale_std: np.ndarray
+    k1_correction: np.ndarray
+    k1_correction_std: np.ndarray
     pm_xyz: np.ndarray
     pm_cov: np.ndarray
     pm_id: np.ndarray
@@ -224,17 +229,19 @@ def slam_layout(config: SlamConfig) -> StateLayout:
         blocks = blocks + (("mount_error", 3),)
     if config.focal_error_state:
         blocks = blocks + (("focal_error", 1),)
+        if config.k1_error_state:
+            blocks = blocks + (("k1_error", 1),)
     return StateLayout(blocks, config.map_capacity, LANDMARK_DIM, INS_LAYOUT.quaternions)
 
 
 def pose_indices(layout: StateLayout) -> np.ndarray:
     """State indices of the camera part the pixel measurements depend on: body position (3),
-    attitude quaternion (4) and, when the layout has them, the mount correction (3) and the
-    log focal scale (1), in that order (see :func:`_cam_pose`)."""
+    attitude quaternion (4) and, when the layout has them, the mount correction (3), the log
+    focal scale (1) and the first distortion coefficient's correction (1), in that order (see
+    :func:`_cam_pose`, :func:`_camera`)."""
     names = dict(layout.blocks)
-    parts = [_POSE] + [
-        np.asarray(layout.indices(b)) for b in ("mount_error", "focal_error") if b in names
-    ]
+    blocks = ("mount_error", "focal_error", "k1_error")
+    parts = [_POSE] + [np.asarray(layout.indices(b)) for b in blocks if b in names]
     return np.concatenate(parts).astype(np.int32)
 
 
@@ -289,7 +296,7 @@ class _Static(NamedTuple):
 def _cam_pose(pose: Array, geo: _Static) -> tuple[Array, Array]:
     """Camera centre in NED and ``R_cam_from_ned`` of a pose vector ``[p (3), q (4)]``,
     optionally followed by the mount correction ``d`` (3): ``R_cam_from_body Exp(d)``
-    (length 10 or 11) and the log focal scale (last, length 8 or 11: see :func:`_camera`)."""
+    (length 10, 11 or 12), then the intrinsics corrections (:func:`_camera`)."""
     R_cb = geo.R_cam_from_body
     if pose.shape[0] >= 10:
         R_cb = R_cb @ quat_to_rotmat(quat_exp(pose[7:10]))
@@ -298,14 +305,24 @@ def _cam_pose(pose: Array, geo: _Static) -> tuple[Array, Array]:
 
 def _camera(pose: Array, geo: _Static):
     """The camera of a pose vector: ``geo.camera`` with fx, fy times ``exp(s)`` when the
-    vector carries the log focal scale ``s`` (its last element, length 8 or 11)."""
+    vector carries the log focal scale ``s`` (its last element, length 8 or 11), and with
+    ``dk`` added to the first distortion coefficient too when it ends in ``[s, dk]`` (length 9
+    or 12; radtan k1, radial k1, fisheye k1; nothing for a lens without distortion)."""
     cam = geo.camera
-    if pose.shape[0] not in (8, 11):
+    n = pose.shape[0]
+    if n not in (8, 9, 11, 12):
         return cam
-    f = jnp.exp(pose[-1])
+    with_k1 = n in (9, 12)
+    f = jnp.exp(pose[-2] if with_k1 else pose[-1])
     i = cam.intrinsics
     intr = Pinhole(i.fx * f, i.fy * f, i.cx, i.cy, i.width, i.height)
-    return Camera(intr, cam.distortion, cam.z_min_rel, cam.max_radius)
+    dist = cam.distortion
+    if with_k1:
+        name = "coeffs" if hasattr(dist, "coeffs") else "k" if hasattr(dist, "k") else None
+        if name is not None:
+            c = jnp.asarray(getattr(dist, name), pose.dtype)
+            dist = eqx.tree_at(lambda d: getattr(d, name), dist, c.at[0].add(pose[-1]))
+    return Camera(intr, dist, cam.z_min_rel, cam.max_radius)
 
 
 def _cam_vector(pose: Array, lm: Array, euclid: Array, geo: _Static) -> Array:
@@ -1092,6 +1109,13 @@ def slam_step(
     else:
         out["focal_scale"] = jnp.ones((), x.dtype)
         out["focal_scale_std"] = jnp.zeros((), x.dtype)
+    if config.focal_error_state and config.k1_error_state:
+        i_k = layout["k1_error"].start
+        out["k1_correction"] = x[i_k]
+        out["k1_correction_std"] = jnp.sqrt(jnp.maximum(P[i_k, i_k], 0.0))
+    else:
+        out["k1_correction"] = jnp.zeros((), x.dtype)
+        out["k1_correction_std"] = jnp.zeros((), x.dtype)
     return new_state, out
 
 
@@ -1203,6 +1227,8 @@ def slam_initial_belief(steps, meas_used: InsMeasurements, noise: InsNoise, conf
         extra.append(np.full(3, np.radians(config.mount_error_sigma_deg) ** 2))
     if config.focal_error_state:
         extra.append(np.full(1, np.log1p(config.focal_error_sigma) ** 2))
+        if config.k1_error_state:
+            extra.append(np.full(1, config.k1_error_sigma**2))
     for var in extra:
         ra, k = b0.mean.shape[0], var.shape[0]
         x_e = jnp.concatenate([b0.mean, jnp.zeros(k)])

@@ -124,6 +124,12 @@ class SlamConfig:
         focal_error_state: estimate the log of a scale ``s`` on fx, fy online (constant
             state, prior std ``log1p(focal_error_sigma)``): a nominal lens is often a few
             percent off (the simulator's camera_info: 2.5 %), 8 px at the image edge.
+        k1_error_state: with ``focal_error_state``, also a correction of the first
+            distortion coefficient (radtan / radial / fisheye k1; prior std
+            ``k1_error_sigma``). Off by default: on the 30 s flight with the simulator's
+            nominal lens (focal 2.5 % long, k1 -0.08 for -0.112 and k2 0) it found an
+            effective k1 (-0.040 +- 0.002 for a -0.032 k1 error, absorbing the missing k2)
+            but the attitude error did not fall (0.92 -> 0.98 deg; docs/slam.md).
     """
 
     map_capacity: int = 100
@@ -173,6 +179,8 @@ class SlamConfig:
     mount_error_sigma_deg: float = 1.0
     focal_error_state: bool = True
     focal_error_sigma: float = 0.03
+    k1_error_state: bool = False
+    k1_error_sigma: float = 0.05
     ins_sigma_accel: float = 2e-2
     ins_sigma_gyro: float = 2e-3
     ins_sigma_accel_bias: float = 1e-3
@@ -210,6 +218,8 @@ class SlamConfig:
         if not (np.isfinite(self.focal_error_sigma) and 0 < self.focal_error_sigma < 1):
             msg = f"focal_error_sigma must be in (0, 1) (relative), got {self.focal_error_sigma}"
             raise ValueError(msg)
+        if not (np.isfinite(self.k1_error_sigma) and self.k1_error_sigma > 0):
+            raise ValueError(f"k1_error_sigma must be > 0, got {self.k1_error_sigma}")
         if not (np.isfinite(self.mount_error_sigma_deg) and self.mount_error_sigma_deg > 0):
             msg = f"mount_error_sigma_deg must be > 0 deg, got {self.mount_error_sigma_deg}"
             raise ValueError(msg)

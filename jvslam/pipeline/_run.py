@@ -202,6 +202,13 @@ def _online_calibration(out, calib, cfg, valid) -> dict[str, Any]:
         if np.isfinite(f) and np.isfinite(sf):
             res["focal_scale"], res["focal_scale_std"] = f, sf
             res["fx_refined"], res["fy_refined"] = float(calib.fx) * f, float(calib.fy) * f
+    if cfg.focal_error_state and cfg.k1_error_state and hasattr(out, "k1_correction"):
+        dk, sk = float(out.k1_correction[k]), float(out.k1_correction_std[k])
+        if np.isfinite(dk) and np.isfinite(sk) and len(calib.distortion) > 0:
+            res["k1_correction"], res["k1_correction_std"] = dk, sk
+            res["distortion_refined"] = [float(calib.distortion[0]) + dk] + [
+                float(v) for v in calib.distortion[1:]
+            ]
     return res
 
 
@@ -442,6 +449,12 @@ def run_flight(
         log(
             f"  online focal scale {fs:.4f} +- {summary['calibration']['focal_scale_std']:.4f} "
             f"(fx {summary['calibration']['fx_refined']:.1f} px)"
+            + (
+                f", k1 correction {summary['calibration']['k1_correction']:+.4f} +- "
+                f"{summary['calibration']['k1_correction_std']:.4f}"
+                if "k1_correction" in summary["calibration"]
+                else ""
+            )
         )
     if ins is not None:
         summary["ins_status"] = describe_ins_status(np.asarray(ins.status))
