@@ -349,3 +349,14 @@ def test_focal_refinement_leaves_the_callers_rotations_alone(monkeypatch):
     assert float(res.camera.intrinsics.fx) == pytest.approx(50.0 * res.focal_scale)
     # the returned rotations are the re-fitted copy
     assert res.rotations is not rot and res.rotations.focal_scale == pytest.approx(calls[-1])
+
+
+def test_frame_step():
+    from jvslam.calibration._flight import frame_step
+
+    t = np.arange(1120) * 0.054  # the simulator's 60 s flight
+    assert frame_step(t, 0.25) == 5 and frame_step(t, None) == 1 and frame_step(t, 0.0) == 1
+    assert frame_step(t, 0.01) == 1
+    # a short clip keeps at least 50 pairs
+    assert frame_step(np.arange(120) * 0.05, 0.25) == 2
+    assert frame_step(np.arange(40) * 0.05, 0.25) == 1

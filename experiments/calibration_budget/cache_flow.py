@@ -1,6 +1,13 @@
 # ruff: noqa: E702, E402, E701, UP031, I001
-# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch paths /tmp/cal, flights /tmp/h5.
+# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch files in _scratch.SCRATCH
+# ($JVSLAM_CALIB_SCRATCH, default <jvslam cache>/calibration_budget), flights given as arguments.
 """Cache flow + pair rotations (true lens and nominal lens) + true camera rotations per flight."""
+import sys as _sys
+from pathlib import Path
+
+_sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _scratch import SCRATCH  # noqa: E402
+
 import json
 import os
 import pickle
@@ -15,7 +22,7 @@ from jvslam.io import read_mcap
 from jvslam.sim import SimConfig, Simulation, make_camera
 
 for path in sys.argv[1:]:
-    out = path.replace(".mcap", "").replace("/tmp/h5/", "/tmp/cal/") + "_flow" + os.environ.get("TAG", "") + ".pkl"
+    out = SCRATCH / (Path(path).stem + "_flow" + os.environ.get("TAG", "") + ".pkl")
     ds = read_mcap(path)
     cfg = SimConfig.from_dict(json.loads(ds.metadata["jvslam.sim.config"]))
     truth = json.loads(ds.metadata["jvslam.sim.truth"])

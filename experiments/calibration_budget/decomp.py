@@ -1,5 +1,7 @@
 # ruff: noqa: E702, E402, E701, UP031, I001
-# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch paths /tmp/cal, flights /tmp/h5.
+# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch files in _scratch.SCRATCH
+# ($JVSLAM_CALIB_SCRATCH, default <jvslam cache>/calibration_budget), flights given as arguments.
+from pathlib import Path
 import dataclasses
 import pickle
 import sys
@@ -8,7 +10,7 @@ import warnings
 import numpy as np
 
 warnings.simplefilter("ignore")
-sys.path.insert(0, "/tmp/cal")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from calib_cached import run
 
 path = sys.argv[1]

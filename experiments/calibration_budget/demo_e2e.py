@@ -1,15 +1,20 @@
 # ruff: noqa: E702, E402, E701, UP031, I001
-# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch paths /tmp/cal, flights /tmp/h5.
+# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch files in _scratch.SCRATCH
+# ($JVSLAM_CALIB_SCRATCH, default <jvslam cache>/calibration_budget), flights given as arguments.
 import json
 import time
 import warnings
+
+import sys
 
 import numpy as np
 
 from jvslam.calibration import calibrate_flight, rotation_error_deg
 from jvslam.io import read_mcap
 
-p = "/root/.cache/jvslam/default-flight-v0.1.0-seed7-30s.mcap"
+from jvslam._cache import cache_dir
+
+p = sys.argv[1] if len(sys.argv) > 1 else str(cache_dir() / "default-flight-v0.1.0-seed7-30s.mcap")
 ds = read_mcap(p)
 truth = json.loads(ds.metadata["jvslam.sim.truth"])
 t = time.perf_counter()

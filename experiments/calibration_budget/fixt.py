@@ -1,6 +1,13 @@
 # ruff: noqa: E702, E402, E701, UP031, I001
-# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch paths /tmp/cal, flights /tmp/h5.
+# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch files in _scratch.SCRATCH
+# ($JVSLAM_CALIB_SCRATCH, default <jvslam cache>/calibration_budget), flights given as arguments.
 """Pair fit with the TRUE translation direction fixed vs free (translation-leak test)."""
+import sys as _sys
+from pathlib import Path
+
+_sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _scratch import SCRATCH  # noqa: E402
+
 import pickle
 import warnings
 
@@ -16,7 +23,7 @@ from jvslam.calibration._camera_rotation import SOFTEN, epipolar_residuals, fit_
 from jvslam.models import so3_exp, so3_log
 from jvslam.sim import SimConfig, Simulation
 
-d = pickle.load(open("/tmp/cal/seed01_flow.pkl", "rb"))
+d = pickle.load(open(SCRATCH / "seed01_flow.pkl", "rb"))
 rot = d["rot"]; pt = d["phi_true"]; cam = d["cam_true"]
 sim = Simulation(SimConfig.from_dict(d["cfg"]))
 p, q = sim.camera_pose(d["t_frames_sim"]); R = quat_to_rotmat_np(q)
@@ -52,4 +59,4 @@ for lab, ph in (("free t", fr), ("true t fixed", fx)):
     X = np.c_[pt[sel][ok], np.ones(ok.sum())]; A, *_ = np.linalg.lstsq(X, e, rcond=None); M = A[:3].T
     a = 0.5 * (M - M.T)
     print(f"{lab}: mean mrad {np.round(1e3*e.mean(0),3)} std {np.round(1e3*e.std(0),3)} diag {np.round(np.diag(M),4)} antisym {np.round(1e3*np.array([a[2,1],a[0,2],a[1,0]]),2)}")
-pickle.dump(dict(sel=sel, fx=fx, fr=fr, t1=t1), open("/tmp/cal/fixt.pkl", "wb"))
+pickle.dump(dict(sel=sel, fx=fx, fr=fr, t1=t1), open(SCRATCH / "fixt.pkl", "wb"))

@@ -1,6 +1,13 @@
 # ruff: noqa: E702, E402, E701, UP031, I001
-# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch paths /tmp/cal, flights /tmp/h5.
+# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch files in _scratch.SCRATCH
+# ($JVSLAM_CALIB_SCRATCH, default <jvslam cache>/calibration_budget), flights given as arguments.
 """Flow configs vs exact flow on a window of a cached flight: flow error and pair-rotation error."""
+import sys as _sys
+from pathlib import Path
+
+_sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _scratch import SCRATCH  # noqa: E402
+
 import pickle
 import sys
 import time
@@ -62,4 +69,4 @@ for name in which:
     ee = r["phi"] - pt
     s = [np.sum(r["phi"][ok, k] * pt[ok, k]) / np.sum(pt[ok, k] ** 2) for k in range(3)]
     print(f"[{name}] {tt:.0f}s windows/pair used {np.mean((W>0).sum(1)):.0f}/{W.shape[1]}, pairs ok {ok.sum()}/{len(ks)}; rot err mean mrad {np.round(1e3*ee[ok].mean(0),3)} std {np.round(1e3*ee[ok].std(0),3)} scale {np.round(s,4)}", flush=True)
-    pickle.dump(dict(F=F, W=W, C=Cs, r=r), open(f"/tmp/cal/flowcfg_{name}.pkl", "wb"))
+    pickle.dump(dict(F=F, W=W, C=Cs, r=r), open(SCRATCH / f"flowcfg_{name}.pkl", "wb"))

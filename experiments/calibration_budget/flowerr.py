@@ -1,5 +1,6 @@
 # ruff: noqa: E702, E402, E701, UP031, I001
-# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch paths /tmp/cal, flights /tmp/h5.
+# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch files in _scratch.SCRATCH
+# ($JVSLAM_CALIB_SCRATCH, default <jvslam cache>/calibration_budget), flights given as arguments.
 import pickle
 import sys
 import warnings

@@ -1,5 +1,12 @@
 # ruff: noqa: E702, E402, E701, UP031, I001
-# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch paths /tmp/cal, flights /tmp/h5.
+# Diagnostics of the flight calibration error budget (docs/calibration.md); scratch files in _scratch.SCRATCH
+# ($JVSLAM_CALIB_SCRATCH, default <jvslam cache>/calibration_budget), flights given as arguments.
+import sys as _sys
+from pathlib import Path
+
+_sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _scratch import SCRATCH  # noqa: E402
+
 import pickle
 import sys
 import warnings
@@ -9,10 +16,10 @@ import numpy as np
 warnings.simplefilter("ignore")
 from jvslam.calibration._flight import fit_pairs
 
-d = pickle.load(open("/tmp/cal/seed01_flow.pkl", "rb")); x = pickle.load(open("/tmp/cal/seed01_exact_20_32.pkl", "rb"))
+d = pickle.load(open(SCRATCH / "seed01_flow.pkl", "rb")); x = pickle.load(open(SCRATCH / "seed01_exact_20_32.pkl", "rb"))
 ks = x["ks"]; pt = d["phi_true"][ks]; ex = x["exact"]
 for name in sys.argv[1:]:
-    f = pickle.load(open(f"/tmp/cal/flowcfg_{name}.pkl", "rb"))
+    f = pickle.load(open(SCRATCH / f"flowcfg_{name}.pkl", "rb"))
     for cut in (0, 240, 300, 360):
         for src in ("est", "exact") if cut in (0, 300) else ("est",):
             W = np.where(f["C"][None, :, 1] >= cut, f["W"], 0.0)

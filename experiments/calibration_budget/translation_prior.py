@@ -24,8 +24,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
-def direction_in_camera(ds, stream_q, stream_v, t_ref, t_tel, R_cb):  # noqa: ANN001, ANN201
-    """(P, 3) unit ``R_cb R_body_from_ned v_ned`` at telemetry times ``t_tel`` (s since t_ref)."""
+def direction_in_camera(ds, stream_q, stream_v, t_ref, t_tel, R_cb, t_att=None):  # noqa: ANN001, ANN201
+    """(P, 3) unit ``R_cb R_body_from_ned(t_att) v_ned(t_tel)`` (telemetry times, s since t_ref;
+    ``t_att`` defaults to ``t_tel``)."""
+    t_att = t_tel if t_att is None else t_att
     from jvslam.calibration._body_rotation import _qmul_np
 
     sq, sv = ds.streams[stream_q], ds.streams[stream_v]
@@ -33,7 +35,7 @@ def direction_in_camera(ds, stream_q, stream_v, t_ref, t_tel, R_cb):  # noqa: AN
     tv = (sv.t_ns - t_ref) * 1e-9
     v = np.stack([np.interp(t_tel, tv, sv["v_ned"][:, k]) for k in range(3)], 1)
     q = np.asarray(sq["q_ned_from_body"], np.float64)
-    i = np.clip(np.searchsorted(tq, t_tel), 0, len(tq) - 1)  # nearest-after sample (30 ms)
+    i = np.clip(np.searchsorted(tq, t_att), 0, len(tq) - 1)  # next sample (FC: 30 ms, gt: 5 ms)
     qc = q[i] * np.array([1.0, -1, -1, -1])  # q_body_from_ned
     vq = np.concatenate([np.zeros((len(v), 1)), v], 1)
     vb = _qmul_np(_qmul_np(qc, vq), q[i])[:, 1:]
@@ -88,13 +90,16 @@ def main() -> None:
                       f"{np.degrees(np.max(r.rotation_std)):.3f} |", flush=True)  # fmt: skip
 
             row("free (per pair)", res)
+            # t is expressed in camera frame 1 (b . (t x R a), R = R_c1_from_c0): the attitude
+            # at the pair's second frame, the velocity at its mid time (the chord direction)
             tm = 0.5 * (rot.t0_cam + rot.t1_cam)
             srcs = {
                 "telemetry (FC attitude, FC velocity)": direction_in_camera(
                     ds, "fc_attitude", "fc_velocity", t_ref, tm + res.t_offset_cam_to_imu,
-                    res.R_cam_from_body),
+                    res.R_cam_from_body, rot.t1_cam + res.t_offset_cam_to_imu),
                 "truth (gt pose, velocity, mount)": direction_in_camera(
-                    ds, "gt_pose", "gt_velocity", t_ref, tm + off_true, R_true),
+                    ds, "gt_pose", "gt_velocity", t_ref, tm + off_true, R_true,
+                    rot.t1_cam + off_true),
             }  # fmt: skip
             for label, tp in srcs.items():
                 for sd in a.std:

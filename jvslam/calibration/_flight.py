@@ -76,6 +76,7 @@ class FlightCalibration:
         rms_rad: RMS of the rotation residual of the used pairs (rad per pair).
         warnings: one line each.  solver: optimistix result message and steps.
         timings_s: seconds per stage.
+        frame_step: the pairs are frames ``frame_step`` apart (``pair_interval_s``).
     """
 
     t_offset_cam_to_imu: float
@@ -98,6 +99,7 @@ class FlightCalibration:
     solver: dict[str, Any] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     rotations: CameraRotations | None = None
+    frame_step: int = 1
 
     def to_calibration(self, camera_name: str = "camera") -> Calibration:
         """The calibration file content (intrinsics, mount rotation, offset, stds)."""
@@ -142,6 +144,7 @@ class FlightCalibration:
             "distortion": c.distortion.tolist(),
             "body_source": self.body_source,
             "n_pairs": self.n_pairs, "n_used": self.n_used, "n_low_texture": self.n_low_texture,
+            "frame_step": self.frame_step,
             "rms_rad": self.rms_rad,
             "warnings": list(self.warnings),
             "solver": dict(self.solver),
@@ -233,6 +236,28 @@ module's default ends in (..., 2, 1): one LM step on the finest level leaves mos
 "failed" (last step > 1/4 px); 4 there doubles the usable windows (87 -> 197 of 256 per pair on
 seed 1, 20-32 s) and cut the mount error on seed 1 (60 s, true lens) 0.32 -> 0.24 deg
 (docs/calibration.md)."""
+
+
+PAIR_INTERVAL_S: float = 0.25
+"""Default time between the two frames of a pair (s). Pairs of frames ~0.25 s apart instead
+of consecutive ones (55 ms on the simulator): the rotation per pair grows ~5x while the flow
+error does not, the longer baseline separates rotation from translation (the free per-pair
+translation direction absorbed the flow's far-field error), and there are ~5x fewer pairs to
+compute. Seed 1 (tuning), 60 s, true lens: mount error 0.24 / 0.11 / 0.068 / 0.070 / 0.039
+deg for frames 1 / 2 / 3 / 4 / 6 apart; held-out seeds in docs/calibration.md."""
+
+
+def frame_step(t_frames: np.ndarray, pair_interval_s: float | None, min_pairs: int = 50) -> int:
+    """Frame step k >= 1 for pairs ``pair_interval_s`` apart (median frame interval of
+    ``t_frames``, s), at most what leaves ``min_pairs`` pairs; 1 for None / 0."""
+    n = t_frames.shape[0]
+    if not pair_interval_s or n < 3:
+        return 1
+    dt = float(np.median(np.diff(t_frames)))
+    if not dt > 0:
+        return 1
+    k = max(1, int(round(pair_interval_s / dt)))
+    return int(min(k, max(1, (n - 1) // min_pairs)))
 
 
 def camera_rotations(
@@ -678,6 +703,7 @@ def calibrate_flight(
     refine_bias: bool = True,
     window_s: tuple[float, float] | None = None,
     max_frames: int | None = None,
+    pair_interval_s: float | None = PAIR_INTERVAL_S,
     flow_levels: int = 5,
     camera_key: str = "camera",
     topics=None,  # noqa: ANN001
@@ -699,6 +725,9 @@ def calibrate_flight(
         refine_bias: estimate a constant gyro bias (ignored for attitude telemetry).
         window_s: (start, end) s of frames to use, relative to the first frame.
         max_frames: use at most this many consecutive frames (from the window start).
+        pair_interval_s: frame pairs about this far apart (s): every k-th frame, k =
+            round(pair_interval_s / median frame interval), at most what leaves 50 pairs;
+            None or 0: consecutive frames. Default :data:`PAIR_INTERVAL_S`.
         flow_levels: window levels of the flow (5: 16x16 windows).
         progress: ``progress(stage, done, total)`` callback.
         keep_rotations: keep the per-pair camera rotations in the result.
@@ -746,6 +775,8 @@ def calibrate_flight(
         idx = idx[: int(max_frames)]
     if idx.shape[0] < 3:
         raise CalibrationError(f"{src}: need at least 3 camera frames, got {idx.shape[0]}")
+    step = frame_step(t_frames[idx], pair_interval_s)
+    idx = idx[::step]
     lo, hi = float(offset_range[0]), float(offset_range[1])
     if not hi > lo:
         raise CalibrationError(f"offset range must have max > min, got [{lo}, {hi}]")
@@ -771,6 +802,7 @@ def calibrate_flight(
     timings.update(res.timings_s)
     timings["total"] = time.perf_counter() - t_start
     res.timings_s = timings
+    res.frame_step = step
     return res
 
 
