@@ -33,6 +33,7 @@ import numpy as np  # noqa: E402
 #: variant name -> FlowConfig keyword overrides
 VARIANTS: dict[str, dict] = {
     "default": {},
+    "lock": {"lock_correction": True},
     "iters2": {"gn_iters": (6, 6, 5, 4, 2, 2)},
     "iters3": {"gn_iters": (6, 6, 5, 4, 2, 3)},
     "iters5": {"gn_iters": (6, 6, 5, 4, 3, 5)},
@@ -40,41 +41,9 @@ VARIANTS: dict[str, dict] = {
     "nofinal-iters3": {"gn_final_step": False, "gn_iters": (6, 6, 5, 4, 2, 3)},
     "fa": {"gn_variant": "forward_additive"},
     "fa-iters3": {"gn_variant": "forward_additive", "gn_iters": (6, 6, 5, 4, 2, 3)},
+    "fw26": {"fine_window": (26, 19)},
     "tol0": {"gn_tol": 1e-6, "gn_iters": (6, 6, 5, 4, 2, 3)},
 }
-#: variants corrected after the fact by :func:`lock_bias` (name -> base variant)
-CORRECTED = {"default+lockcorr": "default", "iters3+lockcorr": "iters3"}
-
-
-def lock_bias(img0: np.ndarray, res, window: tuple[int, int] = (20, 15)) -> np.ndarray:  # noqa: ANN001
-    """(N, 2) predicted bias (px) of each finest window's flow from the bilinear sampling of
-    frame 1 (phase error of linear interpolation at fraction ``f``: a shift is read as ``f +
-    f (1 - f) (1 - 2 f) w^2 / 6`` for a sinusoid of frequency ``w`` rad/px, i.e. towards half
-    pixels), with ``w^2`` taken as the template's ``|second difference|^2 / |central
-    difference|^2`` per axis and ``f`` averaged over the template's warped pixels."""
-    from jvslam.flow._template import template_offsets
-
-    img = img0.astype(np.float64) / 255.0
-    h, w = img.shape[:2]
-    c = np.asarray(res.centers, np.float64)
-    t = np.asarray(res.flow, np.float64)
-    a = np.asarray(res.alpha, np.float64)
-    d = template_offsets(window).astype(np.float64)
-    pos0 = c[:, None, :] + d[None]  # (N, P, 2) on pixel centres
-    ix = np.clip(np.round(pos0[..., 0]).astype(int), 1, w - 2)
-    iy = np.clip(np.round(pos0[..., 1]).astype(int), 1, h - 2)
-    v, l_, r_ = img[iy, ix], img[iy, ix - 1], img[iy, ix + 1]
-    u_, dn = img[iy - 1, ix], img[iy + 1, ix]
-    kx = ((l_ - 2 * v + r_) ** 2).sum((1, 2)) / np.maximum(((r_ - l_) / 2) ** 2, 1e-30).sum((1, 2))
-    ky = ((u_ - 2 * v + dn) ** 2).sum((1, 2)) / np.maximum(((dn - u_) / 2) ** 2, 1e-30).sum((1, 2))
-    cs, sn = np.cos(a)[:, None], np.sin(a)[:, None]
-    x1 = c[:, 0:1] + t[:, 0:1] + cs * d[None, :, 0] - sn * d[None, :, 1]
-    y1 = c[:, 1:2] + t[:, 1:2] + sn * d[None, :, 0] + cs * d[None, :, 1]
-
-    def g(f: np.ndarray) -> np.ndarray:
-        return (f * (1 - f) * (1 - 2 * f)).mean(1) / 6.0
-
-    return np.stack([g(x1 % 1.0) * kx, g(y1 % 1.0) * ky], axis=1)
 
 
 def load_pairs(cache: Path, held_out: bool, supersample: int = 3) -> list:
@@ -156,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-held-out", action="store_true")
     ap.add_argument("--supersample", type=int, default=3, help="simulator rendering (1 = flights)")
     ap.add_argument("--bias", action="store_true", help="print the error vs frac(true flow)")
+    ap.add_argument(
+        "--time", type=int, default=0, help="also time the variants on gopro-warp (N rounds)"
+    )
     args = ap.parse_args(argv)
 
     import jax
@@ -171,16 +143,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"# {pair.name}", file=sys.stderr, flush=True)
         centres = None
         for v in variants:
-            res = hierarchical_flow(
-                pair.img0, pair.img1, FlowConfig(**VARIANTS[CORRECTED.get(v, v)])
-            )
+            res = hierarchical_flow(pair.img0, pair.img1, FlowConfig(**VARIANTS[v]))
             jax.block_until_ready(res.flow)
             centres = np.asarray(res.centers, np.float64)
             gt = sample_dense(pair.flow, centres)
             ok = sample_valid(pair.valid, centres)
             flow = np.asarray(res.flow, np.float64)
-            if v in CORRECTED:
-                flow = flow - lock_bias(pair.img0, res)
             errs.setdefault(f"jvslam {v}", {})[pair.name] = (flow - gt)[ok]
         for name, f in opencv(pair, centres.astype(np.float32)).items():
             errs.setdefault(name, {})[pair.name] = (f - gt)[ok]
@@ -188,6 +156,24 @@ def main(argv: list[str] | None = None) -> int:
 
     names = [p.name for p in pairs]
     methods = list(errs)
+    if args.time:
+        import time
+
+        pair = next(p for p in pairs if p.name == "gopro-warp")
+        ts: dict[str, list[float]] = {v: [] for v in variants}
+        for _ in range(args.time):  # interleaved rounds
+            for v in variants:
+                cfg = FlowConfig(**VARIANTS[v])
+                t0 = time.perf_counter()
+                jax.block_until_ready(hierarchical_flow(pair.img0, pair.img1, cfg).flow)
+                ts[v].append((time.perf_counter() - t0) * 1e3)
+        base = float(np.median(ts[variants[0]]))
+        print(f"time on {pair.name}, {args.time} interleaved rounds (ms median / min, ratio to "
+              f"{variants[0]}):")  # fmt: skip
+        for v in variants:
+            md = float(np.median(ts[v]))
+            print(f"  {v}: {md:.1f} / {min(ts[v]):.1f}  {md / base:.3f}")
+        print()
 
     def stat(m: str, ps: list[str]) -> tuple[float, float]:
         e = np.linalg.norm(np.concatenate([errs[m][p] for p in ps]), axis=1)

@@ -19,7 +19,7 @@ import pytest
 import jvslam.flow as F
 from jvslam.flow._inverse_compositional import inverse_compositional
 from jvslam.flow._quality import match_quality
-from jvslam.flow._template import evaluate
+from jvslam.flow._template import evaluate, interpolation_bias, lock_maps
 
 WIN = (20, 15)
 
@@ -418,6 +418,48 @@ def test_lm_failed_flag_means_not_converged():
     one, eight = run(1), run(8)
     assert bool(one.failed) and not bool(eight.failed)
     np.testing.assert_allclose(np.asarray(eight.params[:2]), TRUTHS[0][:2], atol=0.05)
+
+
+def test_interpolation_bias_correction_on_fine_texture():
+    """Bilinear sampling of frame 1 pulls the inverse-compositional optimum towards half
+    pixels (by f (1 - f) (1 - 2 f) w^2 / 6 for frequency w): on an analytic texture of periods
+    3-10 px moved by exactly known shifts with fractions 0.2-0.8, the raw error has the predicted
+    sign and ``interpolation_bias`` removes at least half of it (a broadband texture: the
+    per-axis estimate assumes no preferred direction)."""
+    h, w = 48, 64
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    rng = np.random.default_rng(3)
+    waves = [(rng.uniform(3.0, 10.0), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi))
+             for _ in range(60)]  # fmt: skip
+
+    def tex(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        v = 0.5 + sum(0.02 * np.cos(2 * np.pi / p * (np.cos(t) * x + np.sin(t) * y) + ph)
+                      for p, t, ph in waves)  # fmt: skip
+        return np.repeat(v[..., None], 3, axis=2)
+
+    img0 = jnp.asarray(tex(xs, ys), jnp.float32)
+    center = jnp.array([31.5, 23.0], jnp.float32)  # 20x15 template on pixel centres
+    tmpl = F.make_template(img0, center, WIN)
+    maps = lock_maps(img0)
+
+    @jax.jit
+    def solve(img1):
+        res = inverse_compositional(img1, tmpl, jnp.zeros(3), 8, WIN)
+        p = res.params.at[2].set(0.0)
+        return res.params[:2], interpolation_bias(maps, center[None], p[None], WIN, True)[0]
+
+    raw, fixed, pred = [], [], []
+    for f in (0.2, 0.3, 0.7, 0.8):
+        s = np.array([1.0 + f, -2.0 + f])
+        est, b = (np.asarray(a, np.float64) for a in solve(jnp.asarray(tex(xs - s[0], ys - s[1]),
+                                                                        jnp.float32)))  # fmt: skip
+        raw.append(est - s)
+        fixed.append(est - b - s)
+        pred.append(b)
+    raw, fixed, pred = np.array(raw), np.array(fixed), np.array(pred)
+    assert np.all(np.sign(raw) == np.sign(pred)), (raw, pred)  # towards half pixels
+    assert np.abs(raw).mean() > 0.01  # the bias is there on this texture
+    assert np.abs(fixed).mean() < 0.5 * np.abs(raw).mean(), (raw, fixed)
 
 
 def test_children_predictions_exact_for_rigid_motion():

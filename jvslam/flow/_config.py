@@ -116,6 +116,15 @@ class FlowConfig(eqx.Module):
             for ``combined_quality``, ``experiments/bench_flow.py``) and its four moment
             passes over the finest templates cost 17-19 % of the full-frame time (same-process
             A/B, 2026-12-15: 29.1 -> 23.7 and 33.9 -> 28.2 ms median; the flow is identical).
+        lock_correction: subtract the bias of bilinear sampling from the finest level's
+            translation (inverse-compositional LM only; :func:`~._template.
+            interpolation_bias`: the optimum of a match on a linearly interpolated frame 1 is
+            pulled towards half pixels by up to ~0.016 w^2 px for image frequency w rad/px).
+            Measured (``experiments/flow_precision.py``, docs/flow.md "Sub-pixel
+            precision", 17 aerial pairs): bias amplitude 0.016 -> 0.003 px, median EPE
+            0.045 -> 0.041 px (held-out simulator pairs 1.01x -> 0.89x PyrLK's), mean
+            0.067 -> 0.064; off by default because it costs 2.7x the full-frame time
+            (whole-image finite differences on XLA:CPU).
         fine_window: template (width, height) on the finest window level (and the last
             level of :func:`flow_at_points`); None = ``window``. Templates larger than the
             window tile overlap their neighbours: more pixels per match lower the
@@ -167,6 +176,7 @@ class FlowConfig(eqx.Module):
     neighbour_stride: int = 3
     neighbour_margin: float = 0.75
     zncc: bool = False
+    lock_correction: bool = False
     fine_window: tuple[int, int] | None = None
 
     def __check_init__(self) -> None:

@@ -30,7 +30,15 @@ from ._inverse_compositional import inverse_compositional
 from ._pyramid import build_pyramid, pyramid_shapes
 from ._quality import MatchQuality, combined_quality, match_quality, median_test
 from ._search import SearchResult, descent, gauss_newton, particles
-from ._template import Template, make_template, rotation_2d, ssd_of, template_offsets
+from ._template import (
+    Template,
+    interpolation_bias,
+    lock_maps,
+    make_template,
+    rotation_2d,
+    ssd_of,
+    template_offsets,
+)
 
 Array = jax.Array
 
@@ -181,13 +189,21 @@ def _match_level(
     level_scale: float,
     on_pixels: bool = False,
     with_zncc: bool = True,
+    lock_correct: bool = False,
 ) -> tuple[SearchResult, MatchQuality]:
     """Match all windows of one level (vmap over windows); centres and params in level px.
 
     ``on_pixels`` (static): every template pixel of every window lies on a pixel centre
     (see :func:`_on_pixels`), so templates are read without interpolation. ``with_zncc``
     (static): compute the ZNCC (only the last level reports it; the IC search skips it
-    otherwise)."""
+    otherwise). ``lock_correct`` (static): subtract the bilinear sampling's bias
+    (:func:`~._template.interpolation_bias`) from the translation (inverse-compositional LM
+    only; the finest level)."""
+    lock_correct = (
+        lock_correct
+        and config.strategy == "gauss_newton"
+        and config.gn_variant == "inverse_compositional"
+    )
 
     def one(c: Array, p0: Array, key: Array) -> tuple[SearchResult, MatchQuality]:
         tmpl = make_template(
@@ -207,7 +223,11 @@ def _match_level(
         )
         return res, q
 
-    return jax.vmap(one)(centers_l, init_l, keys)
+    res, q = jax.vmap(one)(centers_l, init_l, keys)
+    if lock_correct:
+        b = interpolation_bias(lock_maps(img0), centers_l, res.params, config.window, on_pixels)
+        res = res._replace(params=res.params - jnp.pad(b, ((0, 0), (0, 1))))
+    return res, q
 
 
 #: The coarsest pyramid level must keep at least this many pixels per side.
@@ -379,6 +399,7 @@ def _hierarchical_flow_pyr(
             scale,
             _on_pixels(centers0 / scale, cfg.window),
             k == n_levels - 1 and config.zncc,
+            k == n_levels - 1 and config.lock_correction,
         )
         params0 = res.params * jnp.array([scale, scale, 1.0], jnp.float32)
         levels.append(
@@ -485,6 +506,7 @@ def flow_at_points(
             scale,
             False,
             p == 0 and config.zncc,
+            p == 0 and config.lock_correction,
         )
         params0 = res.params / sv
     return _result(pts, res, q, 1.0, (), (n, 1), config.fail_quality)

@@ -104,6 +104,89 @@ def make_template(
     return Template(center, values, valid0, penalty.astype(jnp.float32), offsets)
 
 
+def lock_maps(img: Array) -> Array:
+    """(H, W, 4) per-pixel terms of :func:`interpolation_bias` for an (H, W, C) image:
+    ``-Dc T * D2 D5 T`` and ``Dc T * D5 T`` along x, then the same along y (summed over the
+    channels; edges repeated). ``Dc``: central difference, ``D5``: 5-tap derivative, ``D2``:
+    second difference (frequency responses ``sin w``, ``~w``, ``-4 sin^2(w/2)``)."""
+
+    def along(v: Array, ax: int) -> tuple[Array, Array]:
+        n = v.shape[ax]
+        pad = [(0, 0)] * v.ndim
+        pad[ax] = (3, 3)
+        p = jnp.pad(v, pad, mode="edge")
+
+        def sh(a: Array, k: int, m: int) -> Array:  # a shifted by k, length m along ax
+            return jax.lax.slice_in_dim(a, k, k + m, axis=ax)
+
+        # D5 once over n + 2 samples (materialised: fused into each use, XLA:CPU recomputed
+        # it per shift, ~20x the work), then D2 of it and Dc on the n samples
+        d5 = 8.0 * (sh(p, 3, n + 2) - sh(p, 1, n + 2)) - (sh(p, 4, n + 2) - sh(p, 0, n + 2))
+        d5 = jax.lax.optimization_barrier(d5 / 12.0)
+        d2d5 = sh(d5, 2, n) - 2.0 * sh(d5, 1, n) + sh(d5, 0, n)
+        dc = 0.5 * (sh(p, 4, n) - sh(p, 2, n))
+        return -jnp.sum(dc * d2d5, axis=-1), jnp.sum(dc * sh(d5, 1, n), axis=-1)
+
+    nx, dx = along(img, 1)
+    ny, dy = along(img, 0)
+    return jnp.stack([nx, dx, ny, dy], axis=-1)
+
+
+def _subgrid(window: tuple[int, int], n: int = 5) -> np.ndarray:
+    """Row-major indices of an ``n x n`` grid of template pixels spanning the window."""
+    tw, th = window
+    cols = np.round(np.linspace(0, tw - 1, n)).astype(int)
+    rows = np.round(np.linspace(0, th - 1, n)).astype(int)
+    return (rows[:, None] * tw + cols[None, :]).ravel()
+
+
+def interpolation_bias(
+    maps: Array,
+    centers: Array,
+    params: Array,
+    window: tuple[int, int],
+    on_pixels: bool = False,
+) -> Array:
+    """(N, 2) px: how far bilinear sampling of frame 1 moves each window's inverse-compositional
+    optimum (subtract it from the translation).
+
+    Linear interpolation at fraction ``f`` of a sinusoid of frequency ``w`` (rad/px) delays
+    its phase, so that the fixed point of a gradient (LK / inverse-compositional) match lies
+    at ``truth + f (1 - f) (1 - 2 f) w^2 / 6`` per axis (to order ``w^2``): towards half pixels,
+    0 at ``f = 0, 1/2``, at most ~0.016 w^2 px. ``w^2`` is each window's own, averaged with
+    the weights ``a(w)^2 w sin w`` of the match (``a``: spectrum; ``sin w``: the response of its
+    central-difference gradient): ``-sum(Dc T * D2 D5 T) / sum(Dc T * D5 T)`` per axis over
+    the template's pixels, from :func:`lock_maps` of frame 0 (the same level). ``f`` is
+    averaged over a 5x5 subgrid of the template's warped pixels (a rotation spreads it),
+    minus the same for the template's own pixels (non-zero when they lie between pixel
+    centres: then frame 0 was interpolated too).
+
+    Args:
+        maps: (H, W, 4) :func:`lock_maps` of frame 0. centers: (N, 2) window centres, px.
+        params: (N, 3) ``(tx, ty, alpha)`` found. window: template (w, h) px.
+        on_pixels: every template pixel lies on a pixel centre (static; read, not
+            interpolated).
+    """
+    offs = jnp.asarray(template_offsets(window))
+    pts = centers[:, None, :] + offs[None]
+    vals = (pixel_sample if on_pixels else bilinear_sample)(maps, pts)[0]
+    s = jnp.sum(vals, axis=1)  # (N, 4)
+    eps = jnp.float32(1e-20)
+    k = jnp.maximum(s[:, 0::2], 0.0) / jnp.maximum(s[:, 1::2], eps)  # (N, 2)
+    sub = offs[_subgrid(window)]
+
+    def g(p: Array) -> Array:
+        f = p - jnp.floor(p)
+        return jnp.mean(f * (1.0 - f) * (1.0 - 2.0 * f), axis=1) / 6.0
+
+    c, sn = jnp.cos(params[:, 2:3]), jnp.sin(params[:, 2:3])
+    x1 = centers[:, 0:1] + params[:, 0:1] + c * sub[None, :, 0] - sn * sub[None, :, 1]
+    y1 = centers[:, 1:2] + params[:, 1:2] + sn * sub[None, :, 0] + c * sub[None, :, 1]
+    g1 = g(jnp.stack([x1, y1], axis=-1))
+    g0 = g(centers[:, None, :] + sub[None])
+    return (g1 - g0) * k
+
+
 def residuals(img1: Array, tmpl: Template, params: Array) -> tuple[Array, Array]:
     """Masked residuals of one hypothesis.
 
