@@ -68,10 +68,12 @@ def ensure_flight(seed: int, out_dir: Path, render: bool, supersample: int = 1) 
 def bench_flight(path: Path, window: tuple[float, float] | None) -> list[dict]:
     from jvslam.calibration import rotation_error_deg
     from jvslam.calibration._flight import (
+        PAIR_INTERVAL_S,
         _body_samples,
         _default_camera,
         calibrate_from_rotations,
         camera_rotations,
+        frame_step,
     )
     from jvslam.io import read_mcap
 
@@ -87,8 +89,9 @@ def bench_flight(path: Path, window: tuple[float, float] | None) -> list[dict]:
     if window is not None:
         rel = (images.t_ns - images.t_ns[0]) * 1e-9
         idx = idx[(rel >= window[0]) & (rel <= window[1])]
+    idx = idx[:: frame_step((images.t_ns[idx] - t_ref) * 1e-9, PAIR_INTERVAL_S)]  # as calibrate_flight
     t0 = time.perf_counter()
-    rot = camera_rotations(images, cam, t_ref, idx)
+    rot = camera_rotations(images, cam, t_ref, idx)  # with the focal derivative (gyro+focal row)
     t_flow = time.perf_counter() - t0
     rows = []
     for label, body, focal in (("gyro", "gyro", False), ("gyro+focal", "gyro", True),
