@@ -258,6 +258,14 @@ def _cori_rotations(ds, rot):  # noqa: ANN001, ANN202
     return r2, tm, w
 
 
+def _stepped(images, t_ref: int) -> np.ndarray:  # noqa: ANN001
+    """All frame indices at ``calibrate_flight``'s default frame step."""
+    from jvslam.calibration._flight import PAIR_INTERVAL_S, frame_step
+
+    t = (images.t_ns - t_ref) * 1e-9
+    return np.arange(len(images))[:: frame_step(t, PAIR_INTERVAL_S)]
+
+
 def bench_real() -> list[dict]:
     """GoPro Max (gyro vs video, checked against CORI) and EuRoC V1_01 micro (vs T_BS)."""
     import jax.numpy as jnp
@@ -281,7 +289,8 @@ def bench_real() -> list[dict]:
         cam = _default_camera(ds, "camera")
         t_ref = int(ds.streams["imu"].t_ns[0])
         t = time.perf_counter()
-        rot = camera_rotations(ds.images["camera"], cam, t_ref, np.arange(len(ds.images["camera"])))
+        im = ds.images["camera"]
+        rot = camera_rotations(im, cam, t_ref, _stepped(im, t_ref))
         kind, tb, wb = _body_samples(ds, "gyro", t_ref)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -307,7 +316,8 @@ def bench_real() -> list[dict]:
                              jnp.asarray((H - 1) / 2), W, H), Equidistant(jnp.zeros(4)))
         t_ref = int(ds.streams["imu"].t_ns[0])
         t = time.perf_counter()
-        rot = camera_rotations(ds.images["camera"], cam, t_ref, np.arange(len(ds.images["camera"])))
+        im = ds.images["camera"]
+        rot = camera_rotations(im, cam, t_ref, _stepped(im, t_ref))
         kind, tb, wb = _body_samples(ds, "gyro", t_ref)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -308,7 +308,9 @@ def camera_rotations(
         if centers is None:
             centers = np.asarray(res.centers, np.float64)
 
-    with ThreadPoolExecutor(2) as pool:
+    # one decoding thread: frames are read in order (a video decoder is not thread-safe:
+    # two threads crashed libavcodec on the GoPro clip), overlapping the flow on the device
+    with ThreadPoolExecutor(1) as pool:
         futs = [pool.submit(load, frame_index[j]) for j in range(min(4, n))]
         pending = None
         for j in range(n):
