@@ -116,7 +116,7 @@ class SlamConfig:
     Camera mount:
         mount_error_state: estimate a small correction ``d`` (3, rad, body side) of the
             camera mount rotation online: ``v_cam = R_cam_from_body Exp(d) v_body``, a
-            constant state with prior std ``mount_error_sigma_deg`` per axis, observed by
+            constant state with prior std ``mount_error_sigma_deg`` (0.5) per axis, observed by
             the pixel measurements through its own Jacobian block (as OpenVINS refines
             camera extrinsics). A calibrated mount is only known to a fraction of a degree
             (flight calibration: 0.3-0.7 deg on held-out seeds) and an unmodelled 0.5 deg
@@ -176,7 +176,7 @@ class SlamConfig:
     fc_att_error_tau_s: float = 20.0
     fc_att_white_sigma: float = 0.005
     mount_error_state: bool = True
-    mount_error_sigma_deg: float = 1.0
+    mount_error_sigma_deg: float = 0.5
     focal_error_state: bool = True
     focal_error_sigma: float = 0.03
     k1_error_state: bool = False
