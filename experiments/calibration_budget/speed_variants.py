@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _scratch import load_sim_flight  # noqa: E402
 
 
 def main() -> None:
@@ -40,22 +42,15 @@ def main() -> None:
     from jvslam.calibration import rotation_error_deg
     from jvslam.calibration._flight import (
         _body_samples,
-        _default_camera,
         calibrate_from_rotations,
         camera_rotations,
         fit_pairs,
     )
-    from jvslam.io import read_mcap
-    from jvslam.sim import SimConfig, make_camera
 
     rows = []
     for path in a.flights:
-        ds = read_mcap(path)
+        ds, cam_true, cam_nom, R_true, _, t_ref = load_sim_flight(path)
         truth = json.loads(ds.metadata["jvslam.sim.truth"])
-        cam_true = make_camera(SimConfig.from_dict(json.loads(ds.metadata["jvslam.sim.config"])))
-        cam_nom = _default_camera(ds, "camera")
-        R_true = np.asarray(truth["R_body_from_cam"]).T
-        t_ref = int(ds.streams["imu"].t_ns[0])
         images = ds.images["camera"]
         idx = np.arange(len(images))
         if a.window:

@@ -13,7 +13,6 @@ given std, and stages 2-5 again. True lens and nominal lens.
         --variant 2:5:6,6,5,4,4,4 --std 0.02 0.005
 """
 import argparse
-import json
 import pickle
 import sys
 import warnings
@@ -22,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _scratch import load_sim_flight  # noqa: E402
 
 
 def direction_in_camera(ds, stream_q, stream_v, t_ref, t_tel, R_cb, t_att=None):  # noqa: ANN001, ANN201
@@ -57,23 +58,14 @@ def main() -> None:
     from jvslam.calibration import rotation_error_deg
     from jvslam.calibration._flight import (
         _body_samples,
-        _default_camera,
         calibrate_from_rotations,
         fit_pairs,
     )
-    from jvslam.io import read_mcap
-    from jvslam.sim import SimConfig, make_camera
 
     print("| flight | lens | translation | offset err ms | mount err deg | mount std deg |")
     print("|---|---|---|---|---|---|")
     for path in a.flights:
-        ds = read_mcap(path)
-        truth = json.loads(ds.metadata["jvslam.sim.truth"])
-        cam_true = make_camera(SimConfig.from_dict(json.loads(ds.metadata["jvslam.sim.config"])))
-        cam_nom = _default_camera(ds, "camera")
-        R_true = np.asarray(truth["R_body_from_cam"]).T
-        off_true = truth["t_offset_cam_to_imu"]
-        t_ref = int(ds.streams["imu"].t_ns[0])
+        ds, cam_true, cam_nom, R_true, off_true, t_ref = load_sim_flight(path)
         tag = f"{path.stem}_{a.variant.replace(':', '_').replace(',', '')}_{a.window or 'all'}"
         with open(a.out / f"{tag}.pkl", "rb") as f:
             rot = pickle.load(f)["rot"]
