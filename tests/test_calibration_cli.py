@@ -16,6 +16,14 @@ def test_calibrate_flight_missing_file(tmp_path, capsys):
     assert len(err) == 1 and "not found" in err[0]
 
 
+def test_calibrate_flight_bad_pair_interval(tmp_path, capsys):
+    """A pair interval outside [0, 5] s is refused in one line before any work."""
+    path, _ = _flight(tmp_path)
+    assert main(["calibrate", "flight", str(path), "--pair-interval", "9", "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--pair-interval" in err[0]
+
+
 def test_calibrate_help(capsys):
     assert main(["calibrate"]) == 0
     assert "flight" in capsys.readouterr().out

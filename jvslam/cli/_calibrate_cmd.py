@@ -67,6 +67,14 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     f.add_argument("--max-frames", type=int, default=None, metavar="N")
     f.add_argument(
+        "--pair-interval",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds between the two frames of a pair (default 0.25: every ~5th frame at 18 "
+        "fps, at least 50 pairs; 0 = consecutive frames)",
+    )
+    f.add_argument(
         "--levels", type=int, default=5, metavar="N", help="flow window levels (5: 16x16)"
     )
     _common.add_topics_flag(f)
@@ -161,6 +169,9 @@ def run_flight(args: argparse.Namespace) -> int:
         window = (a, b)
     if args.max_offset <= 0 or args.offset_step <= 0:
         raise CliError("--max-offset and --offset-step must be > 0")
+    if args.pair_interval is not None and not (0 <= args.pair_interval <= 5):
+        raise CliError(f"--pair-interval must be in [0, 5] s, got {args.pair_interval}")
+    extra = {} if args.pair_interval is None else {"pair_interval_s": args.pair_interval}
     prog = _Progress(args.quiet)
     try:
         camera = read_calibration(args.camera) if args.camera else None
@@ -181,6 +192,7 @@ def run_flight(args: argparse.Namespace) -> int:
                 flow_levels=args.levels,
                 topics=args.topics,
                 progress=prog,
+                **extra,
             )
     except (CalibrationError, DatasetError) as e:
         raise CliError(str(e).splitlines()[0]) from None
