@@ -1,6 +1,6 @@
 """EKF-SLAM step time vs map size, next to a dense numpy EKF update of the same state size.
 
-For each map capacity L (50..500 landmark slots, state n = 23 + 6 L) runs
+For each map capacity L (50..500 landmark slots, state n = robot states + 6 L) runs
 :func:`jvslam.filters.run_slam` over the first frames of a flight (the map fills within a few
 dozen frames: up to ``max_new_per_step`` new landmarks per frame) and reports the median step
 time over the frames whose map is at least 80 % full, with a breakdown from ablations in the
@@ -141,7 +141,9 @@ def main() -> int:
                         cfg.search_radius_px,
                     )
                 search_ms = (time.perf_counter() - t) / 5 * 1e3
-        n = 23 + 6 * L
+        from jvslam.filters import slam_layout
+
+        n = slam_layout(cfg).dim  # robot states (INS + FC attitude error + camera) + 6 L
         dense = dense_update_ms(n, 2 * max(k, 1))
         rows.append((L, act, n, k, res["full"], res["no_vision"], search_ms, dense, compile_s))
         print(rows[-1], file=sys.stderr)
