@@ -293,35 +293,47 @@ class _Static(NamedTuple):
 # Geometry per slot
 
 
+def _split_pose(pose: Array) -> tuple[Array, Array, Array | None, Array | None, Array | None]:
+    """``(p (3), q (4), d (3) | None, s | None, dk | None)`` of a camera pose vector laid out
+    as :func:`pose_indices`: position, attitude, then the mount correction, the log focal scale
+    and the k1 correction when the layout has them (the length tells which: k1 only with s)."""
+    mount, focal, k1 = {
+        7: (False, False, False), 8: (False, True, False), 9: (False, True, True),
+        10: (True, False, False), 11: (True, True, False), 12: (True, True, True),
+    }[pose.shape[0]]  # fmt: skip
+    d = pose[7:10] if mount else None
+    i = 10 if mount else 7
+    s = pose[i] if focal else None
+    dk = pose[i + 1] if k1 else None
+    return pose[0:3], pose[3:7], d, s, dk
+
+
 def _cam_pose(pose: Array, geo: _Static) -> tuple[Array, Array]:
-    """Camera centre in NED and ``R_cam_from_ned`` of a pose vector ``[p (3), q (4)]``,
-    optionally followed by the mount correction ``d`` (3): ``R_cam_from_body Exp(d)``
-    (length 10, 11 or 12), then the intrinsics corrections (:func:`_camera`)."""
+    """Camera centre in NED and ``R_cam_from_ned`` of a pose vector (:func:`_split_pose`); a
+    mount correction ``d`` makes the mount ``R_cam_from_body Exp(d)``."""
+    p, q, d, _, _ = _split_pose(pose)
     R_cb = geo.R_cam_from_body
-    if pose.shape[0] >= 10:
-        R_cb = R_cb @ quat_to_rotmat(quat_exp(pose[7:10]))
-    return camera_pose_in_ned(pose[0:3], pose[3:7], R_cb, geo.p_cam_in_body)
+    if d is not None:
+        R_cb = R_cb @ quat_to_rotmat(quat_exp(d))
+    return camera_pose_in_ned(p, q, R_cb, geo.p_cam_in_body)
 
 
 def _camera(pose: Array, geo: _Static):
-    """The camera of a pose vector: ``geo.camera`` with fx, fy times ``exp(s)`` when the
-    vector carries the log focal scale ``s`` (its last element, length 8 or 11), and with
-    ``dk`` added to the first distortion coefficient too when it ends in ``[s, dk]`` (length 9
-    or 12; radtan k1, radial k1, fisheye k1; nothing for a lens without distortion)."""
+    """The camera of a pose vector (:func:`_split_pose`): ``geo.camera`` with fx, fy times
+    ``exp(s)`` and ``dk`` added to the first distortion coefficient (radtan, radial and fisheye
+    k1; nothing for a lens without distortion) when the vector carries them."""
+    _, _, _, s, dk = _split_pose(pose)
     cam = geo.camera
-    n = pose.shape[0]
-    if n not in (8, 9, 11, 12):
+    if s is None:
         return cam
-    with_k1 = n in (9, 12)
-    f = jnp.exp(pose[-2] if with_k1 else pose[-1])
+    f = jnp.exp(s)
     i = cam.intrinsics
     intr = Pinhole(i.fx * f, i.fy * f, i.cx, i.cy, i.width, i.height)
     dist = cam.distortion
-    if with_k1:
-        name = "coeffs" if hasattr(dist, "coeffs") else "k" if hasattr(dist, "k") else None
-        if name is not None:
-            c = jnp.asarray(getattr(dist, name), pose.dtype)
-            dist = eqx.tree_at(lambda d: getattr(d, name), dist, c.at[0].add(pose[-1]))
+    name = "coeffs" if hasattr(dist, "coeffs") else "k" if hasattr(dist, "k") else None
+    if dk is not None and name is not None:
+        c = jnp.asarray(getattr(dist, name), pose.dtype)
+        dist = eqx.tree_at(lambda t: getattr(t, name), dist, c.at[0].add(dk))
     return Camera(intr, dist, cam.z_min_rel, cam.max_radius)
 
 

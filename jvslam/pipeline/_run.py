@@ -187,7 +187,7 @@ def _online_calibration(out, calib, cfg, valid) -> dict[str, Any]:
     if not np.any(valid):
         return res
     k = int(np.flatnonzero(valid)[-1])
-    if cfg.mount_error_state and hasattr(out, "mount_error"):
+    if cfg.mount_error_state:
         from scipy.spatial.transform import Rotation
 
         d = np.asarray(out.mount_error[k], float)
@@ -197,12 +197,12 @@ def _online_calibration(out, calib, cfg, valid) -> dict[str, Any]:
             res["mount_correction_deg"] = np.degrees(d).tolist()
             res["mount_correction_std_deg"] = np.degrees(sd).tolist()
             res["R_cam_from_body_refined"] = R.tolist()
-    if cfg.focal_error_state and hasattr(out, "focal_scale"):
+    if cfg.focal_error_state:
         f, sf = float(out.focal_scale[k]), float(out.focal_scale_std[k])
         if np.isfinite(f) and np.isfinite(sf):
             res["focal_scale"], res["focal_scale_std"] = f, sf
             res["fx_refined"], res["fy_refined"] = float(calib.fx) * f, float(calib.fy) * f
-    if cfg.focal_error_state and cfg.k1_error_state and hasattr(out, "k1_correction"):
+    if cfg.focal_error_state and cfg.k1_error_state:
         dk, sk = float(out.k1_correction[k]), float(out.k1_correction_std[k])
         if np.isfinite(dk) and np.isfinite(sk) and len(calib.distortion) > 0:
             res["k1_correction"], res["k1_correction_std"] = dk, sk
@@ -436,25 +436,21 @@ def run_flight(
             "plane (set initial_agl_m when the log starts in the air, min_vision_agl_m = 0 for "
             "indoor flights)"
         )
-    mc = summary["calibration"].get("mount_correction_deg")
-    if mc is not None:
-        sd = summary["calibration"]["mount_correction_std_deg"]
+    cal = summary["calibration"]
+    if "mount_correction_deg" in cal:
+        pairs = zip(cal["mount_correction_deg"], cal["mount_correction_std_deg"], strict=True)
         log(
             "  online mount correction (roll, pitch, yaw; body side): "
-            + ", ".join(f"{a:+.2f} +- {b:.2f}" for a, b in zip(mc, sd, strict=True))
+            + ", ".join(f"{a:+.2f} +- {b:.2f}" for a, b in pairs)
             + " deg"
         )
-    fs = summary["calibration"].get("focal_scale")
-    if fs is not None:
+    if "focal_scale" in cal:
+        k1 = ""
+        if "k1_correction" in cal:
+            k1 = f", k1 correction {cal['k1_correction']:+.4f} +- {cal['k1_correction_std']:.4f}"
         log(
-            f"  online focal scale {fs:.4f} +- {summary['calibration']['focal_scale_std']:.4f} "
-            f"(fx {summary['calibration']['fx_refined']:.1f} px)"
-            + (
-                f", k1 correction {summary['calibration']['k1_correction']:+.4f} +- "
-                f"{summary['calibration']['k1_correction_std']:.4f}"
-                if "k1_correction" in summary["calibration"]
-                else ""
-            )
+            f"  online focal scale {cal['focal_scale']:.4f} +- {cal['focal_scale_std']:.4f} "
+            f"(fx {cal['fx_refined']:.1f} px){k1}"
         )
     if ins is not None:
         summary["ins_status"] = describe_ins_status(np.asarray(ins.status))
