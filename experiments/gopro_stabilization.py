@@ -47,9 +47,9 @@ def main() -> None:
 
     from scipy.spatial.transform import Rotation
 
+    from jvslam.calibration._body_rotation import make_body_rates, relative_rotation
     from jvslam.calibration._flight import camera_rotations
-    from jvslam.io.importers import import_gopro
-    from jvslam.io.importers._gpmf import R_FRD_FROM_GOPRO
+    from jvslam.io.importers import gopro_quat_to_frd, import_gopro
     from jvslam.models import Camera
 
     ds = import_gopro(a.clip, frames=True)
@@ -69,10 +69,8 @@ def main() -> None:
         q = np.asarray(s[key], float)
         t = (np.asarray(s.t_ns) - t_ref) * 1e-9
         if raw:  # GoPro (w, X, Z, Y) -> FRD, as the importer does for CORI
-            Rg = Rotation.from_quat(q[:, [1, 3, 2, 0]]).as_matrix()
-            R = R_FRD_FROM_GOPRO @ Rg @ R_FRD_FROM_GOPRO.T
-        else:
-            R = Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
+            q = gopro_quat_to_frd(q)
+        R = Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
         tf = (images.t_ns[idx] - t_ref) * 1e-9
         j = np.clip(np.searchsorted(t, tf - 1e-4), 0, len(t) - 1)  # the frame's own sample
         return Rotation.from_matrix(R[j])
@@ -80,25 +78,18 @@ def main() -> None:
     cori = per_frame("camera_orientation", "q_ref_from_body", raw=False)
     iori = per_frame("image_orientation", "q_raw", raw=True)
 
-    # gyro integrated between frame times (body rates, FRD), float64
+    # gyro integrated between frame times (body rates, FRD): the flight calibration's own
+    # piecewise-linear integration
     imu = ds.streams["imu"]
     tg = (np.asarray(imu.t_ns) - t_ref) * 1e-9
-    wg = np.asarray(imu["gyro"], float)
+    rates = make_body_rates(tg, np.asarray(imu["gyro"], float))
     tf = (images.t_ns[idx] - t_ref) * 1e-9
-
-    def gyro_rel(t0: float, t1: float) -> Rotation:
-        tt = np.concatenate([[t0], tg[(tg > t0) & (tg < t1)], [t1]])
-        ww = np.stack([np.interp(tt, tg, wg[:, k]) for k in range(3)], -1)
-        r = Rotation.identity()
-        for i in range(len(tt) - 1):
-            r = r * Rotation.from_rotvec(0.5 * (ww[i] + ww[i + 1]) * (tt[i + 1] - tt[i]))
-        return r
-
+    phi_body = np.asarray(relative_rotation(rates, tf[:-1], tf[1:]))
     def to_cam(r_body: Rotation) -> np.ndarray:
         return (Rotation.from_matrix(R_cb) * r_body * Rotation.from_matrix(R_cb.T)).as_rotvec()
 
     preds = {
-        "gyro": np.stack([to_cam(gyro_rel(tf[k], tf[k + 1])) for k in range(len(tf) - 1)]),
+        "gyro": np.stack([to_cam(Rotation.from_rotvec(v)) for v in phi_body]),
         "CORI": np.stack([to_cam(cori[k].inv() * cori[k + 1]) for k in range(len(tf) - 1)]),
     }
     img_a = cori * iori

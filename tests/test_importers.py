@@ -119,10 +119,8 @@ def test_gopro_stabilised_video_is_flagged(gopro):
     assert any("electronically stabilised" in w for w in gopro.warnings)
     c = gopro.streams["camera_orientation"]["q_ref_from_body"]
     r_c = Rotation.from_quat(np.asarray(c, float)[:, [1, 2, 3, 0]])
-    q = np.asarray(gopro.streams["image_orientation"]["q_raw"], float)
-    Rg = Rotation.from_quat(q[:, [1, 3, 2, 0]]).as_matrix()
-    R = im.R_FRD_FROM_GOPRO
-    r_i = Rotation.from_matrix(R @ Rg @ R.T)
+    q = im.gopro_quat_to_frd(gopro.streams["image_orientation"]["q_raw"])
+    r_i = Rotation.from_quat(q[:, [1, 2, 3, 0]])
     n = min(len(r_c), len(r_i))
     body = (r_c[: n - 1].inv() * r_c[1:n]).magnitude()
     image = ((r_c * r_i)[: n - 1].inv() * (r_c * r_i)[1:n]).magnitude()

@@ -24,6 +24,7 @@ from ._gpmf import R_FRD_FROM_GOPRO as R_FRD_FROM_GOPRO
 from ._gpmf import GpmfStream as GpmfStream
 from ._gpmf import Klv as Klv
 from ._gpmf import apply_orin as apply_orin
+from ._gpmf import gopro_quat_to_frd as gopro_quat_to_frd
 from ._gpmf import gpmd_payloads as gpmd_payloads
 from ._gpmf import import_gopro as import_gopro
 from ._gpmf import import_gpmf_raw as import_gpmf_raw

@@ -45,6 +45,7 @@ __all__ = [
     "gpmd_payloads",
     "stream_times_ns",
     "R_FRD_FROM_GOPRO",
+    "gopro_quat_to_frd",
     "apply_orin",
     "import_gopro",
     "import_gpmf_raw",
@@ -628,6 +629,14 @@ def _quat_from_euler(rpy: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
+def gopro_quat_to_frd(v: np.ndarray) -> np.ndarray:
+    """GoPro orientation quaternions as stored in CORI / IORI (N, 4) ``(w, X, Z, Y)`` of the
+    GoPro XYZ frame -> (N, 4) ``[w, x, y, z]`` of the same rotation in jvslam's FRD body frame
+    (``R_FRD_FROM_GOPRO R R_FRD_FROM_GOPRO^T``)."""
+    R_g = _quat_to_rotmat(np.asarray(v, np.float64)[:, [0, 1, 3, 2]])
+    return quat_from_rotmat_np(R_FRD_FROM_GOPRO @ R_g @ R_FRD_FROM_GOPRO.T)
+
+
 def _quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     """(n, 4) w-first quaternions (normalised here) -> (n, 3, 3)."""
     q = np.asarray(q, np.float64).reshape(-1, 4)
@@ -874,13 +883,10 @@ def _gpmf_to_dataset(
         mark(c)
         # CORI components are (w, X, Z, Y) of the GoPro XYZ frame (verified against the
         # integrated gyro, docs/importers.md); express the relative rotation in FRD.
-        q_g = v[:, [0, 1, 3, 2]]
-        R_g = _quat_to_rotmat(q_g)
-        R_f = R_FRD_FROM_GOPRO @ R_g @ R_FRD_FROM_GOPRO.T
         ds.streams["camera_orientation"] = Stream(
             "camera_orientation",
             t,
-            {"q_ref_from_body": quat_from_rotmat_np(R_f)},
+            {"q_ref_from_body": gopro_quat_to_frd(v)},
             "/gopro/cori",
             "gopro_imu",
         )
@@ -906,7 +912,7 @@ def _gpmf_to_dataset(
         # IORI = the stabilised image's orientation relative to the camera body: far from
         # identity means in-camera stabilisation rotated the frames against the gyro
         # (experiments/gopro_stabilization.py: on the MAX sample the video rotates 0.03 deg per
-        # frame while the body turns 0.33; CORI x IORI predicts the video to 0.016 deg).
+        # frame while the body turns 0.33; CORI x IORI predicts the video to 0.015 deg).
         qn = np.asarray(v, np.float64)
         qn = qn / np.maximum(np.linalg.norm(qn, axis=1, keepdims=True), 1e-12)
         ang = np.degrees(2.0 * np.arccos(np.clip(np.abs(qn[:, 0]), 0.0, 1.0)))
