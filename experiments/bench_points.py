@@ -49,6 +49,19 @@ def load_pair():  # noqa: ANN201 - FlowPair
     return pair if pair is not None else syn.procedural_pair(0)
 
 
+def sample_points(pair, n: int, offset: float):  # noqa: ANN001, ANN201
+    """``n`` points 20 px inside ``pair.img0`` (seeded by n), their true positions in img1 and
+    predictions off by U(-offset, offset) px: ``(pts, gt, pred)`` float32 (n, 2) each."""
+    h, w = pair.img0.shape[:2]
+    rng = np.random.default_rng(n)
+    pts = np.stack([rng.uniform(20, w - 21, n), rng.uniform(20, h - 21, n)], 1)
+    pts = pts.astype(np.float32)
+    iy, ix = np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)
+    gt = pts + pair.flow[iy, ix]
+    pred = (gt + rng.uniform(-offset, offset, gt.shape)).astype(np.float32)
+    return pts, gt, pred
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--points", type=int, nargs="+", default=[16, 64, 128, 256])
@@ -76,12 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     pyr0 = build(img0)
     rows = []
     for n in args.points:
-        rng = np.random.default_rng(n)
-        pts = np.stack([rng.uniform(20, w - 21, n), rng.uniform(20, h - 21, n)], 1)
-        pts = pts.astype(np.float32)
-        iy, ix = np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)
-        gt = pts + pair.flow[iy, ix]
-        pred = (gt + rng.uniform(-args.offset, args.offset, gt.shape)).astype(np.float32)
+        pts, gt, pred = sample_points(pair, n, args.offset)
         cov = np.tile(np.eye(2, dtype=np.float32) * args.sigma**2, (n, 1, 1))
         init = np.concatenate([pred - pts, np.zeros((n, 1), np.float32)], 1)
         tpl = F.extract_point_templates(pyr0, pts, cfg)

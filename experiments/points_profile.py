@@ -35,11 +35,12 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     import jvslam.flow as F
-    from jvslam.sim import _footage as syn
 
-    pair = syn.real_warp_pair("gopro", 60) or syn.procedural_pair(0)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_points import load_pair, sample_points
+
+    pair = load_pair()
     img0, img1 = pair.img0, pair.img1
-    h, w = img0.shape[:2]
     base = F.FlowConfig()
     variants = {
         "default (sigma 1: 2 levels, rectify 1 deg)": (base, 1.0),
@@ -53,12 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"pair {pair.name}; load {os.getloadavg()[0]:.1f}", file=sys.stderr)
     out = []
     for n in args.points:
-        rng = np.random.default_rng(n)
-        pts = np.stack([rng.uniform(20, w - 21, n), rng.uniform(20, h - 21, n)], 1)
-        pts = pts.astype(np.float32)
-        iy, ix = np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)
-        gt = pts + pair.flow[iy, ix]
-        pred = (gt + rng.uniform(-1, 1, gt.shape)).astype(np.float32)
+        pts, gt, pred = sample_points(pair, n, 1.0)
         fns = {}
         for name, (cfg, sig) in variants.items():
             tpl = F.extract_point_templates(pyr0, pts, cfg)
