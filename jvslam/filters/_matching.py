@@ -17,10 +17,13 @@ callback is a pure function of its inputs (deterministic), so the scan stays a p
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 
 Array = jax.Array
 
@@ -121,7 +124,7 @@ def _parabola(a: float, b: float, c: float) -> float:
     return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
 
 
-def match_patches_host(
+def _match_patches_loop(
     frame: np.ndarray,
     patch0: np.ndarray,
     patch1: np.ndarray,
@@ -131,17 +134,8 @@ def match_patches_host(
     n_sigma: float = 3.0,
     radius: int = 24,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Match N stored patches in ``frame`` (H, W, 3) uint8 (numpy version).
-
-    Args:
-        patch0, patch1: (N, p, p, 3) uint8 patches at full and half resolution.
-        pred: (N, 2) predicted pixels (level 0); S: (N, 2, 2) innovation covariances (px^2).
-        active: (N,) bool, which to search.
-
-    Returns:
-        ``(xy (N, 2) float64, score (N,) ZNCC in [-1, 1] (-1 = not searched / nothing in the
-        region), searched (N,) bool)``.
-    """
+    """Per-landmark reference of :func:`match_patches_host` (one ``cv2.matchTemplate`` per
+    search, ~10x slower): kept for the tests and the benchmark."""
     frame = np.ascontiguousarray(frame)
     n = pred.shape[0]
     xy = np.array(pred, np.float64, copy=True)
@@ -189,6 +183,299 @@ def match_patches_host(
             sy = _parabola(res[iy - 1, ix], res[iy, ix], res[iy + 1, ix])
         xy[k] = (bx + sx, by + sy)
         score[k] = s
+    return xy, score, searched
+
+
+# --- batched host matcher -------------------------------------------------------------------
+
+_FLT_EPS = float(np.finfo(np.float32).eps)
+_DBL_EPS = float(np.finfo(np.float64).eps)
+# m n k of one GEMM at most: OpenBLAS runs larger ones on all cores, and on this loaded
+# 2-core machine a 700x33x33 float32 GEMM then took 4-8 ms instead of 0.03 ms (same run)
+_GEMM_MNK = 1 << 18
+# group cost model of the batched search (ms, this CPU): _GROUP_MS + _ELEM_MS per element of
+# the (K, rows, cols) window matrix; it picks the block sizes (see _plan_groups)
+_GROUP_MS = 0.25
+_ELEM_MS = 1.5e-6
+
+
+def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` (``a`` (..., M, K), ``b`` (K, N) or (..., K, N)) as GEMMs of at most
+    ``_GEMM_MNK`` multiply-adds each (row chunks): single-threaded BLAS whatever its setting."""
+    m, k = a.shape[-2], a.shape[-1]
+    n = b.shape[-1]
+    step = max(1, _GEMM_MNK // max(k * n, 1))
+    if m <= step:
+        return np.matmul(a, b)
+    out = np.empty(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]) + (m, n), np.result_type(a, b))
+    for s in range(0, m, step):
+        np.matmul(a[..., s : s + step, :], b, out=out[..., s : s + step, :])
+    return out
+
+
+def _zncc_batch(blocks: np.ndarray, tmpl: np.ndarray) -> np.ndarray:
+    """``cv2.matchTemplate(block, tmpl, TM_CCOEFF_NORMED)`` of K pairs at once: ``blocks``
+    (K, nby, nbx, C) and ``tmpl`` (K, ph, pw, C) uint8 -> (K, nby - ph + 1, nbx - pw + 1)
+    float32, with OpenCV's formula and rules (per-channel means, one norm over the channels; a
+    window without variance scores 0, a constant template 1; ``|num| / den`` in [1, 1.1)
+    saturates to +-1, beyond scores 0). Window sums (``cv2.integral2`` of the blocks stacked
+    into one image) and template statistics are exact; the correlation is a float32 GEMM of
+    the zero-mean template (OpenCV: a float32 DFT), so scores agree with OpenCV's to ~1e-5."""
+    k, nby, nbx, c = blocks.shape
+    ph, pw = tmpl.shape[1], tmpl.shape[2]
+    ny, nx = nby - ph + 1, nbx - pw + 1
+    area = ph * pw
+    inv_area = 1.0 / area
+    # template statistics as cv2.meanStdDev (float64)
+    t = tmpl.reshape(k, area, c).astype(np.float64)
+    ones = np.ones(area)
+    mean = (ones @ t) * inv_area  # (K, C)
+    sd = np.sqrt(np.maximum((ones @ (t * t)) * inv_area - mean * mean, 0.0))
+    tn2 = sd[:, 0] * sd[:, 0]
+    for ch in range(1, c):
+        tn2 = tn2 + sd[:, ch] * sd[:, ch]
+    tnorm = np.sqrt(tn2) / np.sqrt(inv_area)
+    tz = (t.reshape(k, area * c) - np.tile(mean, area)).astype(np.float32)
+    # numerator: x-windows of every block row (K, nby, nx, pw C) times the template rows
+    # (K, pw C, ph) -> R[y', x, i]; the correlation at (y, x) is sum_i R[y + i, x, i]
+    b = blocks.reshape(k, nby, nbx * c)
+    s = b.strides
+    win = as_strided(b, (k, nby, nx, pw * c), (s[0], s[1], c * s[2], s[2]), writeable=False)
+    tzt = tz.reshape(k, ph, pw * c).transpose(0, 2, 1)
+    r = _matmul(win.astype(np.float32).reshape(k, nby * nx, pw * c), tzt)
+    r = np.ascontiguousarray(r).reshape(k, nby, nx, ph)
+    s = r.strides
+    num = as_strided(r, (k, ny, nx, ph), (s[0], s[1], s[2], s[1] + s[3]), writeable=False)
+    num = num.sum(axis=-1)
+    # window sums of the values (per channel) and of the squares: integral images of the
+    # blocks stacked into one image, differences inside each block (exact)
+    ii = cv2.integral2(blocks.reshape(k * nby, nbx, c), sdepth=cv2.CV_32S, sqdepth=cv2.CV_64F)
+    box = []
+    for a in ii:
+        a = a.reshape(a.shape[0], -1)  # (K nby + 1, (nbx + 1) C)
+        rs, es = a.strides
+        top = as_strided(a, (k, ny, a.shape[1]), (nby * rs, rs, es), writeable=False)
+        bot = as_strided(a[ph:], (k, ny, a.shape[1]), (nby * rs, rs, es), writeable=False)
+        d = bot - top
+        box.append((d[:, :, pw * c :] - d[:, :, : nx * c]).reshape(k, ny, nx, c))
+    ws, wq = box[0].astype(np.float64), box[1]
+    wsum2 = wq[..., 0]
+    wmean2 = ws[..., 0] * ws[..., 0]
+    for ch in range(1, c):
+        wsum2 = wsum2 + wq[..., ch]
+        wmean2 = wmean2 + ws[..., ch] * ws[..., ch]
+    diff2 = wsum2 - wmean2 * inv_area
+    np.maximum(diff2, 0.0, out=diff2)
+    den = np.sqrt(diff2)
+    den *= tnorm[:, None, None]
+    den[diff2 <= np.minimum(0.5, 10 * _FLT_EPS * wsum2)] = 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = num / den
+    bad = ~(np.abs(q) < 1.0)  # |num| >= den, den = 0 included
+    if bad.any():
+        nb_, db_ = num[bad], den[bad]
+        q[bad] = np.where(np.abs(nb_) < db_ * 1.1, np.sign(nb_), 0.0)
+    out = q.astype(np.float32)
+    out[tn2 < _DBL_EPS] = 1.0
+    return out
+
+
+class _Hits(NamedTuple):
+    bx: np.ndarray  # (K,) best window centre, level px
+    by: np.ndarray
+    score: np.ndarray  # (K,) float32 (-1: none inside the ellipse)
+    found: np.ndarray  # (K,) bool: some offset was searchable (else the loop's ``None``)
+    sx: np.ndarray  # (K,) sub-pixel offsets (parabola; 0 unless ``subpixel``)
+    sy: np.ndarray
+
+
+def _search_batch(
+    img: np.ndarray,
+    tmpl: np.ndarray,
+    cx: np.ndarray,
+    cy: np.ndarray,
+    rx: np.ndarray,
+    ry: np.ndarray,
+    sinv: tuple[np.ndarray, np.ndarray, np.ndarray],
+    lim: np.ndarray,
+    scale: int,
+    px: np.ndarray,
+    py: np.ndarray,
+    R: int,
+    subpixel: bool,
+) -> _Hits:
+    """:func:`_search` (and the loop's parabola) of K patches at once, in blocks of ``2 R + 1``
+    offsets (``R >= rx, ry``) cut from ``img`` (block origins clipped inside the image: they
+    still hold every window of the loop's clipped box)."""
+    k = tmpl.shape[0]
+    ph, pw = tmpl.shape[1], tmpl.shape[2]
+    hh, hw = ph // 2, pw // 2
+    hl, wl = img.shape[0], img.shape[1]
+    ny, nx = 2 * R + 1 + (1 - ph % 2), 2 * R + 1 + (1 - pw % 2)  # even patches: one more
+    nby, nbx = ny + ph - 1, nx + pw - 1
+    if hl < nby or wl < nbx:
+        img = np.pad(img, ((0, max(nby - hl, 0)), (0, max(nbx - wl, 0)), (0, 0)))
+    x0 = np.clip(cx - R - hw, 0, img.shape[1] - nbx)
+    y0 = np.clip(cy - R - hh, 0, img.shape[0] - nby)
+    s0, s1, s2 = img.strides
+    shape = (img.shape[0] - nby + 1, img.shape[1] - nbx + 1, nby, nbx, img.shape[2])
+    view = as_strided(img, shape, (s0, s1, s0, s1, s2), writeable=False)
+    sc = _zncc_batch(view[y0, x0], tmpl)
+    # searchable window centres: those of the loop's clipped box
+    lox, hix = np.maximum(cx - rx - hw, 0) + hw, np.minimum(cx + rx + hw + 1, wl) - pw + hw
+    loy, hiy = np.maximum(cy - ry - hh, 0) + hh, np.minimum(cy + ry + hh + 1, hl) - ph + hh
+    xs = x0[:, None] + hw + np.arange(nx)
+    ys = y0[:, None] + hh + np.arange(ny)
+    okx = (xs >= lox[:, None]) & (xs <= hix[:, None])
+    oky = (ys >= loy[:, None]) & (ys <= hiy[:, None])
+    off = 0.5 if scale == 2 else 0.0
+    dx = ((xs * scale + off) - px[:, None])[:, None, :]
+    dy = ((ys * scale + off) - py[:, None])[:, :, None]
+    s00, s01, s11 = (v[:, None, None] for v in sinv)
+    d2 = s00 * dx * dx + 2 * s01 * dx * dy + s11 * dy * dy
+    # the map in a frame of -2 (outside the box), -1 outside the ellipse; the first maximum in
+    # row-major order is the loop's (same order on the box)
+    res = np.full((k, ny + 2, nx + 2), np.float32(-2.0))
+    inner = res[:, 1:-1, 1:-1]
+    box = oky[:, :, None] & okx[:, None, :]
+    np.copyto(inner, np.float32(-1.0), where=box)
+    np.copyto(inner, sc, where=box & (d2 <= lim[:, None, None]))
+    flat = res.reshape(k, -1)
+    j = np.argmax(flat, axis=1)
+    iy, ix = np.divmod(j, nx + 2)
+    kk = np.arange(k)
+    bx, by = xs[kk, ix - 1], ys[kk, iy - 1]
+    best = flat[kk, j]
+    found = (lox <= hix) & (loy <= hiy)
+    if not subpixel:
+        return _Hits(bx, by, best, found, np.zeros(k), np.zeros(k))
+    row = nx + 2
+    sx = _parabola_batch(flat[kk, j - 1], best, flat[kk, j + 1])
+    sy = _parabola_batch(flat[kk, j - row], best, flat[kk, j + row])
+    return _Hits(bx, by, best, found, sx, sy)
+
+
+def _parabola_batch(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """:func:`_parabola` of float32 arrays (float32 arithmetic, as the loop's numpy scalars),
+    0 where a neighbour is not searchable (<= -1)."""
+    den = a - 2.0 * b + c
+    ok = (den < 0.0) & np.isfinite(den) & (a > -1) & (c > -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.clip(0.5 * (a - c) / np.where(ok, den, np.float32(-1.0)), -0.5, 0.5)
+    return np.where(ok, v, np.float32(0.0)).astype(np.float64)
+
+
+def _plan_groups(need: np.ndarray, p: int) -> list[tuple[int, np.ndarray]]:
+    """Split searches of half-sizes ``need`` (K,) into groups ``(R, members)`` sharing a block
+    of ``2 R + 1`` offsets (``R`` = the group's largest need): the contiguous partition of the
+    sorted sizes with the least modelled cost (per group a fixed cost plus one per element
+    of its window matrix; ~10 sizes, exact by dynamic programming)."""
+    counts = np.bincount(need)
+    sizes = np.flatnonzero(counts).tolist()
+    cum = np.concatenate([[0], np.cumsum(counts[sizes])]).tolist()
+    m = len(sizes)
+    best = [0.0] + [np.inf] * m
+    cut = [0] * (m + 1)
+    for j in range(1, m + 1):
+        r = sizes[j - 1]
+        per = _ELEM_MS * (2 * r + p) * (2 * r + 1) * 3 * p
+        for i in range(j):
+            v = best[i] + _GROUP_MS + per * (cum[j] - cum[i])
+            if v < best[j]:
+                best[j], cut[j] = v, i
+    groups, j = [], m
+    while j > 0:
+        i = cut[j]
+        sel = (need >= sizes[i]) & (need <= sizes[j - 1])
+        groups.append((sizes[j - 1], np.flatnonzero(sel)))
+        j = i
+    return groups[::-1]
+
+
+def match_patches_host(
+    frame: np.ndarray,
+    patch0: np.ndarray,
+    patch1: np.ndarray,
+    pred: np.ndarray,
+    S: np.ndarray,
+    active: np.ndarray,
+    n_sigma: float = 3.0,
+    radius: int = 24,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Match N stored patches in ``frame`` (H, W, 3) uint8 (numpy version).
+
+    Args:
+        patch0, patch1: (N, p, p, 3) uint8 patches at full and half resolution.
+        pred: (N, 2) predicted pixels (level 0); S: (N, 2, 2) innovation covariances (px^2).
+        active: (N,) bool, which to search.
+
+    Returns:
+        ``(xy (N, 2) float64, score (N,) ZNCC in [-1, 1] (-1 = not searched / nothing in the
+        region), searched (N,) bool)``.
+
+    All searches of a level run at once (blocks of a few sizes, ZNCC maps by batched GEMMs,
+    :func:`_zncc_batch`): the outputs of the per-landmark ``cv2.matchTemplate`` loop
+    (:func:`_match_patches_loop`; scores to ~1e-5, OpenCV's correlation being float32), ~10x
+    faster. An ``S`` that is not positive definite is not searched.
+    """
+    frame = np.ascontiguousarray(frame)
+    n = pred.shape[0]
+    xy = np.array(pred, np.float64, copy=True)
+    score = np.full(n, -1.0)
+    searched = np.zeros(n, bool)
+    S = np.asarray(S, np.float64)
+    h, w = frame.shape[0], frame.shape[1]
+    p_size = patch0.shape[1]
+    with np.errstate(all="ignore"):
+        a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+        det = a * c - b**2
+        ok = np.asarray(active, bool) & np.all(np.isfinite(S), axis=(1, 2))
+        ok &= np.all(np.isfinite(xy), axis=1) & (det > 0) & (a > 0) & (c > 0)
+        idx = np.flatnonzero(ok)
+        searched[idx] = True
+        if idx.size == 0:
+            return xy, score, searched
+        a, b, c, det, p = a[idx], b[idx], c[idx], det[idx], xy[idx]
+        sinv = (c / det, -b / det, a / det)
+        n2 = float(n_sigma) ** 2
+        ex = np.minimum(np.ceil(n_sigma * np.sqrt(a)), radius).astype(np.int64)
+        ey = np.minimum(np.ceil(n_sigma * np.sqrt(c)), radius).astype(np.int64)
+        far = 4.0 * (abs(radius) + w + h + p_size)  # far predictions: nothing there to match
+        pc = np.clip(p, -far, far)
+        coarse = np.maximum(ex, ey) > _COARSE_ABOVE_PX
+        c0 = np.round(pc).astype(np.int64)
+        rx, ry = np.maximum(ex, 2), np.maximum(ey, 2)
+        fine = ~coarse
+        ci = np.flatnonzero(coarse)
+        if ci.size:
+            f1 = _half_np(frame)
+            c1 = np.round((pc[ci] - 0.5) / 2.0).astype(np.int64)
+            rx1, ry1 = ex[ci] // 2 + 1, ey[ci] // 2 + 1
+            lim1 = n2 + 1.0 * (sinv[0][ci] + sinv[2][ci])
+            for R, g in _plan_groups(np.maximum(rx1, ry1), p_size):
+                k = ci[g]
+                hit = _search_batch(
+                    f1, patch1[idx[k]], c1[g, 0], c1[g, 1], rx1[g], ry1[g],
+                    tuple(v[k] for v in sinv), lim1[g], 2, p[k, 0], p[k, 1], R, False,
+                )  # fmt: skip
+                cc = np.round(np.stack([2 * hit.bx + 0.5, 2 * hit.by + 0.5], -1))
+                c0[k] = cc.astype(np.int64)
+                fine[k] = hit.found & (hit.score >= 0.3)
+            rx[ci] = 2
+            ry[ci] = 2
+        fi = np.flatnonzero(fine)
+        lim0 = n2 + 0.0 * (sinv[0] + sinv[2])
+        for R, g in _plan_groups(np.maximum(rx[fi], ry[fi]), p_size) if fi.size else ():
+            k = fi[g]
+            hit = _search_batch(
+                frame, patch0[idx[k]], c0[k, 0], c0[k, 1], rx[k], ry[k],
+                tuple(v[k] for v in sinv), lim0[k], 1, p[k, 0], p[k, 1], R, True,
+            )  # fmt: skip
+            f = hit.found
+            out = idx[k[f]]
+            xy[out, 0] = hit.bx[f] + hit.sx[f]
+            xy[out, 1] = hit.by[f] + hit.sy[f]
+            score[out] = hit.score[f]
     return xy, score, searched
 
 
