@@ -193,10 +193,11 @@ _DBL_EPS = float(np.finfo(np.float64).eps)
 # m n k of one GEMM at most: OpenBLAS runs larger ones on all cores, and on this loaded
 # 2-core machine a 700x33x33 float32 GEMM then took 4-8 ms instead of 0.03 ms (same run)
 _GEMM_MNK = 1 << 18
-# group cost model of the batched search (ms, this CPU): _GROUP_MS + _ELEM_MS per element of
-# the (K, rows, cols) window matrix; it picks the block sizes (see _plan_groups)
-_GROUP_MS = 0.25
-_ELEM_MS = 1.5e-6
+# cost model of one batched search (ms of CPU on this machine, fitted to K = 64 searches at
+# R = 2, 5, 7): _GROUP_MS per group + _ELEM_MS per element of its (K, rows, cols) window
+# matrix; it chooses the block sizes (_plan_groups)
+_GROUP_MS = 0.5
+_ELEM_MS = 3.0e-6
 
 
 def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -213,20 +214,19 @@ def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _zncc_batch(blocks: np.ndarray, tmpl: np.ndarray) -> np.ndarray:
-    """``cv2.matchTemplate(block, tmpl, TM_CCOEFF_NORMED)`` of K pairs at once: ``blocks``
-    (K, nby, nbx, C) and ``tmpl`` (K, ph, pw, C) uint8 -> (K, nby - ph + 1, nbx - pw + 1)
-    float32, with OpenCV's formula and rules (per-channel means, one norm over the channels; a
-    window without variance scores 0, a constant template 1; ``|num| / den`` in [1, 1.1)
-    saturates to +-1, beyond scores 0). Window sums (``cv2.integral2`` of the blocks stacked
-    into one image) and template statistics are exact; the correlation is a float32 GEMM of
-    the zero-mean template (OpenCV: a float32 DFT), so scores agree with OpenCV's to ~1e-5."""
-    k, nby, nbx, c = blocks.shape
-    ph, pw = tmpl.shape[1], tmpl.shape[2]
-    ny, nx = nby - ph + 1, nbx - pw + 1
+class _Templates(NamedTuple):
+    """Per-template terms of OpenCV's TM_CCOEFF_NORMED (``cv2.meanStdDev``, float64)."""
+
+    tz: np.ndarray  # (K, ph, pw C) float32: the template minus its per-channel means
+    tnorm: np.ndarray  # (K,) sqrt(sum_c var_c) sqrt(ph pw)
+    const: np.ndarray  # (K,) bool: no variance (OpenCV then scores 1 everywhere)
+
+
+def _templates(tmpl: np.ndarray) -> _Templates:
+    """:class:`_Templates` of (K, ph, pw, C) uint8 patches."""
+    k, ph, pw, c = tmpl.shape
     area = ph * pw
     inv_area = 1.0 / area
-    # template statistics as cv2.meanStdDev (float64)
     t = tmpl.reshape(k, area, c).astype(np.float64)
     ones = np.ones(area)
     mean = (ones @ t) * inv_area  # (K, C)
@@ -234,41 +234,57 @@ def _zncc_batch(blocks: np.ndarray, tmpl: np.ndarray) -> np.ndarray:
     tn2 = sd[:, 0] * sd[:, 0]
     for ch in range(1, c):
         tn2 = tn2 + sd[:, ch] * sd[:, ch]
-    tnorm = np.sqrt(tn2) / np.sqrt(inv_area)
-    tz = (t.reshape(k, area * c) - np.tile(mean, area)).astype(np.float32)
+    tz = (t - mean[:, None, :]).astype(np.float32).reshape(k, ph, pw * c)
+    return _Templates(tz, np.sqrt(tn2) / np.sqrt(inv_area), tn2 < _DBL_EPS)
+
+
+def _zncc_batch(blocks: np.ndarray, tpl: _Templates, pw: int) -> np.ndarray:
+    """``cv2.matchTemplate(block, tmpl, TM_CCOEFF_NORMED)`` of K pairs at once: ``blocks``
+    (K, nby, nbx, C) uint8 and templates ``tpl`` (:func:`_templates` of (K, ph, pw, C)) ->
+    (K, nby - ph + 1, nbx - pw + 1) float32, with OpenCV's formula and rules (per-channel
+    means, one norm over the channels; a window without variance scores 0, a constant
+    template 1; ``|num| / den`` in [1, 1.1) saturates to +-1, beyond scores 0). Window sums
+    (``cv2.integral2`` of the blocks stacked into one image) and template terms are exact;
+    the correlation is a float32 GEMM of the zero-mean template (OpenCV: a float32 DFT), so
+    scores agree with OpenCV's to ~1e-5."""
+    k, nby, nbx, c = blocks.shape
+    ph = tpl.tz.shape[1]
+    ny, nx = nby - ph + 1, nbx - pw + 1
+    inv_area = 1.0 / (ph * pw)
     # numerator: x-windows of every block row (K, nby, nx, pw C) times the template rows
     # (K, pw C, ph) -> R[y', x, i]; the correlation at (y, x) is sum_i R[y + i, x, i]
     b = blocks.reshape(k, nby, nbx * c)
     s = b.strides
     win = as_strided(b, (k, nby, nx, pw * c), (s[0], s[1], c * s[2], s[2]), writeable=False)
-    tzt = tz.reshape(k, ph, pw * c).transpose(0, 2, 1)
-    r = _matmul(win.astype(np.float32).reshape(k, nby * nx, pw * c), tzt)
+    r = _matmul(win.astype(np.float32).reshape(k, nby * nx, pw * c), tpl.tz.transpose(0, 2, 1))
     r = np.ascontiguousarray(r).reshape(k, nby, nx, ph)
     s = r.strides
     num = as_strided(r, (k, ny, nx, ph), (s[0], s[1], s[2], s[1] + s[3]), writeable=False)
     num = num.sum(axis=-1)
-    # window sums of the values (per channel) and of the squares: integral images of the
-    # blocks stacked into one image, differences inside each block (exact)
-    ii = cv2.integral2(blocks.reshape(k * nby, nbx, c), sdepth=cv2.CV_32S, sqdepth=cv2.CV_64F)
+    # window sums of the values (per channel) and of the squares (over the channels):
+    # integral images of the blocks stacked into one image, differences inside each block
+    isum, isq = cv2.integral2(blocks.reshape(k * nby, nbx, c), sdepth=cv2.CV_32S,
+                              sqdepth=cv2.CV_64F)  # fmt: skip
+    isq = isq.reshape(isq.shape[0], -1, c)
+    isq = isq[..., 0] + isq[..., 1] + isq[..., 2] if c == 3 else isq.sum(axis=-1)
     box = []
-    for a in ii:
-        a = a.reshape(a.shape[0], -1)  # (K nby + 1, (nbx + 1) C)
+    for a, w in ((isum.reshape(isum.shape[0], -1), c), (isq, 1)):
         rs, es = a.strides
         top = as_strided(a, (k, ny, a.shape[1]), (nby * rs, rs, es), writeable=False)
         bot = as_strided(a[ph:], (k, ny, a.shape[1]), (nby * rs, rs, es), writeable=False)
         d = bot - top
-        box.append((d[:, :, pw * c :] - d[:, :, : nx * c]).reshape(k, ny, nx, c))
-    ws, wq = box[0].astype(np.float64), box[1]
-    wsum2 = wq[..., 0]
+        box.append(d[:, :, pw * w :] - d[:, :, : nx * w])
+    ws = box[0].reshape(k, ny, nx, c).astype(np.float64)
+    wsum2 = box[1]
     wmean2 = ws[..., 0] * ws[..., 0]
     for ch in range(1, c):
-        wsum2 = wsum2 + wq[..., ch]
-        wmean2 = wmean2 + ws[..., ch] * ws[..., ch]
+        wmean2 += ws[..., ch] * ws[..., ch]
     diff2 = wsum2 - wmean2 * inv_area
     np.maximum(diff2, 0.0, out=diff2)
     den = np.sqrt(diff2)
-    den *= tnorm[:, None, None]
-    den[diff2 <= np.minimum(0.5, 10 * _FLT_EPS * wsum2)] = 0.0
+    den *= tpl.tnorm[:, None, None]
+    if diff2.min() <= 0.5:  # "avoid rounding errors": no variance, score 0
+        den[diff2 <= np.minimum(0.5, 10 * _FLT_EPS * wsum2)] = 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
         q = num / den
     bad = ~(np.abs(q) < 1.0)  # |num| >= den, den = 0 included
@@ -276,7 +292,8 @@ def _zncc_batch(blocks: np.ndarray, tmpl: np.ndarray) -> np.ndarray:
         nb_, db_ = num[bad], den[bad]
         q[bad] = np.where(np.abs(nb_) < db_ * 1.1, np.sign(nb_), 0.0)
     out = q.astype(np.float32)
-    out[tn2 < _DBL_EPS] = 1.0
+    if tpl.const.any():
+        out[tpl.const] = 1.0
     return out
 
 
@@ -291,7 +308,8 @@ class _Hits(NamedTuple):
 
 def _search_batch(
     img: np.ndarray,
-    tmpl: np.ndarray,
+    tpl: _Templates,
+    pw: int,
     cx: np.ndarray,
     cy: np.ndarray,
     rx: np.ndarray,
@@ -307,25 +325,24 @@ def _search_batch(
     """:func:`_search` (and the loop's parabola) of K patches at once, in blocks of ``2 R + 1``
     offsets (``R >= rx, ry``) cut from ``img`` (block origins clipped inside the image: they
     still hold every window of the loop's clipped box)."""
-    k = tmpl.shape[0]
-    ph, pw = tmpl.shape[1], tmpl.shape[2]
+    k, ph = tpl.tz.shape[0], tpl.tz.shape[1]
     hh, hw = ph // 2, pw // 2
     hl, wl = img.shape[0], img.shape[1]
     ny, nx = 2 * R + 1 + (1 - ph % 2), 2 * R + 1 + (1 - pw % 2)  # even patches: one more
     nby, nbx = ny + ph - 1, nx + pw - 1
     if hl < nby or wl < nbx:
         img = np.pad(img, ((0, max(nby - hl, 0)), (0, max(nbx - wl, 0)), (0, 0)))
-    x0 = np.clip(cx - R - hw, 0, img.shape[1] - nbx)
-    y0 = np.clip(cy - R - hh, 0, img.shape[0] - nby)
+    x0 = np.clip(cx - (R + hw), 0, img.shape[1] - nbx)
+    y0 = np.clip(cy - (R + hh), 0, img.shape[0] - nby)
     s0, s1, s2 = img.strides
     shape = (img.shape[0] - nby + 1, img.shape[1] - nbx + 1, nby, nbx, img.shape[2])
     view = as_strided(img, shape, (s0, s1, s0, s1, s2), writeable=False)
-    sc = _zncc_batch(view[y0, x0], tmpl)
+    sc = _zncc_batch(view[y0, x0], tpl, pw)
     # searchable window centres: those of the loop's clipped box
-    lox, hix = np.maximum(cx - rx - hw, 0) + hw, np.minimum(cx + rx + hw + 1, wl) - pw + hw
-    loy, hiy = np.maximum(cy - ry - hh, 0) + hh, np.minimum(cy + ry + hh + 1, hl) - ph + hh
-    xs = x0[:, None] + hw + np.arange(nx)
-    ys = y0[:, None] + hh + np.arange(ny)
+    lox, hix = np.maximum(cx - (rx + hw), 0) + hw, np.minimum(cx + (rx + hw + 1), wl) - (pw - hw)
+    loy, hiy = np.maximum(cy - (ry + hh), 0) + hh, np.minimum(cy + (ry + hh + 1), hl) - (ph - hh)
+    xs = x0[:, None] + (hw + np.arange(nx))
+    ys = y0[:, None] + (hh + np.arange(ny))
     okx = (xs >= lox[:, None]) & (xs <= hix[:, None])
     oky = (ys >= loy[:, None]) & (ys <= hiy[:, None])
     off = 0.5 if scale == 2 else 0.0
@@ -383,6 +400,8 @@ def _plan_groups(need: np.ndarray, p: int) -> list[tuple[int, np.ndarray]]:
             v = best[i] + _GROUP_MS + per * (cum[j] - cum[i])
             if v < best[j]:
                 best[j], cut[j] = v, i
+    if m == 1:
+        return [(sizes[0], np.arange(len(need)))]
     groups, j = [], m
     while j > 0:
         i = cut[j]
@@ -392,6 +411,7 @@ def _plan_groups(need: np.ndarray, p: int) -> list[tuple[int, np.ndarray]]:
     return groups[::-1]
 
 
+@np.errstate(all="ignore")
 def match_patches_host(
     frame: np.ndarray,
     patch0: np.ndarray,
@@ -415,7 +435,7 @@ def match_patches_host(
 
     All searches of a level run at once (blocks of a few sizes, ZNCC maps by batched GEMMs,
     :func:`_zncc_batch`): the outputs of the per-landmark ``cv2.matchTemplate`` loop
-    (:func:`_match_patches_loop`; scores to ~1e-5, OpenCV's correlation being float32), ~10x
+    (:func:`_match_patches_loop`; scores to ~1e-5, OpenCV's correlation being float32), ~5x
     faster. An ``S`` that is not positive definite is not searched.
     """
     frame = np.ascontiguousarray(frame)
@@ -425,57 +445,60 @@ def match_patches_host(
     searched = np.zeros(n, bool)
     S = np.asarray(S, np.float64)
     h, w = frame.shape[0], frame.shape[1]
-    p_size = patch0.shape[1]
-    with np.errstate(all="ignore"):
-        a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
-        det = a * c - b**2
-        ok = np.asarray(active, bool) & np.all(np.isfinite(S), axis=(1, 2))
-        ok &= np.all(np.isfinite(xy), axis=1) & (det > 0) & (a > 0) & (c > 0)
-        idx = np.flatnonzero(ok)
-        searched[idx] = True
-        if idx.size == 0:
-            return xy, score, searched
-        a, b, c, det, p = a[idx], b[idx], c[idx], det[idx], xy[idx]
-        sinv = (c / det, -b / det, a / det)
-        n2 = float(n_sigma) ** 2
-        ex = np.minimum(np.ceil(n_sigma * np.sqrt(a)), radius).astype(np.int64)
-        ey = np.minimum(np.ceil(n_sigma * np.sqrt(c)), radius).astype(np.int64)
-        far = 4.0 * (abs(radius) + w + h + p_size)  # far predictions: nothing there to match
-        pc = np.clip(p, -far, far)
-        coarse = np.maximum(ex, ey) > _COARSE_ABOVE_PX
-        c0 = np.round(pc).astype(np.int64)
-        rx, ry = np.maximum(ex, 2), np.maximum(ey, 2)
-        fine = ~coarse
-        ci = np.flatnonzero(coarse)
-        if ci.size:
-            f1 = _half_np(frame)
-            c1 = np.round((pc[ci] - 0.5) / 2.0).astype(np.int64)
-            rx1, ry1 = ex[ci] // 2 + 1, ey[ci] // 2 + 1
-            lim1 = n2 + 1.0 * (sinv[0][ci] + sinv[2][ci])
-            for R, g in _plan_groups(np.maximum(rx1, ry1), p_size):
-                k = ci[g]
-                hit = _search_batch(
-                    f1, patch1[idx[k]], c1[g, 0], c1[g, 1], rx1[g], ry1[g],
-                    tuple(v[k] for v in sinv), lim1[g], 2, p[k, 0], p[k, 1], R, False,
-                )  # fmt: skip
-                cc = np.round(np.stack([2 * hit.bx + 0.5, 2 * hit.by + 0.5], -1))
-                c0[k] = cc.astype(np.int64)
-                fine[k] = hit.found & (hit.score >= 0.3)
-            rx[ci] = 2
-            ry[ci] = 2
-        fi = np.flatnonzero(fine)
-        lim0 = n2 + 0.0 * (sinv[0] + sinv[2])
-        for R, g in _plan_groups(np.maximum(rx[fi], ry[fi]), p_size) if fi.size else ():
-            k = fi[g]
+    pw = patch0.shape[2]
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+    det = a * c - b**2
+    ok = np.asarray(active, bool) & np.all(np.isfinite(S), axis=(1, 2))
+    ok &= np.all(np.isfinite(xy), axis=1) & (det > 0) & (a > 0) & (c > 0)
+    idx = np.flatnonzero(ok)
+    searched[idx] = True
+    if idx.size == 0:
+        return xy, score, searched
+    a, b, c, det, p = a[idx], b[idx], c[idx], det[idx], xy[idx]
+    sinv = (c / det, -b / det, a / det)
+    n2 = float(n_sigma) ** 2
+    ex = np.minimum(np.ceil(n_sigma * np.sqrt(a)), radius).astype(np.int64)
+    ey = np.minimum(np.ceil(n_sigma * np.sqrt(c)), radius).astype(np.int64)
+    far = 4.0 * (abs(radius) + w + h + pw)  # far predictions: nothing there to match
+    pc = np.clip(p, -far, far)
+    coarse = np.maximum(ex, ey) > _COARSE_ABOVE_PX
+    c0 = np.round(pc).astype(np.int64)
+    rx, ry = np.maximum(ex, 2), np.maximum(ey, 2)
+    fine = ~coarse
+    ci = np.flatnonzero(coarse)
+    if ci.size:
+        f1 = _half_np(frame)
+        t1 = _templates(patch1[idx[ci]])
+        c1 = np.round((pc[ci] - 0.5) / 2.0).astype(np.int64)
+        rx1, ry1 = ex[ci] // 2 + 1, ey[ci] // 2 + 1
+        lim1 = n2 + 1.0 * (sinv[0][ci] + sinv[2][ci])
+        for R, g in _plan_groups(np.maximum(rx1, ry1), pw):
+            k = ci[g]
             hit = _search_batch(
-                frame, patch0[idx[k]], c0[k, 0], c0[k, 1], rx[k], ry[k],
-                tuple(v[k] for v in sinv), lim0[k], 1, p[k, 0], p[k, 1], R, True,
+                f1, _Templates(*(v[g] for v in t1)), pw, c1[g, 0], c1[g, 1], rx1[g],
+                ry1[g], tuple(v[k] for v in sinv), lim1[g], 2, p[k, 0], p[k, 1], R, False,
             )  # fmt: skip
-            f = hit.found
-            out = idx[k[f]]
-            xy[out, 0] = hit.bx[f] + hit.sx[f]
-            xy[out, 1] = hit.by[f] + hit.sy[f]
-            score[out] = hit.score[f]
+            cc = np.round(np.stack([2 * hit.bx + 0.5, 2 * hit.by + 0.5], -1))
+            c0[k] = cc.astype(np.int64)
+            fine[k] = hit.found & (hit.score >= 0.3)
+        rx[ci] = 2
+        ry[ci] = 2
+    fi = np.flatnonzero(fine)
+    if fi.size == 0:
+        return xy, score, searched
+    t0 = _templates(patch0[idx[fi]])
+    lim0 = n2 + 0.0 * (sinv[0] + sinv[2])
+    for R, g in _plan_groups(np.maximum(rx[fi], ry[fi]), pw):
+        k = fi[g]
+        hit = _search_batch(
+            frame, _Templates(*(v[g] for v in t0)), pw, c0[k, 0], c0[k, 1], rx[k], ry[k],
+            tuple(v[k] for v in sinv), lim0[k], 1, p[k, 0], p[k, 1], R, True,
+        )  # fmt: skip
+        f = hit.found
+        out = idx[k[f]]
+        xy[out, 0] = hit.bx[f] + hit.sx[f]
+        xy[out, 1] = hit.by[f] + hit.sy[f]
+        score[out] = hit.score[f]
     return xy, score, searched
 
 
