@@ -23,7 +23,6 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
-from numpy.lib.stride_tricks import as_strided
 
 Array = jax.Array
 
@@ -214,6 +213,14 @@ def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def _view(a: np.ndarray, shape: tuple[int, ...], strides: tuple[int, ...], offset: int = 0):  # noqa: ANN202
+    """Read-only strided view of the C-contiguous ``a`` (bounds checked against its buffer;
+    ~4x cheaper than ``as_strided``)."""
+    v = np.ndarray(shape, a.dtype, buffer=a, offset=offset, strides=strides)
+    v.flags.writeable = False
+    return v
+
+
 class _Templates(NamedTuple):
     """Per-template terms of OpenCV's TM_CCOEFF_NORMED (``cv2.meanStdDev``, float64)."""
 
@@ -255,11 +262,11 @@ def _zncc_batch(blocks: np.ndarray, tpl: _Templates, pw: int) -> np.ndarray:
     # (K, pw C, ph) -> R[y', x, i]; the correlation at (y, x) is sum_i R[y + i, x, i]
     b = blocks.reshape(k, nby, nbx * c)
     s = b.strides
-    win = as_strided(b, (k, nby, nx, pw * c), (s[0], s[1], c * s[2], s[2]), writeable=False)
+    win = _view(b, (k, nby, nx, pw * c), (s[0], s[1], c * s[2], s[2]))
     r = _matmul(win.astype(np.float32).reshape(k, nby * nx, pw * c), tpl.tz.transpose(0, 2, 1))
     r = np.ascontiguousarray(r).reshape(k, nby, nx, ph)
     s = r.strides
-    num = as_strided(r, (k, ny, nx, ph), (s[0], s[1], s[2], s[1] + s[3]), writeable=False)
+    num = _view(r, (k, ny, nx, ph), (s[0], s[1], s[2], s[1] + s[3]))
     num = num.sum(axis=-1)
     # window sums of the values (per channel) and of the squares (over the channels):
     # integral images of the blocks stacked into one image, differences inside each block
@@ -270,8 +277,8 @@ def _zncc_batch(blocks: np.ndarray, tpl: _Templates, pw: int) -> np.ndarray:
     box = []
     for a, w in ((isum.reshape(isum.shape[0], -1), c), (isq, 1)):
         rs, es = a.strides
-        top = as_strided(a, (k, ny, a.shape[1]), (nby * rs, rs, es), writeable=False)
-        bot = as_strided(a[ph:], (k, ny, a.shape[1]), (nby * rs, rs, es), writeable=False)
+        top = _view(a, (k, ny, a.shape[1]), (nby * rs, rs, es))
+        bot = _view(a, (k, ny, a.shape[1]), (nby * rs, rs, es), ph * rs)
         d = bot - top
         box.append(d[:, :, pw * w :] - d[:, :, : nx * w])
     ws = box[0].reshape(k, ny, nx, c).astype(np.float64)
@@ -287,8 +294,8 @@ def _zncc_batch(blocks: np.ndarray, tpl: _Templates, pw: int) -> np.ndarray:
         den[diff2 <= np.minimum(0.5, 10 * _FLT_EPS * wsum2)] = 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
         q = num / den
-    bad = ~(np.abs(q) < 1.0)  # |num| >= den, den = 0 included
-    if bad.any():
+    if not np.abs(q).max() < 1.0:  # some |num| >= den (den = 0 included: NaN, inf)
+        bad = ~(np.abs(q) < 1.0)
         nb_, db_ = num[bad], den[bad]
         q[bad] = np.where(np.abs(nb_) < db_ * 1.1, np.sign(nb_), 0.0)
     out = q.astype(np.float32)
@@ -321,23 +328,33 @@ def _search_batch(
     py: np.ndarray,
     R: int,
     subpixel: bool,
+    level: bool = True,
 ) -> _Hits:
     """:func:`_search` (and the loop's parabola) of K patches at once, in blocks of ``2 R + 1``
     offsets (``R >= rx, ry``) cut from ``img`` (block origins clipped inside the image: they
-    still hold every window of the loop's clipped box)."""
+    still hold every window of the loop's clipped box). ``scale == 2`` with ``level=False``:
+    ``img`` is the level-0 frame and only the blocks are halved (cheaper than the frame for
+    few or small blocks)."""
     k, ph = tpl.tz.shape[0], tpl.tz.shape[1]
     hh, hw = ph // 2, pw // 2
-    hl, wl = img.shape[0], img.shape[1]
     ny, nx = 2 * R + 1 + (1 - ph % 2), 2 * R + 1 + (1 - pw % 2)  # even patches: one more
     nby, nbx = ny + ph - 1, nx + pw - 1
+    f = 2 if scale == 2 and not level else 1  # img is level 0, the blocks are halved here
+    hl, wl = img.shape[0] // f, img.shape[1] // f
     if hl < nby or wl < nbx:
+        if f == 2:
+            img, f = _half_np(img), 1
         img = np.pad(img, ((0, max(nby - hl, 0)), (0, max(nbx - wl, 0)), (0, 0)))
-    x0 = np.clip(cx - (R + hw), 0, img.shape[1] - nbx)
-    y0 = np.clip(cy - (R + hh), 0, img.shape[0] - nby)
+    x0 = np.minimum(np.maximum(cx - (R + hw), 0), img.shape[1] // f - nbx)
+    y0 = np.minimum(np.maximum(cy - (R + hh), 0), img.shape[0] // f - nby)
     s0, s1, s2 = img.strides
-    shape = (img.shape[0] - nby + 1, img.shape[1] - nbx + 1, nby, nbx, img.shape[2])
-    view = as_strided(img, shape, (s0, s1, s0, s1, s2), writeable=False)
-    sc = _zncc_batch(view[y0, x0], tpl, pw)
+    shape = (img.shape[0] - f * nby + 1, img.shape[1] - f * nbx + 1, f * nby, f * nbx, 3)
+    blocks = _view(img, shape, (s0, s1, s0, s1, s2))[f * y0, f * x0]
+    if f == 2:  # 2x2 means of the level-0 blocks: the pixels of _half_np (INTER_AREA)
+        mosaic = blocks.reshape(k * 2 * nby, 2 * nbx, 3)
+        blocks = cv2.resize(mosaic, (nbx, k * nby), interpolation=cv2.INTER_AREA)
+        blocks = blocks.reshape(k, nby, nbx, 3)
+    sc = _zncc_batch(blocks, tpl, pw)
     # searchable window centres: those of the loop's clipped box
     lox, hix = np.maximum(cx - (rx + hw), 0) + hw, np.minimum(cx + (rx + hw + 1), wl) - (pw - hw)
     loy, hiy = np.maximum(cy - (ry + hh), 0) + hh, np.minimum(cy + (ry + hh + 1), hl) - (ph - hh)
@@ -366,10 +383,9 @@ def _search_batch(
     found = (lox <= hix) & (loy <= hiy)
     if not subpixel:
         return _Hits(bx, by, best, found, np.zeros(k), np.zeros(k))
-    row = nx + 2
-    sx = _parabola_batch(flat[kk, j - 1], best, flat[kk, j + 1])
-    sy = _parabola_batch(flat[kk, j - row], best, flat[kk, j + row])
-    return _Hits(bx, by, best, found, sx, sy)
+    nbr = np.take_along_axis(flat, j[:, None] + np.array([-1, 1, -(nx + 2), nx + 2]), 1)
+    sub = _parabola_batch(nbr[:, 0::2].T.ravel(), np.tile(best, 2), nbr[:, 1::2].T.ravel())
+    return _Hits(bx, by, best, found, sub[:k], sub[k:])
 
 
 def _parabola_batch(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -467,16 +483,21 @@ def match_patches_host(
     fine = ~coarse
     ci = np.flatnonzero(coarse)
     if ci.size:
-        f1 = _half_np(frame)
         t1 = _templates(patch1[idx[ci]])
         c1 = np.round((pc[ci] - 0.5) / 2.0).astype(np.int64)
         rx1, ry1 = ex[ci] // 2 + 1, ey[ci] // 2 + 1
         lim1 = n2 + 1.0 * (sinv[0][ci] + sinv[2][ci])
-        for R, g in _plan_groups(np.maximum(rx1, ry1), pw):
+        groups = _plan_groups(np.maximum(rx1, ry1), pw)
+        # half resolution: of the whole frame, or of the level-0 blocks when they are smaller
+        px_blocks = sum(len(g) * (2 * (2 * R + pw)) ** 2 for R, g in groups)
+        level = px_blocks > 0.6 * h * w
+        f1 = _half_np(frame) if level else frame
+        for R, g in groups:
             k = ci[g]
             hit = _search_batch(
                 f1, _Templates(*(v[g] for v in t1)), pw, c1[g, 0], c1[g, 1], rx1[g],
                 ry1[g], tuple(v[k] for v in sinv), lim1[g], 2, p[k, 0], p[k, 1], R, False,
+                level,
             )  # fmt: skip
             cc = np.round(np.stack([2 * hit.bx + 0.5, 2 * hit.by + 0.5], -1))
             c0[k] = cc.astype(np.int64)
