@@ -305,94 +305,85 @@ def _zncc_batch(blocks: np.ndarray, tpl: _Templates, pw: int) -> np.ndarray:
 
 
 class _Hits(NamedTuple):
-    bx: np.ndarray  # (K,) best window centre, level px
-    by: np.ndarray
+    bxy: np.ndarray  # (K, 2) best window centre, level px
     score: np.ndarray  # (K,) float32 (-1: none inside the ellipse)
     found: np.ndarray  # (K,) bool: some offset was searchable (else the loop's ``None``)
-    sx: np.ndarray  # (K,) sub-pixel offsets (parabola; 0 unless ``subpixel``)
-    sy: np.ndarray
+    sub: np.ndarray  # (K, 2) sub-pixel offsets (parabolas; 0 unless ``subpixel``)
 
 
 def _search_batch(
     img: np.ndarray,
     tpl: _Templates,
-    pw: int,
-    cx: np.ndarray,
-    cy: np.ndarray,
-    rx: np.ndarray,
-    ry: np.ndarray,
-    sinv: tuple[np.ndarray, np.ndarray, np.ndarray],
+    cxy: np.ndarray,
+    rxy: np.ndarray,
+    sinv: np.ndarray,
     lim: np.ndarray,
     scale: int,
-    px: np.ndarray,
-    py: np.ndarray,
+    pxy: np.ndarray,
     R: int,
     subpixel: bool,
     level: bool = True,
 ) -> _Hits:
-    """:func:`_search` (and the loop's parabola) of K patches at once, in blocks of ``2 R + 1``
-    offsets (``R >= rx, ry``) cut from ``img`` (block origins clipped inside the image: they
-    still hold every window of the loop's clipped box). ``scale == 2`` with ``level=False``:
-    ``img`` is the level-0 frame and only the blocks are halved (cheaper than the frame for
-    few or small blocks)."""
-    k, ph = tpl.tz.shape[0], tpl.tz.shape[1]
-    hh, hw = ph // 2, pw // 2
-    ny, nx = 2 * R + 1 + (1 - ph % 2), 2 * R + 1 + (1 - pw % 2)  # even patches: one more
-    nby, nbx = ny + ph - 1, nx + pw - 1
+    """:func:`_search` (and the loop's parabolas) of K patches at once: integer centres
+    ``cxy`` and half-sizes ``rxy`` (K, 2) (x, y; level px), ``sinv`` (K, 3) the entries 00, 01,
+    11 of S^-1, ``pxy`` (K, 2) the level-0 predictions. Blocks of ``2 R + 1`` offsets (``R >=
+    rxy``) are cut from ``img`` with their origins clipped inside the image (they still hold
+    every window of the loop's clipped box). ``scale == 2`` with ``level=False``: ``img`` is
+    the level-0 frame and only the blocks are halved (cheaper than the frame for few blocks)."""
+    k, p = tpl.tz.shape[0], tpl.tz.shape[1]
+    hp = p // 2
+    n = 2 * R + 1 + (1 - p % 2)  # even patches: one more offset (the loop's box)
+    nb = n + p - 1
     f = 2 if scale == 2 and not level else 1  # img is level 0, the blocks are halved here
     hl, wl = img.shape[0] // f, img.shape[1] // f
-    if hl < nby or wl < nbx:
+    if hl < nb or wl < nb:
         if f == 2:
             img, f = _half_np(img), 1
-        img = np.pad(img, ((0, max(nby - hl, 0)), (0, max(nbx - wl, 0)), (0, 0)))
-    x0 = np.minimum(np.maximum(cx - (R + hw), 0), img.shape[1] // f - nbx)
-    y0 = np.minimum(np.maximum(cy - (R + hh), 0), img.shape[0] // f - nby)
+        img = np.pad(img, ((0, max(nb - hl, 0)), (0, max(nb - wl, 0)), (0, 0)))
+    o = np.minimum(np.maximum(cxy - (R + hp), 0), (img.shape[1] // f - nb, img.shape[0] // f - nb))
     s0, s1, s2 = img.strides
-    shape = (img.shape[0] - f * nby + 1, img.shape[1] - f * nbx + 1, f * nby, f * nbx, 3)
-    blocks = _view(img, shape, (s0, s1, s0, s1, s2))[f * y0, f * x0]
+    shape = (img.shape[0] - f * nb + 1, img.shape[1] - f * nb + 1, f * nb, f * nb, 3)
+    blocks = _view(img, shape, (s0, s1, s0, s1, s2))[f * o[:, 1], f * o[:, 0]]
     if f == 2:  # 2x2 means of the level-0 blocks: the pixels of _half_np (INTER_AREA)
-        mosaic = blocks.reshape(k * 2 * nby, 2 * nbx, 3)
-        blocks = cv2.resize(mosaic, (nbx, k * nby), interpolation=cv2.INTER_AREA)
-        blocks = blocks.reshape(k, nby, nbx, 3)
-    sc = _zncc_batch(blocks, tpl, pw)
+        mosaic = blocks.reshape(k * 2 * nb, 2 * nb, 3)
+        blocks = cv2.resize(mosaic, (nb, k * nb), interpolation=cv2.INTER_AREA)
+        blocks = blocks.reshape(k, nb, nb, 3)
+    sc = _zncc_batch(blocks, tpl, p)
     # searchable window centres: those of the loop's clipped box
-    lox, hix = np.maximum(cx - (rx + hw), 0) + hw, np.minimum(cx + (rx + hw + 1), wl) - (pw - hw)
-    loy, hiy = np.maximum(cy - (ry + hh), 0) + hh, np.minimum(cy + (ry + hh + 1), hl) - (ph - hh)
-    xs = x0[:, None] + (hw + np.arange(nx))
-    ys = y0[:, None] + (hh + np.arange(ny))
-    okx = (xs >= lox[:, None]) & (xs <= hix[:, None])
-    oky = (ys >= loy[:, None]) & (ys <= hiy[:, None])
-    off = 0.5 if scale == 2 else 0.0
-    dx = ((xs * scale + off) - px[:, None])[:, None, :]
-    dy = ((ys * scale + off) - py[:, None])[:, :, None]
-    s00, s01, s11 = (v[:, None, None] for v in sinv)
+    lo = np.maximum(cxy - (rxy + hp), 0) + hp
+    hi = np.minimum(cxy + (rxy + (hp + 1)), (wl, hl)) - (p - hp)
+    cen = o[:, :, None] + (hp + np.arange(n))  # (K, 2, n) window centres
+    ok = (cen >= lo[:, :, None]) & (cen <= hi[:, :, None])
+    d = (cen * scale + (0.5 if scale == 2 else 0.0)) - pxy[:, :, None]
+    dx, dy = d[:, 0, None, :], d[:, 1, :, None]
+    s00, s01, s11 = (sinv[:, i, None, None] for i in range(3))
     d2 = s00 * dx * dx + 2 * s01 * dx * dy + s11 * dy * dy
     # the map in a frame of -2 (outside the box), -1 outside the ellipse; the first maximum in
     # row-major order is the loop's (same order on the box)
-    res = np.full((k, ny + 2, nx + 2), np.float32(-2.0))
+    res = np.full((k, n + 2, n + 2), np.float32(-2.0))
     inner = res[:, 1:-1, 1:-1]
-    box = oky[:, :, None] & okx[:, None, :]
+    box = ok[:, 1, :, None] & ok[:, 0, None, :]
     np.copyto(inner, np.float32(-1.0), where=box)
     np.copyto(inner, sc, where=box & (d2 <= lim[:, None, None]))
     flat = res.reshape(k, -1)
     j = np.argmax(flat, axis=1)
-    iy, ix = np.divmod(j, nx + 2)
+    iy, ix = np.divmod(j, n + 2)
     kk = np.arange(k)
-    bx, by = xs[kk, ix - 1], ys[kk, iy - 1]
+    bxy = np.stack([cen[kk, 0, ix - 1], cen[kk, 1, iy - 1]], 1)
     best = flat[kk, j]
-    found = (lox <= hix) & (loy <= hiy)
+    found = np.all(lo <= hi, axis=1)
     if not subpixel:
-        return _Hits(bx, by, best, found, np.zeros(k), np.zeros(k))
-    nbr = np.take_along_axis(flat, j[:, None] + np.array([-1, 1, -(nx + 2), nx + 2]), 1)
-    sub = _parabola_batch(nbr[:, 0::2].T.ravel(), np.tile(best, 2), nbr[:, 1::2].T.ravel())
-    return _Hits(bx, by, best, found, sub[:k], sub[k:])
+        return _Hits(bxy, best, found, np.zeros((k, 2)))
+    nbr = np.take_along_axis(flat, j[:, None] + np.array([-1, -(n + 2), 1, n + 2]), 1)
+    sub = _parabola_batch(nbr[:, :2], best[:, None], nbr[:, 2:])  # (K, 2): x, y
+    return _Hits(bxy, best, found, sub)
 
 
 def _parabola_batch(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """:func:`_parabola` of float32 arrays (float32 arithmetic, as the loop's numpy scalars),
-    0 where a neighbour is not searchable (<= -1)."""
+    0 where a neighbour is not searchable (<= -1). The map holds finite values only."""
     den = a - 2.0 * b + c
-    ok = (den < 0.0) & np.isfinite(den) & (a > -1) & (c > -1)
+    ok = (den < 0.0) & (a > -1) & (c > -1)
     with np.errstate(divide="ignore", invalid="ignore"):
         v = np.clip(0.5 * (a - c) / np.where(ok, den, np.float32(-1.0)), -0.5, 0.5)
     return np.where(ok, v, np.float32(0.0)).astype(np.float64)
@@ -461,7 +452,10 @@ def match_patches_host(
     searched = np.zeros(n, bool)
     S = np.asarray(S, np.float64)
     h, w = frame.shape[0], frame.shape[1]
-    pw = patch0.shape[2]
+    ps = patch0.shape[1]
+    if patch0.shape[2] != ps or patch1.shape[1:3] != patch0.shape[1:3]:
+        raise ValueError(f"square patches of one size expected, got {patch0.shape[1:3]} and "
+                         f"{patch1.shape[1:3]}")  # fmt: skip
     a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
     det = a * c - b**2
     ok = np.asarray(active, bool) & np.all(np.isfinite(S), axis=(1, 2))
@@ -471,54 +465,45 @@ def match_patches_host(
     if idx.size == 0:
         return xy, score, searched
     a, b, c, det, p = a[idx], b[idx], c[idx], det[idx], xy[idx]
-    sinv = (c / det, -b / det, a / det)
+    sinv = np.stack([c / det, -b / det, a / det], 1)  # S^-1 00, 01, 11
     n2 = float(n_sigma) ** 2
-    ex = np.minimum(np.ceil(n_sigma * np.sqrt(a)), radius).astype(np.int64)
-    ey = np.minimum(np.ceil(n_sigma * np.sqrt(c)), radius).astype(np.int64)
-    far = 4.0 * (abs(radius) + w + h + pw)  # far predictions: nothing there to match
+    exy = np.minimum(np.ceil(n_sigma * np.sqrt(np.stack([a, c], 1))), radius).astype(np.int64)
+    far = 4.0 * (abs(radius) + w + h + ps)  # far predictions: nothing there to match
     pc = np.clip(p, -far, far)
-    coarse = np.maximum(ex, ey) > _COARSE_ABOVE_PX
+    coarse = np.max(exy, axis=1) > _COARSE_ABOVE_PX
     c0 = np.round(pc).astype(np.int64)
-    rx, ry = np.maximum(ex, 2), np.maximum(ey, 2)
+    rxy = np.maximum(exy, 2)
     fine = ~coarse
     ci = np.flatnonzero(coarse)
     if ci.size:
         t1 = _templates(patch1[idx[ci]])
         c1 = np.round((pc[ci] - 0.5) / 2.0).astype(np.int64)
-        rx1, ry1 = ex[ci] // 2 + 1, ey[ci] // 2 + 1
-        lim1 = n2 + 1.0 * (sinv[0][ci] + sinv[2][ci])
-        groups = _plan_groups(np.maximum(rx1, ry1), pw)
+        rxy1 = exy[ci] // 2 + 1
+        lim1 = n2 + 1.0 * (sinv[ci, 0] + sinv[ci, 2])
+        groups = _plan_groups(np.max(rxy1, axis=1), ps)
         # half resolution: of the whole frame, or of the level-0 blocks when they are smaller
-        px_blocks = sum(len(g) * (2 * (2 * R + pw)) ** 2 for R, g in groups)
+        px_blocks = sum(len(g) * (2 * (2 * R + ps)) ** 2 for R, g in groups)
         level = px_blocks > 0.6 * h * w
         f1 = _half_np(frame) if level else frame
         for R, g in groups:
             k = ci[g]
-            hit = _search_batch(
-                f1, _Templates(*(v[g] for v in t1)), pw, c1[g, 0], c1[g, 1], rx1[g],
-                ry1[g], tuple(v[k] for v in sinv), lim1[g], 2, p[k, 0], p[k, 1], R, False,
-                level,
-            )  # fmt: skip
-            cc = np.round(np.stack([2 * hit.bx + 0.5, 2 * hit.by + 0.5], -1))
-            c0[k] = cc.astype(np.int64)
+            hit = _search_batch(f1, _Templates(*(v[g] for v in t1)), c1[g], rxy1[g], sinv[k],
+                                lim1[g], 2, p[k], R, False, level)  # fmt: skip
+            c0[k] = np.round(2 * hit.bxy + 0.5).astype(np.int64)
             fine[k] = hit.found & (hit.score >= 0.3)
-        rx[ci] = 2
-        ry[ci] = 2
+        rxy[ci] = 2
     fi = np.flatnonzero(fine)
     if fi.size == 0:
         return xy, score, searched
     t0 = _templates(patch0[idx[fi]])
-    lim0 = n2 + 0.0 * (sinv[0] + sinv[2])
-    for R, g in _plan_groups(np.maximum(rx[fi], ry[fi]), pw):
+    lim0 = n2 + 0.0 * (sinv[:, 0] + sinv[:, 2])
+    for R, g in _plan_groups(np.max(rxy[fi], axis=1), ps):
         k = fi[g]
-        hit = _search_batch(
-            frame, _Templates(*(v[g] for v in t0)), pw, c0[k, 0], c0[k, 1], rx[k], ry[k],
-            tuple(v[k] for v in sinv), lim0[k], 1, p[k, 0], p[k, 1], R, True,
-        )  # fmt: skip
+        hit = _search_batch(frame, _Templates(*(v[g] for v in t0)), c0[k], rxy[k], sinv[k],
+                            lim0[k], 1, p[k], R, True)  # fmt: skip
         f = hit.found
         out = idx[k[f]]
-        xy[out, 0] = hit.bx[f] + hit.sx[f]
-        xy[out, 1] = hit.by[f] + hit.sy[f]
+        xy[out] = hit.bxy[f] + hit.sub[f]
         score[out] = hit.score[f]
     return xy, score, searched
 
