@@ -14,8 +14,10 @@ the reference loop (:func:`_match_patches_loop`, one ``cv2.matchTemplate`` per s
 batched matcher, interleaved round by round in the same process (medians), OpenCV single-
 threaded as inside the SLAM's callback. ``jit cb`` is :func:`match_patches` (the
 ``jax.pure_callback`` wrapper the scan calls) under ``jax.jit`` on device arrays: the batched
-matcher plus the callback's argument transfer (the whole frame) and overhead. The outputs are
-compared on every case (largest |dxy|, |dscore|, same integer matches, same searched flags).
+matcher plus the callback's argument transfer (the whole frame) and overhead. ``batched min``:
+the fastest round (the machine is shared: the floor under load). The outputs are compared on
+every case (``matches``: loop scores >= 0.8; largest |dxy|, |dscore|; same integer matches,
+same searched flags).
 
 Usage::
 
@@ -126,16 +128,17 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.rounds} interleaved rounds; OpenCV 1 thread; load avg {load0[0]:.1f} -> "
           f"{load1[0]:.1f} on {os.cpu_count()} cores)")  # fmt: skip
     print(f"{'K':>4s} {'S':>6s} {'loop ms':>8s} {'batched ms':>10s} {'ratio':>6s} "
-          f"{'jit cb ms':>9s} {'matches':>7s} {'max|dxy| px':>11s} {'max|dscore|':>11s} "
-          f"{'same int':>8s} {'searched':>8s}")  # fmt: skip
+          f"{'batched min ms':>14s} {'jit cb ms':>9s} {'matches':>7s} {'max|dxy| px':>11s} "
+          f"{'max|dscore|':>11s} {'same int':>8s} {'searched':>8s}")  # fmt: skip
     for key in cases:
         k, m = key
         lo = 1e3 * np.median(times[(key, "loop")])
         ba = 1e3 * np.median(times[(key, "batched")])
+        bmin = 1e3 * np.min(times[(key, "batched")])
         jc = 1e3 * np.median(times[(key, "jit cb")])
         dxy, dsc, same, srch, nm, _ = checks[key]
-        print(f"{k:4d} {m:>6s} {lo:8.2f} {ba:10.2f} {lo / ba:6.1f} {jc:9.2f} {nm:7d} "
-              f"{dxy:11.1e} {dsc:11.1e} {str(same):>8s} {str(srch):>8s}")  # fmt: skip
+        print(f"{k:4d} {m:>6s} {lo:8.2f} {ba:10.2f} {lo / ba:6.1f} {bmin:14.2f} {jc:9.2f} "
+              f"{nm:7d} {dxy:11.1e} {dsc:11.1e} {str(same):>8s} {str(srch):>8s}")  # fmt: skip
     worst = max(v[5] for v in checks.values())
     print(f"jit cb vs batched host: max |dxy| {worst:.1e} px (float32 outputs)")
     return 0

@@ -8,11 +8,12 @@ every integer offset inside the ``n_sigma`` ellipse ``d^T S^-1 d <= n_sigma^2`` 
 a +-2 px search at full resolution and a parabola fit for the sub-pixel peak (MonoSLAM /
 RT-SLAM active search).
 
-The matching runs on the host (``cv2.matchTemplate``, TM_CCOEFF_NORMED) through
-``jax.pure_callback`` from inside the jitted scan: on this 2-core CPU XLA's gathers or grouped
-convolutions for 64 patches of 11x11x3 over +-8 px took ~10x OpenCV's time (same run). The
-callback is a pure function of its inputs (deterministic), so the scan stays a pure function.
-:func:`match_patches_host` is the same function for numpy inputs (tests, tools).
+The matching runs on the host through ``jax.pure_callback`` from inside the jitted scan
+(:func:`match_patches`): OpenCV's TM_CCOEFF_NORMED score, computed for all landmarks of a
+level at once (:func:`match_patches_host`: batched GEMMs and integral images, the outputs of
+the per-landmark ``cv2.matchTemplate`` loop :func:`_match_patches_loop`, 3-7x faster for 64
+landmarks). The callback is a pure function of its inputs (deterministic), so the scan stays
+a pure function. :func:`match_patches_xla` is the same search in XLA (no callback).
 """
 
 from __future__ import annotations
@@ -192,11 +193,11 @@ _DBL_EPS = float(np.finfo(np.float64).eps)
 # m n k of one GEMM at most: OpenBLAS runs larger ones on all cores, and on this loaded
 # 2-core machine a 700x33x33 float32 GEMM then took 4-8 ms instead of 0.03 ms (same run)
 _GEMM_MNK = 1 << 18
-# cost model of one batched search (ms of CPU on this machine, fitted to K = 64 searches at
-# R = 2, 5, 7): _GROUP_MS per group + _ELEM_MS per element of its (K, rows, cols) window
-# matrix; it chooses the block sizes (_plan_groups)
-_GROUP_MS = 0.5
-_ELEM_MS = 3.0e-6
+# cost model of one batched search (ms on this machine at load ~3, fitted to groups of 5..64
+# searches at R = 2..13): _GROUP_MS per group + _ELEM_MS per element of its (K, rows, cols)
+# window matrix; it chooses the block sizes (_plan_groups)
+_GROUP_MS = 0.55
+_ELEM_MS = 2.0e-6
 
 
 def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -342,12 +343,13 @@ def _search_batch(
         img = np.pad(img, ((0, max(nb - hl, 0)), (0, max(nb - wl, 0)), (0, 0)))
     o = np.minimum(np.maximum(cxy - (R + hp), 0), (img.shape[1] // f - nb, img.shape[0] // f - nb))
     s0, s1, s2 = img.strides
-    shape = (img.shape[0] - f * nb + 1, img.shape[1] - f * nb + 1, f * nb, f * nb, 3)
+    c = img.shape[2]
+    shape = (img.shape[0] - f * nb + 1, img.shape[1] - f * nb + 1, f * nb, f * nb, c)
     blocks = _view(img, shape, (s0, s1, s0, s1, s2))[f * o[:, 1], f * o[:, 0]]
     if f == 2:  # 2x2 means of the level-0 blocks: the pixels of _half_np (INTER_AREA)
-        mosaic = blocks.reshape(k * 2 * nb, 2 * nb, 3)
+        mosaic = blocks.reshape(k * 2 * nb, 2 * nb, c)
         blocks = cv2.resize(mosaic, (nb, k * nb), interpolation=cv2.INTER_AREA)
-        blocks = blocks.reshape(k, nb, nb, 3)
+        blocks = blocks.reshape(k, nb, nb, c)
     sc = _zncc_batch(blocks, tpl, p)
     # searchable window centres: those of the loop's clipped box
     lo = np.maximum(cxy - (rxy + hp), 0) + hp
@@ -442,9 +444,9 @@ def match_patches_host(
 
     All searches of a level run at once (blocks of a few sizes, ZNCC maps by batched GEMMs,
     :func:`_zncc_batch`): the outputs of the per-landmark ``cv2.matchTemplate`` loop
-    (:func:`_match_patches_loop`; scores to ~1e-5, OpenCV's correlation being float32), ~5x
-    faster. An ``S`` that is not positive definite is not searched.
-    """
+    (:func:`_match_patches_loop`; scores to ~1e-5, OpenCV's correlation being float32), 3-7x
+    faster for 64 landmarks (``experiments/bench_slam_matching.py``). An ``S`` that is not
+    positive definite is not searched (the loop fails on it)."""
     frame = np.ascontiguousarray(frame)
     n = pred.shape[0]
     xy = np.array(pred, np.float64, copy=True)
