@@ -16,18 +16,25 @@ Methods, every one timed with its pyramid (the frames arrive as uint8 RGB):
 - ``track_point_templates in step``: a jitted step that builds the current frame's 3-level
   pyramid once (as the EKF step would, for new landmarks too) and tracks;
 - ``flow_at_points standalone``: both 3-level pyramids and ``flow_at_points`` in one jit;
-- ``flow_at_points in step``: the previous frame's pyramid carried, the current one built.
+- ``flow_at_points in step``: the previous frame's pyramid carried, the current one built;
+- ``flow_at_points search_cov ...``: the same with ``search_cov`` (levels per point from the
+  search ellipse, as the tracker; standalone: level 0 of each frame given, the coarser levels
+  built inside only when a point needs them; in step: levels that no point uses are dropped
+  by XLA since the step does not return the pyramid);
+- ``--windows``: also ``flow_at_points``' former per-window path (``point_slices=False``).
 
 Timing: all methods of one N interleaved round-robin (``--repeats`` rounds after warm-up),
 median and min per method, ratio = median / PyrLK's median in the same rounds.
 
     nice -n 10 .venv/bin/python experiments/bench_points.py [--points 16 64 128 256]
-        [--sigma 1.0] [--repeats 40] [--json-out FILE]
+        [--sigma 1.0] [--offset 1.0] [--repeats 40] [--capture-px 2] [--windows]
+        [--json-out FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -70,6 +77,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=40)
     ap.add_argument("--rectify-deg", type=float, default=None,
                     help="FlowConfig.point_rectify_deg (default: FlowConfig's)")  # fmt: skip
+    ap.add_argument(
+        "--capture-px",
+        type=float,
+        default=None,
+        help="FlowConfig.point_capture_px (default: FlowConfig's)",
+    )
+    ap.add_argument(
+        "--windows",
+        action="store_true",
+        help="also time flow_at_points' former per-window path (point_slices=False)",
+    )
     ap.add_argument("--json-out", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -84,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     h, w = img0.shape[:2]
     cfg = F.FlowConfig()
     if args.rectify_deg is not None:
-        cfg = F.FlowConfig(point_rectify_deg=args.rectify_deg)
+        cfg = dataclasses.replace(cfg, point_rectify_deg=args.rectify_deg)
+    if args.capture_px is not None:
+        cfg = dataclasses.replace(cfg, point_capture_px=args.capture_px)
     build = jax.jit(lambda x: F.build_pyramid(x, cfg.point_levels))
     pyr0 = build(img0)
     rows = []
@@ -100,6 +120,11 @@ def main(argv: list[str] | None = None) -> int:
         t_step = jax.jit(lambda im, t, p, c: F.track_point_templates(build(im), t, p, c, cfg))
         f_alone = jax.jit(lambda a, b, x, i: F.flow_at_points(build(a), build(b), x, i, cfg))
         f_step = jax.jit(lambda p0, b, x, i: F.flow_at_points(p0, build(b), x, i, cfg))
+        # levels from the search ellipse (coarser levels built inside only when needed)
+        c_alone = jax.jit(lambda a, b, x, i, c: F.flow_at_points(
+            (F.to_float_image(a),), (F.to_float_image(b),), x, i, cfg, search_cov=c))  # fmt: skip
+        c_step = jax.jit(lambda p0, b, x, i, c: F.flow_at_points(
+            p0, build(b), x, i, cfg, search_cov=c))  # fmt: skip
 
         def lk(pts=pts, pred=pred):  # noqa: ANN001, ANN202
             g0 = cv2.cvtColor(img0, cv2.COLOR_RGB2GRAY)
@@ -115,7 +140,14 @@ def main(argv: list[str] | None = None) -> int:
             "track_point_templates in step": partial(t_step, img1, tpl, pred, cov),
             "flow_at_points standalone": partial(f_alone, img0, img1, pts, init),
             "flow_at_points in step": partial(f_step, pyr0, img1, pts, init),
+            "flow_at_points search_cov standalone": partial(c_alone, img0, img1, pts, init, cov),
+            "flow_at_points search_cov in step": partial(c_step, pyr0, img1, pts, init, cov),
         }
+        if args.windows:  # the former per-window path, for comparison
+            w_step = jax.jit(lambda p0, b, x, i, w=dataclasses.replace(cfg, point_slices=False):
+                             F.flow_at_points(p0, build(b), x, i, w))  # fmt: skip
+            methods["flow_at_points per-window path in step"] = partial(
+                w_step, pyr0, img1, pts, init)  # fmt: skip
         compile_s = {}
         for name, fn in methods.items():
             t = time.perf_counter()
@@ -131,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         p1 = lk()[0][:, 0]
         tr = t_alone(img1, tpl, pred, cov)
         fa = f_alone(img0, img1, pts, init)
+        fc = c_alone(img0, img1, pts, init, cov)
         epe = {
             "cv2 PyrLK (21x21, 3 levels)": np.linalg.norm(p1 - gt, axis=1),
             "track_point_templates standalone": np.linalg.norm(np.asarray(tr.xy) - gt, axis=1),
@@ -138,6 +171,13 @@ def main(argv: list[str] | None = None) -> int:
         }
         epe["track_point_templates in step"] = epe["track_point_templates standalone"]
         epe["flow_at_points in step"] = epe["flow_at_points standalone"]
+        epe["flow_at_points search_cov standalone"] = np.linalg.norm(
+            pts + np.asarray(fc.flow) - gt, axis=1)  # fmt: skip
+        epe["flow_at_points search_cov in step"] = epe["flow_at_points search_cov standalone"]
+        if args.windows:
+            fw = w_step(pyr0, img1, pts, init)
+            epe["flow_at_points per-window path in step"] = np.linalg.norm(
+                pts + np.asarray(fw.flow) - gt, axis=1)  # fmt: skip
         ok = np.asarray(tr.status) == int(Status.OK)
         ref = float(np.median(times["cv2 PyrLK (21x21, 3 levels)"]))
         for name in methods:
@@ -156,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()
     print(
         f"\npair {pair.name} {w}x{h}; prediction truth + U(-{args.offset}, {args.offset}) px, "
-        f"search sigma {args.sigma} px; point_rectify_deg {cfg.point_rectify_deg}; "
+        f"search sigma {args.sigma} px; point_rectify_deg {cfg.point_rectify_deg}, "
+        f"point_capture_px {cfg.point_capture_px}; "
         f"{args.repeats} interleaved rounds; "
         f"load average {load[0]:.1f} / {os.cpu_count()} cpus; jax {jax.__version__}, "
         f"OpenCV {cv2.__version__}\n"

@@ -80,11 +80,20 @@ class FlowConfig(eqx.Module):
             level, so coarser levels see more context and a larger capture range). Default 3:
             recovers ~10 px prediction errors (zero-initialised 640x480 simulator pairs:
             EPE 0.35 px vs 5 px with 2 levels), ~0.5 ms more for 64 points than 2 levels.
-        point_gn_iters: LM iterations per level in :func:`flow_at_points`, coarsest first.
+        point_gn_iters: LM iterations per level in :func:`flow_at_points`, coarsest first
+            (the per-window path, ``point_slices=False``).
+        point_slices: :func:`flow_at_points` reads templates and samples as one block slice
+            per point with shared bilinear weights (gathers only near the border), runs
+            ``point_track_iters`` plain inverse-compositional Gauss-Newton steps per level and
+            one rotated round at the finest level (:func:`jvslam.flow._points.point_flow`);
+            faster than the per-window matcher of the hierarchy (``False``; always used for
+            other strategies, ``gn_variant="forward_additive"``, ``zncc`` and
+            ``lock_correction``) and lower EPE on the benchmark pair (docs/flow.md).
         point_capture_px: :func:`track_point_templates`: capture radius (level-0 px) of the
             finest level; pyramid level ``l >= 1`` is used for a point only when its n-sigma
             search radius exceeds ``point_capture_px * 2**(l - 1)``.
-        point_track_iters: :func:`track_point_templates`: at most this many LM iterations at
+        point_track_iters: :func:`track_point_templates` (and :func:`flow_at_points` with
+            ``point_slices``): at most this many LM iterations at
             pyramid level 0, 1, 2, ... (**finest first**; the last value is reused); the loop
             stops as soon as every point has converged.
         point_rectify_deg: :func:`track_point_templates`: the current frame is resampled
@@ -167,6 +176,7 @@ class FlowConfig(eqx.Module):
     min_grad: float = 1e-3
     point_levels: int = 3
     point_gn_iters: tuple[int, ...] = (3, 2, 1)
+    point_slices: bool = True
     point_capture_px: float = 2.0
     point_track_iters: tuple[int, ...] = (3, 2, 2)
     point_min_quality: float = 0.2

@@ -27,6 +27,7 @@ import numpy as np
 
 from ._config import FlowConfig
 from ._inverse_compositional import inverse_compositional
+from ._points import levels_for_radius, point_flow, search_radius
 from ._pyramid import build_pyramid, pyramid_shapes
 from ._quality import MatchQuality, combined_quality, match_quality, median_test
 from ._search import SearchResult, descent, gauss_newton, particles
@@ -470,26 +471,69 @@ def flow_at_points(
     init: Array,
     config: FlowConfig = FlowConfig(),
     key: Array | None = None,
+    search_cov: Array | None = None,
+    n_sigma: float = 3.0,
 ) -> FlowResult:
     """Refine the flow of windows centred at given points only (partial image analysis).
 
     A short coarse-to-fine on the same centre: pyramid levels ``config.point_levels - 1 ... 0``
-    with a ``config.window`` template at each level (coarser levels see a larger neighbourhood
-    and have a proportionally larger capture range), ``config.point_gn_iters`` iterations each.
+    with a ``config.window`` template at each level (``fine_window`` at level 0; coarser
+    levels see a larger neighbourhood and have a proportionally larger capture range). With
+    ``config.point_slices`` (default) by :func:`jvslam.flow._points.point_flow` (block slices,
+    ``point_track_iters`` Gauss-Newton steps per level, a rotated round at level 0); otherwise,
+    and for other strategies / ``zncc`` / ``lock_correction``, by the hierarchy's per-window
+    matcher (``point_gn_iters`` iterations per level).
 
     Args:
-        pyr0, pyr1: pyramids of both frames (:func:`build_pyramid`, >= point_levels levels).
+        pyr0, pyr1: pyramids of both frames (:func:`build_pyramid`). Without ``search_cov``
+            the levels used are ``min(point_levels, len(pyr0), len(pyr1))``; with it, levels
+            beyond the ones given are built inside, only when a point needs them (so ``(img,)``
+            suffices when every search ellipse is small).
         points_xy: (N, 2) window centres in frame-0 level-0 px.
         init: (N, 3) initial ``(tx, ty, alpha)``, level-0 px and rad (e.g. the EKF prediction).
         config: static settings. key: PRNG key for the descent/particle strategies.
+        search_cov: optional (N, 2, 2) covariance of the predicted flow ``init[:, :2]``,
+            level-0 px^2: each point uses pyramid level ``l >= 1`` only when its ``n_sigma``
+            semi-major axis exceeds ``point_capture_px * 2**(l - 1)``
+            (:func:`~jvslam.flow.levels_for_radius`), as :func:`track_point_templates`
+            (``point_slices`` path only; ignored by the per-window path).
+        n_sigma: see ``search_cov``.
 
     Returns:
         :class:`FlowResult` with ``centers = points_xy`` (no per-level results).
     """
-    key = jax.random.PRNGKey(0) if key is None else key
     pts = jnp.asarray(points_xy, jnp.float32)
     params0 = jnp.asarray(init, jnp.float32)
     n = pts.shape[0]
+    fast = (
+        config.point_slices
+        and config.strategy == "gauss_newton"
+        and config.gn_variant == "inverse_compositional"
+        and not config.zncc
+        and not config.lock_correction
+    )
+    if fast:
+        n_lv = None
+        if search_cov is not None:
+            cov = jnp.asarray(search_cov, jnp.float32)
+            cov = jnp.where(jnp.all(jnp.isfinite(cov), axis=(1, 2))[:, None, None], cov,
+                            jnp.eye(2, dtype=jnp.float32))  # fmt: skip
+            cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2)) + 1e-6 * jnp.eye(2, dtype=jnp.float32)
+            n_lv = levels_for_radius(search_radius(cov, n_sigma), config)
+        res, tmpl = point_flow(pyr0, pyr1, pts, params0, config, n_lv)
+        q = jax.vmap(
+            lambda r, t: match_quality(
+                r,
+                t,
+                1.0,
+                config.sigma_floor,
+                config.quality_scale,
+                config.min_valid_fraction,
+                config.min_grad,
+            )  # fmt: skip
+        )(res, tmpl)
+        return _result(pts, res, q, 1.0, (), (n, 1), config.fail_quality)
+    key = jax.random.PRNGKey(0) if key is None else key
     n_lv = min(config.point_levels, len(pyr0), len(pyr1))
     for i, p in enumerate(range(n_lv - 1, -1, -1)):
         scale = float(2**p)

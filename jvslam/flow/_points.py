@@ -691,3 +691,319 @@ def _empty_eval(n: int) -> Evaluation:
         jnp.zeros(n, f32), jnp.zeros(n, f32), jnp.zeros(n, jnp.int32), jnp.zeros(n, f32),
         jnp.zeros((n, 3, 3), f32), jnp.zeros((n, 3), f32),
     )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- frame to frame
+# The fast path of :func:`jvslam.flow.flow_at_points`: templates of frame 0 and samples of
+# frame 1 read as one block slice per point with the same bilinear weights for the whole block
+# (no per-pixel gathers unless a point is near the border), a fixed number of plain
+# inverse-compositional Gauss-Newton steps per level (no while loops), the rotation estimated to
+# first order and applied by shears in one more round at the finest level.
+
+
+def _slice_blocks(img: Array, top_left: Array, gw: int, gh: int) -> Array:
+    """(N, gh, gw * 3) bilinear samples of ``img`` (H, W, 3) on unrotated ``gw x gh`` grids whose
+    first sample is at ``top_left`` (N, 2) (x, y; level px): one (gh + 1, gw + 1)-pixel block slice
+    per point, the same weights for all its pixels. Only for blocks inside the frame."""
+    h, w, _ = img.shape
+    rows = img.reshape(h, w * 3)
+    k = jnp.floor(top_left)
+    f = top_left - k
+    k = k.astype(jnp.int32)
+    b = jax.vmap(lambda t: jax.lax.dynamic_slice(rows, (t[1], 3 * t[0]), (gh + 1, 3 * (gw + 1))))(k)
+    fx, fy = f[:, 0, None, None], f[:, 1, None, None]
+    bx = b[:, :, :-3] + fx * (b[:, :, 3:] - b[:, :, :-3])
+    return bx[:, :-1] + fy * (bx[:, 1:] - bx[:, :-1])
+
+
+def _blocks_inside(top_left: Array, hw: tuple[int, int], gw: int, gh: int, m: float = 0.0) -> Array:
+    """() every ``gw x gh`` grid (top-left sample ``top_left`` (N, 2)) moved by up to ``m`` px
+    keeps its bilinear block inside an (H, W) frame."""
+    k = jnp.floor(top_left)
+    lo = jnp.all(k - m >= 0)
+    hi = jnp.all((k[:, 0] + m + gw <= hw[1] - 1) & (k[:, 1] + m + gh <= hw[0] - 1))
+    return lo & hi
+
+
+def _grid_gather(img: Array, xy: Array) -> tuple[Array, Array]:
+    """Bilinear samples (N, gh, gw * 3) and validity (same, float) at points (N, gh, gw, 2)."""
+    v, ok = bilinear_sample(img, xy)
+    n, gh, gw = ok.shape
+    okf = jnp.repeat(ok.astype(jnp.float32), 3, axis=-1)
+    return v.reshape(n, gh, gw * 3), okf.reshape(n, gh, gw * 3)
+
+
+class _PointTemplate(NamedTuple):
+    values: Array  # (N, Q) with Q = th * tw * 3 (row-major RGB), zero where invalid
+    jac: Array  # (N, 3, Q) IC Jacobian rows (x, y, rotation)
+    w0: Array  # (N, Q) float, pixel inside frame 0
+    hess: Array  # (N, 3, 3)
+    n0: Array  # (N,) valid template pixels
+    penalty: Array  # (N,)
+
+
+def _grid_mask(xy: Array, hw: tuple[int, int]) -> Array:
+    """(N, gh, gw * 3) float: sample positions ``xy`` (N, gh, gw, 2) inside an (H, W) frame."""
+    x, y = xy[..., 0], xy[..., 1]
+    ok = (x >= 0) & (x <= hw[1] - 1) & (y >= 0) & (y <= hw[0] - 1)
+    n, gh, gw = ok.shape
+    return jnp.repeat(ok.astype(jnp.float32), 3, axis=-1).reshape(n, gh, gw * 3)
+
+
+def _point_template(img: Array, center: Array, window: tuple[int, int], config: FlowConfig,
+                    pad: int = 0):  # fmt: skip  # noqa: ANN202
+    """Templates of frame 0 at ``center`` (N, 2) level px: a bordered sample by block slices
+    (by gathers when a point is near the border), central-difference gradients, ``J^T J``.
+    ``pad > 0``: ``img`` carries a zero margin of ``pad`` px (``center`` is in the unpadded
+    frame), always sliced, validity from the positions."""
+    tw, th = window
+    n = center.shape[0]
+    hw = (int(img.shape[0]) - 2 * pad, int(img.shape[1]) - 2 * pad)
+    half = np.array([(tw - 1) / 2.0, (th - 1) / 2.0], np.float32)
+    o = center - half - 1.0  # first sample of the bordered (tw + 2) x (th + 2) grid
+    grid = np.stack(np.meshgrid(np.arange(tw + 2.0), np.arange(th + 2.0)), -1).astype(np.float32)
+    dx = np.repeat(np.arange(tw, dtype=np.float32) - half[0], 3)[None, None, :]
+    dy = (np.arange(th, dtype=np.float32) - half[1])[None, :, None]
+
+    def build(v: Array, m: Array | None):  # noqa: ANN202
+        t = v[:, 1:-1, 3:-3]
+        gx = 0.5 * (v[:, 1:-1, 6:] - v[:, 1:-1, :-6])
+        gy = 0.5 * (v[:, 2:, 3:-3] - v[:, :-2, 3:-3])
+        if m is None:
+            w0 = jnp.ones((n, th, tw * 3), jnp.float32)
+        else:
+            w0 = m[:, 1:-1, 3:-3]
+            t = t * w0
+            gx = gx * (w0 * m[:, 1:-1, 6:] * m[:, 1:-1, :-6])
+            gy = gy * (w0 * m[:, 2:, 3:-3] * m[:, :-2, 3:-3])
+        jac = jnp.stack([gx, gy, gy * dx - gx * dy], 1).reshape(n, 3, -1)
+        hess = jnp.einsum("niq,njq->nij", jac, jac)  # a batched matmul: ~2x the 6 sums' speed
+        n0 = jnp.full(n, float(tw * th), jnp.float32) if m is None else jnp.sum(w0, (1, 2)) / 3.0
+        nn = jnp.maximum(n0, 1.0)[:, None]
+        tp = t.reshape(n, -1, 3)
+        mean = jnp.sum(tp, axis=1) / nn
+        var = jnp.maximum(jnp.sum(tp * tp, axis=1) / nn - mean * mean, 0.0)
+        pen = jnp.maximum(config.out_penalty_factor * 2.0 * jnp.sum(var, axis=1),
+                          config.out_penalty_floor)  # fmt: skip
+        return _PointTemplate(t.reshape(n, -1), jac, w0.reshape(n, -1), hess, n0,
+                              pen.astype(jnp.float32))  # fmt: skip
+
+    def gathered():  # noqa: ANN202
+        return build(*_grid_gather(img, o[:, None, None, :] + grid[None]))
+
+    if pad:
+        mask = _grid_mask(o[:, None, None, :] + grid[None], hw)
+        return build(_slice_blocks(img, o + float(pad), tw + 2, th + 2), mask)
+    if th + 3 > hw[0] or tw + 3 > hw[1]:  # the frame is smaller than one block
+        return gathered()
+    return jax.lax.cond(
+        _blocks_inside(o, hw, tw + 2, th + 2),
+        lambda: build(_slice_blocks(img, o, tw + 2, th + 2), None),
+        gathered,
+    )
+
+
+def _gn_round(sample, tp: _PointTemplate, delta0: Array, n_iters: int, m: float):  # noqa: ANN001, ANN202
+    """``n_iters`` plain inverse-compositional Gauss-Newton steps of the grid shift ``delta``
+    (clipped to +-``m``), the rotation beyond the grid's estimated to first order (the third
+    Jacobian column, not applied). Returns the shift after the last step, that step's rotation
+    estimate and length, and the :class:`Evaluation` before it (the last one sampled)."""
+    f32 = jnp.float32
+    d = jnp.diagonal(tp.hess, axis1=1, axis2=2)
+    eps = 1e-6 * jnp.sum(d, axis=1) / 3.0 + 1e-12
+    delta = delta0
+    for _ in range(n_iters):
+        vals, mask = sample(jnp.clip(delta, -m, m))
+        vals = vals.reshape(tp.values.shape)
+        if mask is None:  # every pixel inside frame 1: the template's own validity only
+            r = (vals - tp.values) * tp.w0
+            n_w, hess = tp.n0, tp.hess
+            a = hess + jax.vmap(jnp.diag)(1e-6 * d + eps[:, None])
+        else:
+            w = tp.w0 * mask.reshape(tp.w0.shape)
+            r = (vals - tp.values) * w
+            n_w = jnp.sum(w, axis=1) / 3.0
+            frac = n_w / jnp.maximum(tp.n0, 1.0)
+            hess = tp.hess * frac[:, None, None]
+            a = hess + jax.vmap(jnp.diag)(1e-6 * d * frac[:, None] + eps[:, None])
+        grad = jnp.einsum("niq,nq->ni", tp.jac, r)
+        dp = jax.vmap(solve3)(a, grad)
+        delta = jnp.clip(delta, -m, m) - dp[:, :2]
+    r2 = jnp.sum(r * r, axis=1)
+    ssd = r2 + tp.penalty * jnp.maximum(tp.n0 - n_w, 0.0)
+    n_valid = jnp.round(n_w).astype(jnp.int32)
+    ev = Evaluation(ssd, r2, n_valid, jnp.zeros_like(r2, f32), hess, grad)
+    step = jnp.sqrt(jnp.sum(jnp.square(dp[:, :2]), axis=1))
+    return jnp.clip(delta, -m - 0.5, m + 0.5), -dp[:, 2], step, ev
+
+
+def _flow_round(img: Array, tp: _PointTemplate, window: tuple[int, int], pos: Array,
+                alpha_r: Array, n_iters: int, rotated: bool, pad: int = 0):  # fmt: skip  # noqa: ANN202
+    """One round at one level from the grid centres ``pos`` (N, 2), level px: slices (rotated by
+    ``alpha_r`` with shears when ``rotated``) when every block stays inside the frame, bilinear
+    gathers otherwise (``pad > 0``: ``img`` has a zero margin of ``pad`` px, always sliced,
+    validity from the positions). Returns the new centres, the first-order rotation beyond
+    ``alpha_r``, the last step length and the :class:`Evaluation`."""
+    tw, th = window
+    hw = (int(img.shape[0]) - 2 * pad, int(img.shape[1]) - 2 * pad)
+    m = float(PATCH_MARGIN)
+    half = np.array([(tw - 1) / 2.0, (th - 1) / 2.0], np.float32)
+    h_ = half % 1.0
+    origin = jnp.floor(pos - h_) + h_  # pixel-aligned grid centre; the rest is the shift
+    c, s_ = jnp.cos(alpha_r), jnp.sin(alpha_r)
+    e = pos - origin
+    d0 = jnp.stack([c * e[:, 0] + s_ * e[:, 1], -s_ * e[:, 0] + c * e[:, 1]], 1)
+    offs = jnp.asarray(template_offsets(window))
+
+    def grid(d: Array) -> Array:  # (N, th, tw, 2) sample positions, unpadded level px
+        q = offs[None] + d[:, None, :]
+        xy = jnp.stack([origin[:, 0:1] + c[:, None] * q[..., 0] - s_[:, None] * q[..., 1],
+                        origin[:, 1:2] + s_[:, None] * q[..., 0] + c[:, None] * q[..., 1]],
+                       -1)  # fmt: skip
+        return xy.reshape(-1, th, tw, 2)
+
+    def gathered():  # noqa: ANN202
+        return _gn_round(lambda d: _grid_gather(img, grid(d)), tp, d0, n_iters, m)
+
+    if pad:
+        if rotated:
+            sl = _shear_sampler(img, origin + float(pad), window, PATCH_MARGIN, alpha_r)
+
+            def g_pad(d: Array) -> tuple[Array, Array]:  # rotations beyond the shears' range
+                return _grid_gather(img, grid(d) + float(pad))[0], _grid_mask(grid(d), hw)
+
+            d, a_x, step, ev = jax.lax.cond(
+                jnp.all(jnp.abs(alpha_r) <= _shear_max_rad(window)),
+                lambda: _gn_round(lambda d: (sl(d), _grid_mask(grid(d), hw)), tp, d0, n_iters, m),
+                lambda: _gn_round(g_pad, tp, d0, n_iters, m),
+            )
+        else:
+
+            def sample(d: Array) -> tuple[Array, Array]:
+                v = _slice_blocks(img, origin - half + d + float(pad), tw, th)
+                return v, _grid_mask(grid(d), hw)
+
+            d, a_x, step, ev = _gn_round(sample, tp, d0, n_iters, m)
+        new_pos = origin + jnp.stack([c * d[:, 0] - s_ * d[:, 1], s_ * d[:, 0] + c * d[:, 1]], 1)
+        return new_pos, a_x, step, ev
+
+    def sliced():  # noqa: ANN202
+        if rotated:
+            sl = _shear_sampler(img, origin, window, PATCH_MARGIN, alpha_r)
+            return _gn_round(lambda d: (sl(d), None), tp, d0, n_iters, m)
+        return _gn_round(lambda d: (_slice_blocks(img, origin - half + d, tw, th), None),
+                         tp, d0, n_iters, m)  # fmt: skip
+
+    pad = float(SHEAR_PAD + 1) if rotated else 1.0
+    inside = _blocks_inside(origin - half, hw, tw, th, m + pad)
+    if rotated:
+        inside = inside & jnp.all(jnp.abs(alpha_r) <= _shear_max_rad(window))
+    if th + 2 + 2 * (m + pad) > hw[0] or tw + 2 + 2 * (m + pad) > hw[1]:
+        d, a_x, step, ev = gathered()  # the frame is smaller than one block
+    else:
+        d, a_x, step, ev = jax.lax.cond(inside, sliced, gathered)
+    new_pos = origin + jnp.stack([c * d[:, 0] - s_ * d[:, 1], s_ * d[:, 0] + c * d[:, 1]], 1)
+    return new_pos, a_x, step, ev
+
+
+#: Gauss-Newton steps of :func:`point_flow`'s rotated round at the finest level (1 step: mean
+#: EPE 0.060 instead of 0.051 px on the bench_points pair).
+ROT_ROUND_ITERS = 2
+
+
+def point_flow(
+    pyr0: tuple[Array, ...],
+    pyr1: tuple[Array, ...],
+    points_xy: Array,
+    init: Array,
+    config: FlowConfig,
+    n_lv: Array | None = None,
+) -> tuple[SearchResult, Template]:
+    """Fast coarse-to-fine flow of N points from frame 0 to frame 1 (the engine of
+    :func:`jvslam.flow.flow_at_points`).
+
+    Per pyramid level ``L - 1 .. 0`` (``L = config.point_levels``): frame 0's template at the
+    point (``config.window``; ``fine_window`` at level 0) and ``point_track_iters_at(level)``
+    inverse-compositional Gauss-Newton steps of frame 1's grid, on a grid rotated by the current
+    rotation (shears) where that exceeds ``point_rectify_deg``; at level 0 one more round
+    (``ROT_ROUND_ITERS`` steps) on the grid rotated by the estimate when any point's rotation
+    estimate moved by more than ``point_rectify_deg`` (``point_rounds >= 2``). Levels >= 1
+    get a zero margin so that every point is sliced; level 0 is sliced unless a point is near
+    the border (then gathers for all, ``lax.cond``); steps are clipped to ``PATCH_MARGIN`` px
+    per round. With ``n_lv`` (N,) int32, a
+    point uses only its finest ``n_lv`` levels and a coarse level runs only when some point needs
+    it (``lax.cond``; missing pyramid levels are built from the finest given one inside).
+
+    Returns the :class:`~._search.SearchResult` (params ``(tx, ty, alpha)`` level-0 px / rad,
+    ``failed`` = last step > ``gn_fail_step``) and frame 0's level-0 :class:`Template` (for the
+    quality measures).
+    """
+    f32 = jnp.float32
+    pts = jnp.asarray(points_xy, f32)
+    init = jnp.asarray(init, f32)
+    n = pts.shape[0]
+    finite = jnp.all(jnp.isfinite(pts), axis=1) & jnp.all(jnp.isfinite(init), axis=1)
+    pts = jnp.where(finite[:, None], pts, 0.0)
+    init = jnp.where(finite[:, None], init, 0.0)
+    windows = _level_windows(config)
+    thr = float(np.radians(config.point_rectify_deg))
+    n_levels = config.point_levels if n_lv is not None else min(config.point_levels, len(pyr1))
+    pos, alpha = pts + init[:, :2], init[:, 2]
+    for lv in range(n_levels - 1, 0, -1):
+        s = float(2**lv)
+        use = jnp.ones(n, bool) if n_lv is None else n_lv > lv
+
+        def run(pos=pos, alpha=alpha, lv=lv, s=s, n_iters=config.point_track_iters_at(lv)):  # noqa: ANN202
+            wl = windows[lv]
+            mp = max(wl) + PATCH_MARGIN + SHEAR_PAD + 3  # zero margin: every block sliced
+            # materialised once (fused into the block gathers, XLA:CPU would recompute the
+            # pyramid level per gathered pixel and iteration: ~6 ms per level for 64 points)
+            i0, i1 = jax.lax.optimization_barrier(
+                tuple(jnp.pad(_level_image(p_, lv), ((mp, mp), (mp, mp), (0, 0)))
+                      for p_ in (pyr0, pyr1)))  # fmt: skip
+            tp = _point_template(i0, pts / s, wl, config, mp)
+            a_r = jnp.where(jnp.abs(alpha) > thr, alpha, 0.0)
+            p, a_x, _, _ = jax.lax.cond(
+                jnp.any(a_r != 0.0),
+                lambda: _flow_round(i1, tp, wl, pos / s, a_r, n_iters, True, mp),
+                lambda: _flow_round(i1, tp, wl, pos / s, a_r, n_iters, False, mp),
+            )
+            return p * s, a_r + a_x
+
+        if n_lv is None:
+            p_l, a_l = run()
+        else:
+            p_l, a_l = jax.lax.cond(jnp.any(use), run, lambda pos=pos, alpha=alpha: (pos, alpha))
+        pos = jnp.where(use[:, None], p_l, pos)
+        alpha = jnp.where(use, a_l, alpha)
+    i0, i1 = _level_image(pyr0, 0), _level_image(pyr1, 0)
+    tp = _point_template(i0, pts, windows[0], config)
+    n_it = config.point_track_iters_at(0)
+
+    def fine(pos: Array, a_r: Array, n_it: int = n_it):  # noqa: ANN202
+        return jax.lax.cond(
+            jnp.any(a_r != 0.0),
+            lambda: _flow_round(i1, tp, windows[0], pos, a_r, n_it, True),
+            lambda: _flow_round(i1, tp, windows[0], pos, a_r, n_it, False),
+        )
+
+    a_r = jnp.where(jnp.abs(alpha) > thr, alpha, 0.0)
+    pos, a_x, step, ev = fine(pos, a_r)
+    alpha = a_r + a_x
+    if config.point_rounds >= 2:
+        a_r2 = jnp.where(jnp.abs(alpha) > thr, alpha, 0.0)
+        again = jnp.any(jnp.abs(a_r2 - a_r) > thr)
+        pos, alpha, step, ev = jax.lax.cond(
+            again,
+            lambda: (lambda r: (r[0], a_r2 + r[1], r[2], r[3]))(fine(pos, a_r2, ROT_ROUND_ITERS)),
+            lambda: (pos, alpha, step, ev),
+        )
+    params = jnp.concatenate([pos - pts, alpha[:, None]], 1)
+    params = jnp.where(finite[:, None], jnp.nan_to_num(params), 0.0)
+    res = SearchResult(params, ev.ssd, jnp.full(n, n_it, jnp.int32), step > config.gn_fail_step,
+                       jnp.zeros(n, f32), ev)  # fmt: skip
+    p = windows[0][0] * windows[0][1]
+    w0 = tp.w0[:, ::3] > 0
+    tmpl = Template(pts, tp.values.reshape(n, p, 3), w0, tp.penalty,
+                    jnp.zeros((n, p, 2), f32))  # fmt: skip
+    return res, tmpl
