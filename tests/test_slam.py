@@ -371,3 +371,89 @@ def test_relative_reentry_covariance_is_the_linear_map_and_carries_no_absolute_p
     # the independent form: the stored block, no cross-covariance
     np.testing.assert_allclose(ind[np.ix_(idx[0], idx[0])], blk[0], atol=0)
     assert np.all(ind[idx[0][:3]][:, :r] == 0.0)
+
+
+def test_row_writes_synced_once_equal_the_dense_covariance_maps():
+    """The step's covariance writes (rows only, columns synced once per frame): converting
+    slots to Euclidean equals ``T P T^T`` with the dense block-diagonal T; re-entry rows, new
+    rows written later, and zeroed slots give the same matrix as the sequential row-and-column
+    writes; the camera-pose rows are current between writes."""
+    from jvslam.filters._slam import (
+        _convert_rows,
+        _state_mask,
+        _sync_columns,
+        _write_rows,
+        reentry_covariance,
+        reentry_rows,
+    )
+    from jvslam.filters._state import StateLayout
+
+    rng = np.random.default_rng(5)
+    r, L = 23, 5
+    layout = StateLayout(INS_LAYOUT.blocks, n_landmarks=L, landmark_dim=6)
+    n = r + 6 * L
+    A0 = rng.standard_normal((n, n))
+    P0 = A0 @ A0.T / n + 0.1 * np.eye(n)
+    x0 = rng.standard_normal(n)
+    for k in range(L):  # inverse-depth landmarks with a positive inverse depth
+        x0[r + 6 * k + 5] = 0.05 + 0.1 * k
+    pidx = np.arange(7)
+    convert = np.array([False, True, False, True, False])
+    with jax.enable_x64(True):
+        P, x, order, conv, ok = _convert_rows(
+            jnp.asarray(P0), jnp.asarray(x0), jnp.zeros((n,), jnp.int8), layout,
+            jnp.asarray(convert), 4, pidx,
+        )
+        # pose rows are current before the sync
+        T = np.eye(n)
+        for k in np.flatnonzero(convert):
+            s = slice(r + 6 * k, r + 6 * k + 6)
+            J = np.asarray(jax.jacfwd(idp_to_euclidean)(jnp.asarray(x0[s])))
+            T[s, s] = np.vstack([J, np.zeros((3, 6))])
+        want = T @ P0 @ T.T
+        np.testing.assert_allclose(np.asarray(P)[pidx], want[pidx], rtol=1e-12, atol=1e-12)
+        # re-entry into slot 0 (relative), a new landmark in slot 2, slot 4 removed
+        re_idx = jnp.asarray((r + np.arange(6))[None, :])
+        blk = np.zeros((1, 6, 6))
+        blk[0, :3, :3] = 0.3 * np.eye(3)
+        rows_re = reentry_rows(P, re_idx, jnp.arange(3), jnp.asarray(blk), True)
+        P, order = _write_rows(P, order, re_idx.reshape(-1), rows_re, 2, pidx)
+        new_idx = jnp.asarray(r + 12 + np.arange(6))
+        G = rng.standard_normal((6, 7))
+        rows_nw = jnp.asarray(G) @ P[pidx, :]
+        rows_nw = rows_nw.at[:, new_idx].set(jnp.asarray(G) @ P[pidx][:, pidx] @ G.T + np.eye(6))
+        P, order = _write_rows(P, order, new_idx, rows_nw, 3, None)
+        keep = ~_state_mask(layout, jnp.asarray([False, False, False, False, True]))
+        got = np.asarray(_sync_columns(P, order, keep, jnp.asarray(True), jnp.asarray(P0)))
+        # sequential full writes on the dense matrix
+        D = want.copy()
+        ri = r + np.arange(6)
+        D[ri, :] = 0.0
+        D[:, ri] = 0.0
+        D = np.array(reentry_covariance(jnp.asarray(D), re_idx, jnp.arange(3),
+                                          jnp.asarray(blk), True))  # fmt: skip
+        ni = np.asarray(new_idx)
+        rows = G @ D[pidx, :]
+        rows[:, ni] = G @ D[np.ix_(pidx, pidx)] @ G.T + np.eye(6)
+        D[ni, :] = rows
+        D[:, ni] = rows.T
+        gi = r + 24 + np.arange(6)
+        D[gi, :] = 0.0
+        D[:, gi] = 0.0
+        rejected = np.asarray(_sync_columns(P, order, keep, jnp.asarray(False), jnp.asarray(P0)))
+    assert bool(ok) and np.array_equal(np.asarray(conv), convert)
+    np.testing.assert_allclose(got, D, rtol=1e-11, atol=1e-12)
+    assert np.array_equal(got, got.T)
+    assert np.array_equal(rejected, P0)
+
+
+def test_small_top_k_equals_lax_top_k_with_ties():
+    from jvslam.filters._slam import _top_k_small
+
+    v = jnp.asarray([3.0, -jnp.inf, 5.0, 3.0, 5.0, 1.0, 3.0, -jnp.inf])
+    for k in (1, 3, 4, 6):
+        want_v, want_i = jax.lax.top_k(v, k)
+        got_v, got_i = _top_k_small(v, k)
+        np.testing.assert_array_equal(np.asarray(got_v), np.asarray(want_v))
+        fin = np.isfinite(np.asarray(want_v))
+        np.testing.assert_array_equal(np.asarray(got_i)[fin], np.asarray(want_i)[fin])

@@ -54,6 +54,9 @@ class UpdateInfo(NamedTuple):
 _CHI2_999 = (10.828, 13.816, 16.266, 18.467, 20.515, 22.458)
 
 
+_FACTOR_BOUND = 1e150
+
+
 def chi2_threshold(dof: int) -> float:
     """0.999 chi-square quantile for ``dof`` degrees of freedom (Wilson-Hilferty beyond 6)."""
     if 1 <= dof <= len(_CHI2_999):
@@ -162,7 +165,9 @@ def ekf_update_factored(
     The Joseph terms are one product ``C M C^T`` with ``C = [K, P H^T]`` (n, 2m) and
     ``M = [[S, -I], [-I, 0]]``: no n x n transpose (slow on CPU at SLAM sizes). The result
     is symmetric up to rounding; ``symmetrize_result`` (default) makes it exactly symmetric
-    at the cost of one n x n transpose (the SLAM symmetrises once per step instead).
+    at the cost of one n x n transpose (the SLAM symmetrises once per step instead). A
+    rejected update adds a zero factor, so it returns the prior exactly; the result's
+    finiteness is tested on the (n, 2m) factors, not on the n x n covariance.
     """
     m = innovation.shape[0]
     dtype = belief.cov.dtype
@@ -202,18 +207,26 @@ def ekf_update_factored(
     P = belief.cov
     mean_new = belief.mean + K @ innovation
     C = jnp.concatenate([K, PHt], axis=1)
-    Mj = jnp.block([[S - unit[:, None] * eye, -eye], [-eye, jnp.zeros_like(eye)]])
-    cov_new = P + (C @ Mj) @ C.T
-    if symmetrize_result:
-        cov_new = symmetrize(cov_new)
-    finite_out = jnp.all(jnp.isfinite(mean_new)) & jnp.all(jnp.isfinite(cov_new))
+    # C M with M = [[S', -I], [-I, 0]] (S' = S without the unit rows) by blocks: [K S' - PHt, -K]
+    CM = jnp.concatenate([K @ (S - unit[:, None] * eye) - PHt, -K], axis=1)
+    # The result P + CM C^T is finite when P is and both (n, 2m) factors are finite and
+    # bounded (|entries| < 1e150 cannot overflow in a 2m-term sum): tested on the factors,
+    # not on the n x n result (one pass over P fewer).
+    finite_out = (
+        jnp.all(jnp.isfinite(mean_new))
+        & jnp.all(jnp.abs(C) < _FACTOR_BOUND)
+        & jnp.all(jnp.abs(CM) < _FACTOR_BOUND)
+    )
     status = jnp.asarray(0, jnp.int32)
     status = status | jnp.where(finite_in, 0, int(Status.NONFINITE_INPUT))
     status = status | jnp.where(spd, 0, int(Status.NOT_POSITIVE_DEFINITE))
     status = status | jnp.where(gated, int(Status.GATED), 0)
     status = status | jnp.where(finite_out, 0, int(Status.NONFINITE_STATE))
     accept = active & finite_in & spd & ~gated & finite_out
-    post = Gaussian(
-        jnp.where(accept, mean_new, belief.mean), jnp.where(accept, cov_new, belief.cov)
-    )
+    # a rejected update adds a zero factor: P exactly, without an n x n select
+    Ca = jnp.where(accept, C, 0.0)
+    cov_new = P + jnp.where(accept, CM, 0.0) @ Ca.T
+    if symmetrize_result:
+        cov_new = symmetrize(cov_new)
+    post = Gaussian(jnp.where(accept, mean_new, belief.mean), cov_new)
     return post, UpdateInfo(status.astype(jnp.int32), d2, jnp.where(accept, loglik, 0.0))

@@ -36,9 +36,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jvslam._numerics import symmetrize
 from jvslam._status import Status
 from jvslam.filters._blas import single_threaded_blas
-from jvslam.filters._ekf import Gaussian, ekf_update_factored
+from jvslam.filters._ekf import Gaussian, UpdateInfo, ekf_update_factored
 from jvslam.filters._ins import (
     AttitudeUpdater,
     BaroUpdater,
@@ -443,6 +444,29 @@ def visual_block_products(
 # Initial state
 
 
+def reentry_rows(
+    P: Array, re_idx: Array, p_idx: Array, blk: Array, relative: bool
+) -> Array:
+    """The rows (6 K, n) of the covariance at landmarks re-entering from the persistent map
+    (see :func:`reentry_covariance`; the columns are their transpose). ``P``'s entries at the
+    re-entering rows and columns are not read."""
+    K = re_idx.shape[0]
+    n = P.shape[0]
+    flat = re_idx.reshape(-1)
+    rows = jnp.zeros((K, 6, n), P.dtype)
+    if relative:
+        rp = P[p_idx, :].at[:, flat].set(0.0, mode="drop")  # (3, n): Cov(p, x) outside
+        rows = rows.at[:, 0:3, :].set(jnp.broadcast_to(rp, (K, 3, n)))
+        P_pp = P[p_idx[:, None], p_idx[None, :]]
+        re3 = re_idx[:, 0:3].reshape(-1)  # Cov(l_i, l_k) = P_pp
+        rows = rows.at[:, 0:3, re3].set(jnp.tile(P_pp, (1, K))[None], mode="drop")
+    # each slot's own block
+    own = jnp.where(re_idx < n, re_idx, n)
+    add = jnp.zeros((K, 6, n), P.dtype)
+    add = jax.vmap(lambda a, o, b: a.at[:, o].set(b, mode="drop"))(add, own, blk)
+    return (rows + add).reshape(K * 6, n)
+
+
 def reentry_covariance(
     P: Array, re_idx: Array, p_idx: Array, blk: Array, relative: bool
 ) -> Array:
@@ -454,19 +478,12 @@ def reentry_covariance(
     ``relative=False``: ``blk`` with no cross-covariance. ``relative=True``: ``l = p + n``,
     ``n ~ N(0, blk)`` independent of the state, so ``Cov(l) = P_pp + blk``, ``Cov(l, x) =
     P_px`` and ``Cov(l_i, l_k) = P_pp``: a linear map of the old covariance plus an independent
-    block, positive semi-definite by construction."""
-    if not relative:
-        return P.at[re_idx[:, :, None], re_idx[:, None, :]].set(blk, mode="drop")
-    K = re_idx.shape[0]
-    re3 = re_idx[:, 0:3]
-    rows = jnp.tile(P[p_idx, :], (K, 1))  # (3K, n), zero in the re-entering columns
-    P = P.at[re3.reshape(-1), :].set(rows, mode="drop")
-    P = P.at[:, re3.reshape(-1)].set(rows.T, mode="drop")
-    P_pp = P[p_idx[:, None], p_idx[None, :]]
-    P = P.at[re3[:, None, :, None], re3[None, :, None, :]].set(
-        jnp.broadcast_to(P_pp, (K, K, 3, 3)), mode="drop"
-    )
-    return P.at[re_idx[:, :, None], re_idx[:, None, :]].add(blk, mode="drop")
+    block, positive semi-definite by construction. (The step writes :func:`reentry_rows`
+    and syncs the columns once per frame.)"""
+    flat = re_idx.reshape(-1)
+    rows = reentry_rows(P, re_idx, p_idx, blk, relative)
+    P = P.at[flat, :].set(rows, mode="drop")
+    return P.at[:, flat].set(rows.T, mode="drop")
 
 
 def initial_slam_state(
@@ -527,23 +544,110 @@ def _thumb(frame: Array) -> Array:
 # Covariance helpers on landmark slots
 
 
-def _zero_slots(P: Array, x: Array, layout: StateLayout, drop: Array) -> tuple[Array, Array]:
-    """Zero the mean and the rows / columns of the slots with ``drop`` (L,) True."""
-    keep = jnp.concatenate(
-        [jnp.ones((layout.robot_dim,), bool), jnp.repeat(~drop, layout.landmark_dim)]
+def _normalised_transition(
+    x_r: Array, F: Array, Q: Array, layout: StateLayout
+) -> tuple[Array, Array, Array]:
+    """The robot transition followed by the quaternion renormalisation of
+    :func:`normalise_quaternion_block`, as one transition: ``q <- q / |q|`` and ``F, Q``
+    mapped through ``J = d(q/|q|)/dq`` on the quaternion rows (r x r work instead of a pass
+    over the n x n covariance's quaternion columns)."""
+    s = layout["q"]
+    q = x_r[s]
+    nq = jnp.sqrt(jnp.maximum(jnp.sum(q * q), 1e-30))
+    qn = q / nq
+    J4 = (jnp.eye(4, dtype=x_r.dtype) - jnp.outer(qn, qn)) / nq
+    Jr = jnp.eye(x_r.shape[0], dtype=x_r.dtype).at[s, s].set(J4)
+    return x_r.at[s].set(qn), Jr @ F, symmetrize(Jr @ Q @ Jr.T)
+
+
+def _update_buckets(u_max: int) -> tuple[int, ...]:
+    """Static sizes of the visual update (number of inliers): 0, then 8, 16, ... up to
+    ``u_max`` (at most four compiled sizes)."""
+    step = max(8, -(-u_max // 3))
+    return (0, *range(step, u_max, step), u_max) if u_max > 0 else (0,)
+
+
+def _top_k_small(v: Array, k: int) -> tuple[Array, Array]:
+    """``jax.lax.top_k`` for small ``k`` (same values and indices, ties to the lower index)
+    by ``k`` argmax passes: XLA:CPU sorts the whole vector for ``top_k`` (0.4 ms for 2048)."""
+    vals, idx = [], []
+    for _ in range(k):
+        i = jnp.argmax(v)
+        vals.append(v[i])
+        idx.append(i)
+        v = v.at[i].set(-jnp.inf)
+    return jnp.stack(vals), jnp.stack(idx).astype(jnp.int32)
+
+
+def _state_mask(layout: StateLayout, slot_mask: Array) -> Array:
+    """(n,) bool: True at the 6 states of every slot with ``slot_mask`` (L,), False on the
+    robot."""
+    return jnp.concatenate(
+        [jnp.zeros((layout.robot_dim,), bool), jnp.repeat(slot_mask, layout.landmark_dim)]
     )
-    return jnp.where(keep[:, None] & keep[None, :], P, 0.0), jnp.where(keep, x, 0.0)
 
 
-def _transform_slots(P: Array, x_new: Array, layout: StateLayout, T: Array) -> Array:
-    """``P <- T P T^T`` with T block-diagonal: identity on the robot, T_j (6, 6) per slot."""
-    r, L, d = layout.robot_dim, layout.n_landmarks, layout.landmark_dim
+def _write_rows(
+    P: Array, order: Array, idx: Array, rows: Array, level: int, pose_idx: np.ndarray | None
+) -> tuple[Array, Array]:
+    """Write full rows ``rows`` (k, n) of P at state indices ``idx`` (k,) (``n``: dropped)
+    with write order ``level`` (their columns are synced by :func:`_sync_columns`). With
+    ``pose_idx`` the camera-pose rows' entries in these columns are updated too (later
+    blocks of the step are built from the pose rows)."""
+    P = P.at[idx, :].set(rows, mode="drop")
+    order = order.at[idx].set(level, mode="drop")
+    if pose_idx is not None:
+        P = P.at[jnp.asarray(pose_idx)[:, None], idx[None, :]].set(
+            rows[:, pose_idx].T, mode="drop"
+        )
+    return P, order
+
+
+def _sync_columns(P: Array, order: Array, keep: Array, accept: Array, P_prev: Array) -> Array:
+    """One pass over P: entry (i, j) from the row written last this step (``order``, see
+    :func:`_write_rows`; the mean of (i, j) and (j, i) when written together or not at all,
+    which also symmetrises), zero outside ``keep`` (n,) x ``keep``, and ``P_prev`` where
+    ``accept`` is False."""
+    oi, oj = order[:, None], order[None, :]
+    Pt = P.T
+    Ps = jnp.where(oi > oj, P, jnp.where(oi < oj, Pt, 0.5 * (P + Pt)))
+    Ps = jnp.where(keep[:, None] & keep[None, :], Ps, 0.0)
+    return jnp.where(accept, Ps, P_prev)
+
+
+def _convert_rows(
+    P: Array, x: Array, order: Array, layout: StateLayout, convert: Array, k_max: int,
+    pose_idx: np.ndarray,
+) -> tuple[Array, Array, Array, Array, Array]:
+    """Inverse-depth -> Euclidean for at most ``k_max`` slots with ``convert`` (L,) (the
+    others wait for the next frame): ``P <- T P T^T`` with ``T`` the identity except the
+    6x6 block ``[dp/dl; 0]`` per converted slot, written as rows (write order 1).
+
+    Returns ``(P, x, order, converted (L,), finite)``; a slot whose Jacobian is not finite
+    is not converted."""
+    r, L = layout.robot_dim, layout.n_landmarks
     n = P.shape[0]
-    rows = jnp.einsum("lij,ljn->lin", T, P[r:, :].reshape(L, d, n)).reshape(L * d, n)
-    P = P.at[r:, :].set(rows)
-    cols = jnp.einsum("nlj,lij->nli", P[:, r:].reshape(n, L, d), T).reshape(n, L * d)
-    P = P.at[:, r:].set(cols)
-    return 0.5 * (P + P.T)
+    sel = jnp.nonzero(convert, size=k_max, fill_value=L)[0]
+    ok = sel < L
+    sc = jnp.clip(sel, 0, L - 1)
+    lm = layout.landmarks(x)[sc]  # (k, 6)
+    J = jax.vmap(jax.jacfwd(idp_to_euclidean))(lm)  # (k, 3, 6)
+    pe = jax.vmap(idp_to_euclidean)(lm)
+    ok = ok & jnp.all(jnp.isfinite(J), (1, 2)) & jnp.all(jnp.isfinite(pe), 1)
+    T = jnp.zeros((k_max, 6, 6), x.dtype).at[:, 0:3, :].set(J)
+    T = jnp.where(ok[:, None, None], T, jnp.eye(6, dtype=x.dtype))
+    li = r + 6 * sc[:, None] + jnp.arange(6)[None, :]  # (k, 6)
+    li_w = jnp.where(ok[:, None], li, n).reshape(-1)
+    rows = jnp.einsum("kij,kjn->kin", T, P[li.reshape(-1), :].reshape(k_max, 6, n))
+    rows = rows.reshape(6 * k_max, n)
+    # the converted columns of these rows: (T P T^T)_kj = T_k P_kj T_j^T
+    sub = rows[:, li.reshape(-1)].reshape(6 * k_max, k_max, 6)
+    sub = jnp.einsum("mkj,kij->mki", sub, T).reshape(6 * k_max, 6 * k_max)
+    rows = rows.at[:, li_w].set(sub, mode="drop")
+    x = x.at[li_w].set(jnp.concatenate([pe, jnp.zeros_like(pe)], 1).reshape(-1), mode="drop")
+    P, order = _write_rows(P, order, li_w, rows, 1, pose_idx)
+    converted = jnp.zeros((L,), bool).at[jnp.where(ok, sel, L)].set(True, mode="drop")
+    return P, x, order, converted, jnp.all(jnp.isfinite(rows))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -614,8 +718,8 @@ def slam_step(
         x_r = x_r.at[ia].set(phi_a * x_r[ia])
         F = F.at[ia, ia].set(phi_a)
         Q = Q.at[ia, ia].set(var_a * (1.0 - phi_a**2))
+    x_r, F, Q = _normalised_transition(x_r, F, Q, layout)
     belief = propagate_robot_block(belief, layout, x_r, F, Q)
-    belief = normalise_quaternion_block(belief, layout)
 
     # 2. telemetry ----------------------------------------------------------------------
     ups = _updaters(config)
@@ -722,14 +826,30 @@ def slam_step(
     u_c = jnp.clip(u_sel, 0, K - 1)
     inlier = jnp.zeros((K,), bool).at[u_sel].set(u_ok, mode="drop")
     rows = (2 * u_c[:, None] + jnp.arange(2)[None, :]).reshape(-1)
-    HP_u = HP[rows]  # (2U, n)
-    HPHt_u = HPHt[rows][:, rows]
-    r_u = r_px[u_c].reshape(-1)
     mask_rows = jnp.repeat(u_ok, 2)
     R_all = (config.pixel_sigma**2) * jnp.eye(2 * U, dtype=x.dtype)
-    post, vinfo = ekf_update_factored(
-        Gaussian(x, P), HP_u.T, HPHt_u, r_u, R_all, None, mask_rows, True, False
-    )
+
+    def visual_update(ub: int):  # noqa: ANN202
+        # the first ub of the selected inliers (all of them: ub >= their count); masked rows
+        # are removed exactly, so every bucket gives the same update (O(n^2 ub) each)
+        def f():  # noqa: ANN202
+            if ub == 0:
+                return Gaussian(x, P), UpdateInfo(
+                    jnp.asarray(0, jnp.int32), jnp.zeros((), x.dtype), jnp.zeros((), x.dtype)
+                )
+            rb = rows[: 2 * ub]
+            return ekf_update_factored(
+                Gaussian(x, P), HP[rb].T, HPHt[rb][:, rb], r_px[u_c[:ub]].reshape(-1),
+                R_all[: 2 * ub, : 2 * ub], None, mask_rows[: 2 * ub], True, False,
+            )
+
+        return f
+
+    # the update's size follows the number of inliers (static buckets, lax.switch)
+    buckets = _update_buckets(U)
+    n_u = jnp.sum(u_ok)
+    b_idx = sum((n_u > b).astype(jnp.int32) for b in buckets[:-1])
+    post, vinfo = jax.lax.switch(b_idx, [visual_update(b) for b in buckets])
     v_status_1 = jnp.where(jnp.any(inlier), vinfo.status, 0)
     if config.rescue_chi2 > 0:
         # Civera et al. 2010, second stage: rescue the high-innovation matches the 1-point
@@ -761,8 +881,9 @@ def slam_step(
     any_inl = jnp.any(inlier)
     v_status = v_status_1
     v_nis = jnp.where(any_inl, vinfo.mahalanobis, 0.0)
-    belief = jax.tree.map(lambda a, b: jnp.where(use_img, a, b), post, Gaussian(x, P))
-    belief = normalise_quaternion_block(belief, layout)
+    # without a usable image no row is searched, so both updates are masked out entirely
+    # and return the prior exactly (no select over P needed)
+    belief = normalise_quaternion_block(post, layout)
     if stop_after == "update":
         return state._replace(belief=belief), {"inlier": inlier}
     n_visible = jnp.sum(visible)
@@ -789,22 +910,15 @@ def slam_step(
     sig_rho = jnp.sqrt(jnp.maximum(P[lm_idx[:, 5], lm_idx[:, 5]], 0.0))
     lin = jax.vmap(lambda l_, s_: linearity_index(l_, s_, p_cam))(lms, sig_rho)
     convert = slots.active & ~euclid & (lin < config.reparam_threshold) & (lms[:, 5] > 0)
-
-    def do_convert(args):
-        P_, x_ = args
-        lms_ = layout.landmarks(x_)
-        J = jax.vmap(jax.jacfwd(idp_to_euclidean))(lms_)  # (L, 3, 6)
-        T6 = jnp.zeros((L, 6, 6), x_.dtype).at[:, 0:3, :].set(J)
-        eye = jnp.broadcast_to(jnp.eye(6, dtype=x_.dtype), (L, 6, 6))
-        T6 = jnp.where(convert[:, None, None], T6, eye)
-        pe = jax.vmap(idp_to_euclidean)(lms_)
-        new = jnp.where(
-            convert[:, None], jnp.concatenate([pe, jnp.zeros_like(pe)], 1), lms_
-        )
-        x_ = x_.at[r_dim:].set(new.reshape(-1))
-        return _transform_slots(P_, x_, layout, T6), x_
-
-    P, x = jax.lax.cond(jnp.any(convert), do_convert, lambda a: a, (P, x))
+    # Covariance writes below are row writes: each block rewritten this step (conversions,
+    # re-entries, new landmarks) writes its full rows with a write order; the columns are
+    # synced once at the end (_sync_columns, fused with the symmetrisation and the zeroing
+    # of removed slots). Between writes the only other rows read are the camera-pose rows,
+    # which are kept current explicitly.
+    order = jnp.zeros((n,), jnp.int8)
+    P, x, order, convert, pieces_ok = _convert_rows(
+        P, x, order, layout, convert, 2 * config.max_new_per_step, pidx
+    )
     euclid = euclid | convert
     lms = layout.landmarks(x)
 
@@ -846,7 +960,7 @@ def slam_step(
     # re-entry: one per free cell, most matched first
     Kr = config.max_reactivate_per_step
     pm_score = jnp.where(cand_pm & ~occ[cell_of(uv_pm)], pm.n_match.astype(x.dtype), -jnp.inf)
-    pm_score_top, pm_sel = jax.lax.top_k(pm_score, Kr)
+    pm_score_top, pm_sel = _top_k_small(pm_score, Kr)
     pm_sel_ok = jnp.isfinite(pm_score_top)
     # avoid two re-entries in one cell
     cells_re = cell_of(uv_pm[pm_sel])
@@ -871,21 +985,19 @@ def slam_step(
     ccell = cell_of(cxy)
     pts_taken = jnp.concatenate([uv, uv_pm[pm_sel]], 0)
     taken_ok = jnp.concatenate([stays_vis, pm_sel_ok], 0)
-    dmin = jnp.min(
-        jnp.where(
-            taken_ok[None, :],
-            jnp.linalg.norm(cxy[:, None, :] - pts_taken[None, :, :], axis=-1),
-            jnp.inf,
-        ),
+    dd = cxy[:, None, :] - pts_taken[None, :, :]
+    d2min = jnp.min(
+        jnp.where(taken_ok[None, :], dd[..., 0] * dd[..., 0] + dd[..., 1] * dd[..., 1], jnp.inf),
         axis=1,
     )
     c_ok = (
-        inp.corner_valid & in_img & ~occ[ccell] & (dmin >= config.min_separation_px) & use_img
-        & jnp.all(jnp.isfinite(cxy), -1)
+        inp.corner_valid & in_img & ~occ[ccell] & (d2min >= config.min_separation_px**2)
+        & use_img & jnp.all(jnp.isfinite(cxy), -1)
     )
-    earlier = jnp.tril(jnp.ones((C, C), bool), -1)
-    first = ~jnp.any(earlier & (ccell[:, None] == ccell[None, :]) & c_ok[None, :], axis=1)
-    c_sel_mask = c_ok & first
+    # the first candidate (corner order) of each free cell
+    ar_c = jnp.arange(C, dtype=jnp.int32)
+    first_in = jnp.full((gc * gr,), C, jnp.int32).at[ccell].min(jnp.where(c_ok, ar_c, C))
+    c_sel_mask = c_ok & (first_in[ccell] == ar_c)
     Kn = config.max_new_per_step
     c_sel = jnp.nonzero(c_sel_mask, size=Kn, fill_value=0)[0]
     c_sel_ok = jnp.arange(Kn) < jnp.sum(c_sel_mask)
@@ -941,9 +1053,8 @@ def slam_step(
     ptr = ((pm.ptr + jnp.sum(new_pm)) % M).astype(jnp.int32)
 
     gone = delete | leave
-    P, x = jax.lax.cond(
-        jnp.any(gone), lambda a: _zero_slots(a[0], a[1], layout, gone), lambda a: a, (P, x)
-    )
+    # the mean now; the covariance rows and columns at the end (unless the slot is refilled)
+    x = jnp.where(_state_mask(layout, gone), 0.0, x)
     active = slots.active & ~gone
     pm_index = jnp.where(gone, -1, slots.pm_index)
     # slots pointing at an overwritten ring entry lose their link
@@ -974,14 +1085,14 @@ def slam_step(
     pm_pts = pm_xyz[pm_sel]
     re_mean = jnp.concatenate([pm_pts, jnp.zeros_like(pm_pts)], 1)
     x = x.at[re_idx].set(re_mean, mode="drop")
-    P = P.at[re_idx.reshape(-1), :].set(0.0, mode="drop")
-    P = P.at[:, re_idx.reshape(-1)].set(0.0, mode="drop")
     blk = jnp.zeros((Kr, 6, 6), x.dtype).at[:, 0:3, 0:3].set(
         config.reentry_inflation * pm_cov[pm_sel]
     )
-    P = reentry_covariance(
+    rows_re = reentry_rows(
         P, re_idx, jnp.asarray(layout.indices("p")), blk, config.reentry == "relative"
     )
+    pieces_ok = pieces_ok & jnp.all(jnp.isfinite(rows_re))
+    P, order = _write_rows(P, order, re_idx.reshape(-1), rows_re, 2, pidx)
     re_w = jnp.where(re_ok, re_slot, L)
     active = active.at[re_w].set(True, mode="drop")
     euclid = euclid.at[re_w].set(True, mode="drop")
@@ -1021,9 +1132,9 @@ def slam_step(
     )[:, None, :, None]
     flat = nw_idx.reshape(-1)
     x = x.at[flat].set(lm_new.reshape(-1), mode="drop")
-    P = P.at[flat, :].set(A.reshape(Kn * 6, n), mode="drop")
-    P = P.at[:, flat].set(A.reshape(Kn * 6, n).T, mode="drop")
-    P = P.at[flat[:, None], flat[None, :]].set(B.reshape(Kn * 6, Kn * 6), mode="drop")
+    rows_nw = A.reshape(Kn * 6, n).at[:, flat].set(B.reshape(Kn * 6, Kn * 6), mode="drop")
+    pieces_ok = pieces_ok & jnp.all(jnp.isfinite(rows_nw))
+    P, order = _write_rows(P, order, flat, rows_nw, 3, None)
     nw_w = jnp.where(nw_ok, nw_slot, L)
     new_ids = (state.next_id + jnp.cumsum(nw_ok) - 1).astype(jnp.int32)
     active = active.at[nw_w].set(True, mode="drop")
@@ -1045,9 +1156,16 @@ def slam_step(
     mean_d = jnp.sum(jnp.where(below, lms[:, 2], 0.0)) / jnp.maximum(nb, 1)
     ground = jnp.where(nb >= 3, 0.95 * state.ground_down + 0.05 * mean_d, state.ground_down)
 
-    P = 0.5 * (P + P.T)  # once per step (the updates skip it)
-    # guards: a non-finite result keeps the previous state; divergence is flagged
-    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(P))
+    # guards: a non-finite result keeps the previous state; divergence is flagged. Every
+    # write into P this step was tested finite (propagation, the updates' factors, the
+    # conversion / re-entry / new-landmark rows), so the n x n result is not scanned again.
+    finite = jnp.all(jnp.isfinite(x)) & pieces_ok & jnp.all(jnp.isfinite(jnp.diagonal(P)))
+    keep = finite & valid_step
+    refilled = jnp.zeros((L,), bool).at[re_w].set(True, mode="drop")
+    refilled = refilled.at[nw_w].set(True, mode="drop")
+    P = _sync_columns(
+        P, order, ~_state_mask(layout, gone & ~refilled), keep, state.belief.cov
+    )
     st_step = st_step | jnp.where(finite, 0, int(Status.NONFINITE_STATE))
     var_p = jnp.diagonal(P)[0:3]
     diverged = jnp.any(var_p > 1e6) | jnp.any(jnp.diagonal(P)[:r_dim] < -1e-9)
@@ -1062,13 +1180,10 @@ def slam_step(
         Gaussian(x, P), new_slots, new_pm, next_id, ground,
         jnp.where(use_img | unusable, thumb, state.prev_thumb),
     )
+    # (P already holds the previous covariance when the step is not kept)
     fallback = state0._replace(
-        belief=Gaussian(
-            jnp.where(jnp.isfinite(state.belief.mean), state.belief.mean, 0.0),
-            state.belief.cov,
-        )
+        belief=Gaussian(jnp.where(jnp.isfinite(state.belief.mean), state.belief.mean, 0.0), P)
     )
-    keep = finite & valid_step
     new_state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_state, fallback)
 
     # outputs
