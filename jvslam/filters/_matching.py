@@ -214,7 +214,9 @@ def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _view(a: np.ndarray, shape: tuple[int, ...], strides: tuple[int, ...], offset: int = 0):  # noqa: ANN202
+def _view(
+    a: np.ndarray, shape: tuple[int, ...], strides: tuple[int, ...], offset: int = 0
+) -> np.ndarray:
     """Read-only strided view of the C-contiguous ``a`` (bounds checked against its buffer;
     ~4x cheaper than ``as_strided``)."""
     v = np.ndarray(shape, a.dtype, buffer=a, offset=offset, strides=strides)
