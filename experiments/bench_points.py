@@ -15,19 +15,21 @@ Methods, every one timed with its pyramid (the frames arrive as uint8 RGB):
   stored from frame 0 beforehand (as the EKF stores them when a landmark is first seen);
 - ``track_point_templates in step``: a jitted step that builds the current frame's 3-level
   pyramid once (as the EKF step would, for new landmarks too) and tracks;
-- ``flow_at_points standalone``: both 3-level pyramids and ``flow_at_points`` in one jit;
+- ``flow_at_points standalone``: both 3-level pyramids and ``flow_at_points`` (default: the
+  per-window path, all 3 levels) in one jit;
 - ``flow_at_points in step``: the previous frame's pyramid carried, the current one built;
-- ``flow_at_points search_cov ...``: the same with ``search_cov`` (levels per point from the
+- ``flow_at_points search_cov ...``: the same with ``search_cov`` (the block-slice path,
+  ``jvslam.flow._points.point_flow``; levels per point from the
   search ellipse, as the tracker; standalone: level 0 of each frame given, the coarser levels
   built inside only when a point needs them; in step: levels that no point uses are dropped
   by XLA since the step does not return the pyramid);
-- ``--windows``: also ``flow_at_points``' former per-window path (``point_slices=False``).
+- ``--slices-all``: also the block-slice path at all 3 levels (``point_slices=True``).
 
 Timing: all methods of one N interleaved round-robin (``--repeats`` rounds after warm-up),
 median and min per method, ratio = median / PyrLK's median in the same rounds.
 
     nice -n 10 .venv/bin/python experiments/bench_points.py [--points 16 64 128 256]
-        [--sigma 1.0] [--offset 1.0] [--repeats 40] [--capture-px 2] [--windows]
+        [--sigma 1.0] [--offset 1.0] [--repeats 40] [--capture-px 2] [--slices-all]
         [--json-out FILE]
 """
 
@@ -84,9 +86,9 @@ def main(argv: list[str] | None = None) -> int:
         help="FlowConfig.point_capture_px (default: FlowConfig's)",
     )
     ap.add_argument(
-        "--windows",
+        "--slices-all",
         action="store_true",
-        help="also time flow_at_points' former per-window path (point_slices=False)",
+        help="also time flow_at_points' block-slice path at all levels (point_slices=True)",
     )
     ap.add_argument("--json-out", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -143,10 +145,10 @@ def main(argv: list[str] | None = None) -> int:
             "flow_at_points search_cov standalone": partial(c_alone, img0, img1, pts, init, cov),
             "flow_at_points search_cov in step": partial(c_step, pyr0, img1, pts, init, cov),
         }
-        if args.windows:  # the former per-window path, for comparison
-            w_step = jax.jit(lambda p0, b, x, i, w=dataclasses.replace(cfg, point_slices=False):
+        if args.slices_all:  # the block-slice path at all point_levels (no search_cov)
+            w_step = jax.jit(lambda p0, b, x, i, w=dataclasses.replace(cfg, point_slices=True):
                              F.flow_at_points(p0, build(b), x, i, w))  # fmt: skip
-            methods["flow_at_points per-window path in step"] = partial(
+            methods["flow_at_points point_slices, all levels, in step"] = partial(
                 w_step, pyr0, img1, pts, init)  # fmt: skip
         compile_s = {}
         for name, fn in methods.items():
@@ -174,9 +176,9 @@ def main(argv: list[str] | None = None) -> int:
         epe["flow_at_points search_cov standalone"] = np.linalg.norm(
             pts + np.asarray(fc.flow) - gt, axis=1)  # fmt: skip
         epe["flow_at_points search_cov in step"] = epe["flow_at_points search_cov standalone"]
-        if args.windows:
+        if args.slices_all:
             fw = w_step(pyr0, img1, pts, init)
-            epe["flow_at_points per-window path in step"] = np.linalg.norm(
+            epe["flow_at_points point_slices, all levels, in step"] = np.linalg.norm(
                 pts + np.asarray(fw.flow) - gt, axis=1)  # fmt: skip
         ok = np.asarray(tr.status) == int(Status.OK)
         ref = float(np.median(times["cv2 PyrLK (21x21, 3 levels)"]))

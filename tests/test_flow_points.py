@@ -247,7 +247,7 @@ def test_real_pair_ground_truth(rubberwhale):
 
 # ----------------------------------------------------------------------------- frame to frame
 def test_flow_at_points_slices_known_shift_and_rotation(synthetic):
-    """flow_at_points' block-slice path (the default) on the analytic pair: frame 0's
+    """flow_at_points' block-slice path (``point_slices`` or ``search_cov``) on the analytic pair: frame 0's
     templates at the points, the known sub-pixel shift and 2-deg rotation recovered from
     predictions within 1 px, with all levels and with one level chosen by ``search_cov``
     (a 1-level pyramid given: nothing else is built)."""
@@ -255,7 +255,7 @@ def test_flow_at_points_slices_known_shift_and_rotation(synthetic):
     pred = gt + np.random.default_rng(6).uniform(-1.0, 1.0, gt.shape)
     init = np.concatenate([pred - pts, np.zeros((64, 1))], 1).astype(np.float32)
     for r in (
-        F.flow_at_points(pyr0, pyr1, pts, init),
+        F.flow_at_points(pyr0, pyr1, pts, init, F.FlowConfig(point_slices=True)),
         F.flow_at_points(pyr0[:1], pyr1[:1], pts, init, search_cov=iso_cov(64, 0.5)),
     ):
         err = np.linalg.norm(pts + np.asarray(r.flow) - gt, axis=1)

@@ -82,7 +82,8 @@ class FlowConfig(eqx.Module):
             EPE 0.35 px vs 5 px with 2 levels), ~0.5 ms more for 64 points than 2 levels.
         point_gn_iters: LM iterations per level in :func:`flow_at_points`, coarsest first
             (the per-window path, ``point_slices=False``).
-        point_slices: :func:`flow_at_points` reads templates and samples as one block slice
+        point_slices: :func:`flow_at_points` (always when it is given ``search_cov``) reads
+            templates and samples as one block slice
             per point with shared bilinear weights (gathers only near the border), runs
             ``point_track_iters`` plain inverse-compositional Gauss-Newton steps per level and
             one rotated round at the finest level (:func:`jvslam.flow._points.point_flow`);
@@ -176,7 +177,7 @@ class FlowConfig(eqx.Module):
     min_grad: float = 1e-3
     point_levels: int = 3
     point_gn_iters: tuple[int, ...] = (3, 2, 1)
-    point_slices: bool = True
+    point_slices: bool = False
     point_capture_px: float = 2.0
     point_track_iters: tuple[int, ...] = (3, 2, 2)
     point_min_quality: float = 0.2

@@ -479,8 +479,9 @@ def flow_at_points(
     A short coarse-to-fine on the same centre: pyramid levels ``config.point_levels - 1 ... 0``
     with a ``config.window`` template at each level (``fine_window`` at level 0; coarser
     levels see a larger neighbourhood and have a proportionally larger capture range). With
-    ``config.point_slices`` (default) by :func:`jvslam.flow._points.point_flow` (block slices,
-    ``point_track_iters`` Gauss-Newton steps per level, a rotated round at level 0); otherwise,
+    ``search_cov`` or ``config.point_slices`` by :func:`jvslam.flow._points.point_flow`
+    (block slices, ``point_track_iters`` Gauss-Newton steps per level, a rotated round at
+    level 0); otherwise,
     and for other strategies / ``zncc`` / ``lock_correction``, by the hierarchy's per-window
     matcher (``point_gn_iters`` iterations per level).
 
@@ -496,7 +497,8 @@ def flow_at_points(
             level-0 px^2: each point uses pyramid level ``l >= 1`` only when its ``n_sigma``
             semi-major axis exceeds ``point_capture_px * 2**(l - 1)``
             (:func:`~jvslam.flow.levels_for_radius`), as :func:`track_point_templates`
-            (``point_slices`` path only; ignored by the per-window path).
+            (selects the block-slice path; ignored by the other strategies, ``zncc`` and
+            ``lock_correction``, which use the per-window path).
         n_sigma: see ``search_cov``.
 
     Returns:
@@ -506,7 +508,7 @@ def flow_at_points(
     params0 = jnp.asarray(init, jnp.float32)
     n = pts.shape[0]
     fast = (
-        config.point_slices
+        (config.point_slices or search_cov is not None)
         and config.strategy == "gauss_newton"
         and config.gn_variant == "inverse_compositional"
         and not config.zncc

@@ -812,6 +812,7 @@ def _gn_round(sample, tp: _PointTemplate, delta0: Array, n_iters: int, m: float)
     d = jnp.diagonal(tp.hess, axis1=1, axis2=2)
     eps = 1e-6 * jnp.sum(d, axis=1) / 3.0 + 1e-12
     delta = delta0
+    best = None
     for _ in range(n_iters):
         vals, mask = sample(jnp.clip(delta, -m, m))
         vals = vals.reshape(tp.values.shape)
@@ -828,13 +829,24 @@ def _gn_round(sample, tp: _PointTemplate, delta0: Array, n_iters: int, m: float)
             a = hess + jax.vmap(jnp.diag)(1e-6 * d * frac[:, None] + eps[:, None])
         grad = jnp.einsum("niq,nq->ni", tp.jac, r)
         dp = jax.vmap(solve3)(a, grad)
-        delta = jnp.clip(delta, -m, m) - dp[:, :2]
-    r2 = jnp.sum(r * r, axis=1)
-    ssd = r2 + tp.penalty * jnp.maximum(tp.n0 - n_w, 0.0)
-    n_valid = jnp.round(n_w).astype(jnp.int32)
-    ev = Evaluation(ssd, r2, n_valid, jnp.zeros_like(r2, f32), hess, grad)
-    step = jnp.sqrt(jnp.sum(jnp.square(dp[:, :2]), axis=1))
-    return jnp.clip(delta, -m - 0.5, m + 0.5), -dp[:, 2], step, ev
+        r2 = jnp.sum(r * r, axis=1)
+        ssd = r2 + tp.penalty * jnp.maximum(tp.n0 - n_w, 0.0)
+        n_valid = jnp.round(n_w).astype(jnp.int32)
+        ev = Evaluation(ssd, r2, n_valid, jnp.zeros_like(r2, f32), hess, grad)
+        step = jnp.sqrt(jnp.sum(jnp.square(dp[:, :2]), axis=1))
+        cur = (jnp.clip(delta, -m, m), -dp[:, 2], step, ev, jnp.clip(delta, -m, m) - dp[:, :2])
+        if best is None:
+            best = cur
+        else:  # keep the evaluated iterate of least SSD (a safeguard against divergence)
+            better = ev.ssd <= best[3].ssd
+            best = jax.tree.map(
+                lambda x, y, b=better: jnp.where(b.reshape((-1,) + (1,) * (x.ndim - 1)), x, y),
+                cur, best)  # fmt: skip
+        delta = cur[4]
+    # the last step of the best iterate is applied unevaluated when small (gn_final_step)
+    d_b, a_b, step, ev, nxt = best
+    d = jnp.where((step < 0.5)[:, None], nxt, d_b)
+    return jnp.clip(d, -m - 0.5, m + 0.5), jnp.where(step < 0.5, a_b, 0.0), step, ev
 
 
 def _flow_round(img: Array, tp: _PointTemplate, window: tuple[int, int], pos: Array,
