@@ -364,7 +364,8 @@ def _search_batch(
     d2 = s00 * dx * dx + 2 * s01 * dx * dy + s11 * dy * dy
     # the map in a frame of -2 (outside the box), -1 outside the ellipse; the first maximum in
     # row-major order is the loop's (same order on the box)
-    res = np.full((k, n + 2, n + 2), np.float32(-2.0))
+    res = np.empty((k, n + 2, n + 2), np.float32)
+    res.fill(-2.0)
     inner = res[:, 1:-1, 1:-1]
     box = ok[:, 1, :, None] & ok[:, 0, None, :]
     np.copyto(inner, np.float32(-1.0), where=box)
@@ -372,15 +373,14 @@ def _search_batch(
     flat = res.reshape(k, -1)
     j = np.argmax(flat, axis=1)
     iy, ix = np.divmod(j, n + 2)
-    kk = np.arange(k)
-    bxy = np.stack([cen[kk, 0, ix - 1], cen[kk, 1, iy - 1]], 1)
-    best = flat[kk, j]
-    found = np.all(lo <= hi, axis=1)
+    bxy = o + (np.array([ix, iy]).T + (hp - 1))  # window centres (the frame offsets by 1)
+    kk = np.arange(k)[:, None]
+    found = (lo <= hi).all(axis=1)
     if not subpixel:
-        return _Hits(bxy, best, found, np.zeros((k, 2)))
-    nbr = np.take_along_axis(flat, j[:, None] + np.array([-1, -(n + 2), 1, n + 2]), 1)
-    sub = _parabola_batch(nbr[:, :2], best[:, None], nbr[:, 2:])  # (K, 2): x, y
-    return _Hits(bxy, best, found, sub)
+        return _Hits(bxy, flat[kk[:, 0], j], found, np.zeros((k, 2)))
+    nbr = flat[kk, j[:, None] + np.array([0, -1, -(n + 2), 1, n + 2])]  # best, l, u, r, d
+    sub = _parabola_batch(nbr[:, 1:3], nbr[:, :1], nbr[:, 3:])  # (K, 2): x, y
+    return _Hits(bxy, nbr[:, 0], found, sub)
 
 
 def _parabola_batch(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
