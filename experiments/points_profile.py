@@ -8,6 +8,10 @@ levels built inside) interleaved with PyrLK; medians of ``--repeats`` rounds, ra
 PyrLK's median in the same rounds, EPE against the exact flow.
 
     nice -n 10 .venv/bin/python experiments/points_profile.py [--points 1 64 256] [--repeats 30]
+
+``--floor``: instead, the fixed costs any jitted point tracker pays on this CPU next to
+PyrLK's own pieces (one jitted call with a host uint8 frame, uint8 -> float, 1-3-level RGB
+pyramids, one ``pyr_down``, cv2 grey conversion and grey pyramid, 1-level LK), medians / minima.
 """
 
 from __future__ import annotations
@@ -29,7 +33,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--points", type=int, nargs="+", default=[1, 64, 256])
     ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--floor", action="store_true", help="time the fixed costs only")
     args = ap.parse_args(argv)
+    if args.floor:
+        return floor(args.points, args.repeats)
 
     import cv2
     import jax
@@ -97,6 +104,59 @@ def main(argv: list[str] | None = None) -> int:
     for r in out:
         print(f"| {r[0]} | {r[1]} | {r[2]:.2f} | {r[3]:.2f} | {r[4]:.2f} | {r[5]:.3f} | "
               f"{r[6]:.3f} |")  # fmt: skip
+    return 0
+
+
+def floor(points: list[int], repeats: int) -> int:
+    """Fixed costs of a jitted tracker vs PyrLK's pieces on the bench pair (see the module doc)."""
+    import cv2
+    import jax
+    import jax.numpy as jnp
+
+    import jvslam.flow as F
+    from jvslam.flow._pyramid import pyr_down
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_points import load_pair, sample_points
+
+    pair = load_pair()
+    img0, img1 = pair.img0, pair.img1
+    fl = F.to_float_image(jnp.asarray(img1))
+    one = jax.jit(lambda x: x[0, 0])
+    tofl = jax.jit(F.to_float_image)
+    pyrs = {k: jax.jit(lambda x, k=k: F.build_pyramid(x, k)) for k in (1, 2, 3)}
+    down = jax.jit(pyr_down)
+    g0, g1 = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (img0, img1))
+    fns = {
+        "jitted call, host uint8 frame in": lambda: one(img1),
+        "uint8 -> float32 RGB (one jitted call)": lambda: tofl(img1),
+        **{f"RGB float pyramid, {k} level(s)": (lambda f=f: f(img1)) for k, f in pyrs.items()},
+        "one pyr_down, 640x480 RGB float": lambda: down(fl),
+        "cv2 RGB -> grey, both frames": lambda: [cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)
+                                                 for x in (img0, img1)],
+        "cv2 grey pyramid (buildOpticalFlowPyramid, 3 levels)": lambda: (
+            cv2.buildOpticalFlowPyramid(g1, (21, 21), 2)),
+    }  # fmt: skip
+    for n in points:
+        pts, _, pred = sample_points(pair, n, 1.0)
+        for lv in (2, 0):
+            fns[f"cv2 LK on grey frames, {n} points, maxLevel {lv}"] = (
+                lambda pts=pts, pred=pred, lv=lv: cv2.calcOpticalFlowPyrLK(
+                    g0, g1, pts[:, None], pred[:, None].copy(), winSize=(21, 21), maxLevel=lv,
+                    flags=cv2.OPTFLOW_USE_INITIAL_FLOW))  # fmt: skip
+    for f in fns.values():
+        jax.block_until_ready(f())
+    times = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f())
+            times[k].append(1e3 * (time.perf_counter() - t0))
+    print(f"\nload average {os.getloadavg()[0]:.1f} / {os.cpu_count()} cpus; {repeats} "
+          f"interleaved rounds; jax {jax.__version__}, OpenCV {cv2.__version__}\n")  # fmt: skip
+    print("| piece | ms median | ms min |\n|---|---|---|")
+    for k, v in times.items():
+        print(f"| {k} | {np.median(v):.3f} | {np.min(v):.3f} |")
     return 0
 
 
