@@ -561,10 +561,11 @@ def _normalised_transition(
 
 
 def _update_buckets(u_max: int) -> tuple[int, ...]:
-    """Static sizes of the visual update (number of inliers): 0, then 8, 16, ... up to
-    ``u_max`` (at most four compiled sizes)."""
+    """Static sizes of the visual update (number of inliers): 8, 16, ... up to ``u_max`` (at
+    most three compiled sizes; no empty branch: a branch returning its operand makes XLA copy
+    the n x n covariance into the conditional)."""
     step = max(8, -(-u_max // 3))
-    return (0, *range(step, u_max, step), u_max) if u_max > 0 else (0,)
+    return (*range(step, u_max, step), u_max) if u_max > 0 else (0,)
 
 
 def _top_k_small(v: Array, k: int) -> tuple[Array, Array]:
