@@ -87,9 +87,11 @@ class FlowConfig(eqx.Module):
             per point with shared bilinear weights (gathers only near the border), runs
             ``point_track_iters`` plain inverse-compositional Gauss-Newton steps per level and
             one rotated round at the finest level (:func:`jvslam.flow._points.point_flow`);
-            faster than the per-window matcher of the hierarchy (``False``; always used for
+            lower EPE than the per-window matcher of the hierarchy (``False``; always used for
             other strategies, ``gn_variant="forward_additive"``, ``zncc`` and
-            ``lock_correction``) and lower EPE on the benchmark pair (docs/flow.md).
+            ``lock_correction``) on the benchmark pair; at one level (``search_cov`` with small
+            ellipses) ~1.2-1.7x faster than the per-window default at 3 levels, at all 3
+            levels ~2x slower (its coarse-level templates; docs/flow.md).
         point_capture_px: :func:`track_point_templates`: capture radius (level-0 px) of the
             finest level; pyramid level ``l >= 1`` is used for a point only when its n-sigma
             search radius exceeds ``point_capture_px * 2**(l - 1)``.
