@@ -24,6 +24,27 @@ def test_calibrate_flight_bad_pair_interval(tmp_path, capsys):
     assert len(err) == 1 and "--pair-interval" in err[0]
 
 
+def test_calibrate_flight_enables_compilation_cache(tmp_path, monkeypatch, capsys):
+    """The command turns on jvslam's persistent XLA cache before calibrating (as `jvslam run`)."""
+    import jvslam._cache
+    import jvslam.calibration
+    from jvslam.calibration import CalibrationError
+
+    calls = []
+    monkeypatch.setattr(jvslam._cache, "enable_compilation_cache", lambda: calls.append("cache"))
+
+    def fake(*a, **k):  # noqa: ANN002, ANN003, ANN202
+        calls.append("calibrate")
+        raise CalibrationError("stop here")
+
+    monkeypatch.setattr(jvslam.calibration, "calibrate_flight", fake)
+    path = tmp_path / "f.mcap"
+    path.write_bytes(b"")
+    assert main(["calibrate", "flight", str(path), "-q"]) == 2
+    assert calls == ["cache", "calibrate"]
+    assert "stop here" in capsys.readouterr().err
+
+
 def test_calibrate_help(capsys):
     assert main(["calibrate"]) == 0
     assert "flight" in capsys.readouterr().out

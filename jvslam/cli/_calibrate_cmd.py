@@ -172,6 +172,9 @@ def run_flight(args: argparse.Namespace) -> int:
     if args.pair_interval is not None and not (0 <= args.pair_interval <= 5):
         raise CliError(f"--pair-interval must be in [0, 5] s, got {args.pair_interval}")
     extra = {} if args.pair_interval is None else {"pair_interval_s": args.pair_interval}
+    from jvslam._cache import enable_compilation_cache
+
+    enable_compilation_cache()  # a second flight skips XLA's compilations (57 -> 21 s, 60 s flight)
     prog = _Progress(args.quiet)
     try:
         camera = read_calibration(args.camera) if args.camera else None
