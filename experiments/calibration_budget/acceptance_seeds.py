@@ -32,6 +32,9 @@ def main() -> None:
     ap.add_argument("--wait", type=float, default=0.0, help="wait up to S s for a missing flight")
     a = ap.parse_args()
     warnings.simplefilter("ignore")
+    from jvslam._cache import enable_compilation_cache
+
+    enable_compilation_cache()  # as `jvslam calibrate flight`
 
     from jvslam.calibration import calibrate_flight, rotation_error_deg
     from jvslam.calibration._camera_rotation import scaled_camera
