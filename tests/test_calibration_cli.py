@@ -45,6 +45,28 @@ def test_calibrate_flight_enables_compilation_cache(tmp_path, monkeypatch, capsy
     assert "stop here" in capsys.readouterr().err
 
 
+def test_calibrate_camera_enables_compilation_cache(tmp_path, monkeypatch, capsys):
+    """`jvslam calibrate camera` turns the persistent XLA cache on too, after validating."""
+    import jvslam._cache
+    import jvslam.calibration
+    from jvslam.calibration import CalibrationError
+
+    calls = []
+    monkeypatch.setattr(jvslam._cache, "enable_compilation_cache", lambda: calls.append("cache"))
+
+    def fake(*a, **k):  # noqa: ANN002, ANN003, ANN202
+        calls.append("calibrate")
+        raise CalibrationError("no board found")
+
+    monkeypatch.setattr(jvslam.calibration, "calibrate_camera", fake)
+    assert main(["calibrate", "camera", str(tmp_path), "--board", "9x6", "-q"]) == 2
+    assert calls == ["cache", "calibrate"]
+    assert "no board found" in capsys.readouterr().err
+    calls.clear()
+    assert main(["calibrate", "camera", str(tmp_path), "--board", "nine", "-q"]) == 2
+    assert calls == []  # a bad argument is rejected before anything is set up
+
+
 def test_calibrate_help(capsys):
     assert main(["calibrate"]) == 0
     assert "flight" in capsys.readouterr().out

@@ -257,6 +257,9 @@ def run_camera(args: argparse.Namespace) -> int:
         cols, rows = (int(v) for v in args.board.lower().split("x"))
     except ValueError:
         raise CliError(f"--board must look like 9x6, got {args.board!r}") from None
+    from jvslam._cache import enable_compilation_cache
+
+    enable_compilation_cache()  # the optimistix solve compiles once per board / model
     try:
         res = calibrate_camera(
             args.image_dir,
