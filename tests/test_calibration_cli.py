@@ -24,20 +24,27 @@ def test_calibrate_flight_bad_pair_interval(tmp_path, capsys):
     assert len(err) == 1 and "--pair-interval" in err[0]
 
 
-def test_calibrate_flight_enables_compilation_cache(tmp_path, monkeypatch, capsys):
-    """The command turns on jvslam's persistent XLA cache before calibrating (as `jvslam run`)."""
+def _record_cache_and_calibration(monkeypatch, solver: str) -> list[str]:
+    """Replace the cache switch and ``jvslam.calibration.<solver>`` by recorders; the solver
+    raises a CalibrationError ("stop here") so the command ends right after it."""
     import jvslam._cache
     import jvslam.calibration
     from jvslam.calibration import CalibrationError
 
-    calls = []
+    calls: list[str] = []
     monkeypatch.setattr(jvslam._cache, "enable_compilation_cache", lambda: calls.append("cache"))
 
     def fake(*a, **k):  # noqa: ANN002, ANN003, ANN202
         calls.append("calibrate")
         raise CalibrationError("stop here")
 
-    monkeypatch.setattr(jvslam.calibration, "calibrate_flight", fake)
+    monkeypatch.setattr(jvslam.calibration, solver, fake)
+    return calls
+
+
+def test_calibrate_flight_enables_compilation_cache(tmp_path, monkeypatch, capsys):
+    """The command turns on jvslam's persistent XLA cache before calibrating (as `jvslam run`)."""
+    calls = _record_cache_and_calibration(monkeypatch, "calibrate_flight")
     path = tmp_path / "f.mcap"
     path.write_bytes(b"")
     assert main(["calibrate", "flight", str(path), "-q"]) == 2
@@ -47,21 +54,10 @@ def test_calibrate_flight_enables_compilation_cache(tmp_path, monkeypatch, capsy
 
 def test_calibrate_camera_enables_compilation_cache(tmp_path, monkeypatch, capsys):
     """`jvslam calibrate camera` turns the persistent XLA cache on too, after validating."""
-    import jvslam._cache
-    import jvslam.calibration
-    from jvslam.calibration import CalibrationError
-
-    calls = []
-    monkeypatch.setattr(jvslam._cache, "enable_compilation_cache", lambda: calls.append("cache"))
-
-    def fake(*a, **k):  # noqa: ANN002, ANN003, ANN202
-        calls.append("calibrate")
-        raise CalibrationError("no board found")
-
-    monkeypatch.setattr(jvslam.calibration, "calibrate_camera", fake)
+    calls = _record_cache_and_calibration(monkeypatch, "calibrate_camera")
     assert main(["calibrate", "camera", str(tmp_path), "--board", "9x6", "-q"]) == 2
     assert calls == ["cache", "calibrate"]
-    assert "no board found" in capsys.readouterr().err
+    assert "stop here" in capsys.readouterr().err
     calls.clear()
     assert main(["calibrate", "camera", str(tmp_path), "--board", "nine", "-q"]) == 2
     assert calls == []  # a bad argument is rejected before anything is set up
