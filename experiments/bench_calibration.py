@@ -49,8 +49,11 @@ def sim_config(seed: int, duration: float = 60.0, supersample: int = 1):
     )  # fmt: skip
 
 
-def ensure_flight(seed: int, out_dir: Path, render: bool, supersample: int = 1) -> Path | None:
-    tag = f"seed{seed:02d}" + (f"_ss{supersample}" if supersample > 1 else "")
+def ensure_flight(
+    seed: int, out_dir: Path, render: bool, supersample: int = 1, duration: float = 60.0
+) -> Path | None:
+    tag = (f"seed{seed:02d}" + (f"_ss{supersample}" if supersample > 1 else "")
+           + (f"_{duration:g}s" if duration != 60.0 else ""))  # fmt: skip
     p = out_dir / f"{tag}.mcap"
     if p.exists():
         return p
@@ -59,7 +62,7 @@ def ensure_flight(seed: int, out_dir: Path, render: bool, supersample: int = 1) 
     from jvslam.sim import write_simulated_flight
 
     t = time.perf_counter()
-    write_simulated_flight(sim_config(seed, supersample=supersample), str(p) + ".part")
+    write_simulated_flight(sim_config(seed, duration, supersample), str(p) + ".part")
     Path(str(p) + ".part").rename(p)
     print(f"rendered {p} in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     return p

@@ -360,3 +360,30 @@ def test_frame_step():
     # a short clip keeps at least 50 pairs
     assert frame_step(np.arange(120) * 0.05, 0.25) == 2
     assert frame_step(np.arange(40) * 0.05, 0.25) == 1
+
+
+
+def test_body_noise_variance_components():
+    # attitude-only refinement: the body-frame noise (rad^2/s, here 2.5x larger about body z,
+    # as the FC attitude error) is what the pair residuals carry beyond the camera covariance;
+    # recovered from 400 pairs with varying intervals and camera covariances
+    from jvslam.calibration._flight import _body_noise
+
+    rng = np.random.default_rng(5)
+    R_cb = np.asarray(so3_exp(jnp.asarray([1.3, -0.4, 1.1])), np.float64)
+    q = np.array([4e-3, 4e-3, 1e-2])  # rad / sqrt(s) per body axis
+    P = 400
+    dt = rng.uniform(0.2, 0.3, P)
+    A = rng.normal(0.0, 1e-3, (P, 3, 3))
+    cov = A @ np.swapaxes(A, 1, 2) + 1e-7 * np.eye(3)  # camera covariances, ~(1-2 mrad)^2
+    n_body = rng.normal(0.0, 1.0, (P, 3)) * q * np.sqrt(dt)[:, None]
+    m_cam = np.einsum("kij,kj->ki", np.linalg.cholesky(cov), rng.normal(0.0, 1.0, (P, 3)))
+    e = n_body @ R_cb.T + m_cam
+    sel = np.ones(P, bool)
+    Q = _body_noise(e, R_cb, cov, 0.0, dt, sel)
+    np.testing.assert_allclose(np.sqrt(np.diag(Q)), q, rtol=0.15)
+    assert np.all(np.abs(Q - np.diag(np.diag(Q))) < 0.2 * q[0] ** 2)
+    # residuals the camera covariance explains fully: the floor, positive definite
+    Q0 = _body_noise(m_cam, R_cb, cov, 0.0, dt, sel, floor=1e-4)
+    assert np.all(np.linalg.eigvalsh(Q0) >= 1e-8 * (1 - 1e-9))
+    assert np.max(np.linalg.eigvalsh(Q0)) < (1e-3) ** 2

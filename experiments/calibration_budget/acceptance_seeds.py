@@ -9,6 +9,9 @@ only wrong parameter is the one refined), the flight's nominal camera_info, and 
 camera_info with ``refine_focal``. Errors against the truth in the file's metadata.
 
     nice -n 19 python experiments/calibration_budget/acceptance_seeds.py /tmp/h5/seed0{1..9}.mcap /tmp/h5/seed10.mcap
+
+``--attitude-only``: the same end-to-end run with the FC attitude stream (30 ms) instead of
+the gyro, true lens only (docs/calibration.md, "Attitude-only telemetry (session 9)").
 """
 
 import argparse
@@ -30,6 +33,12 @@ def main() -> None:
     ap.add_argument("flights", nargs="+", type=Path)
     ap.add_argument("--json", type=Path, default=None, help="append one JSON line per row")
     ap.add_argument("--wait", type=float, default=0.0, help="wait up to S s for a missing flight")
+    ap.add_argument("--attitude-only", action="store_true",
+                    help="the FC attitude stream instead of the gyro (body='fc_attitude'), true "
+                    "lens only: the attitude-only acceptance row")  # fmt: skip
+    ap.add_argument("--save-rotations", type=Path, default=None,
+                    help="with --attitude-only: pickle the pair rotations per flight into DIR "
+                    "(attitude_bound.py re-runs stages 2-5 on them)")  # fmt: skip
     a = ap.parse_args()
     warnings.simplefilter("ignore")
     from jvslam._cache import enable_compilation_cache
@@ -93,12 +102,23 @@ def main() -> None:
                     fh.write(json.dumps(d) + "\n")
 
         # 1. end to end, true lens, defaults (the acceptance compute time)
+        body = "fc_attitude" if a.attitude_only else "gyro"
         t0 = time.perf_counter()
-        r = calibrate_flight(ds, camera=cam_t, keep_rotations=True)
+        r = calibrate_flight(ds, camera=cam_t, body=body, keep_rotations=True)
         t_tot = time.perf_counter() - t0
         ts = r.timings_s
-        row("true", False, r, f_true, ts.get("flow_and_pairs", float("nan")),
-            ts.get("estimate", float("nan")), t_tot)  # fmt: skip
+        row("true" + (", FC attitude" if a.attitude_only else ""), False, r, f_true,
+            ts.get("flow_and_pairs", float("nan")), ts.get("estimate", float("nan")), t_tot)  # fmt: skip
+        if a.attitude_only:
+            if a.save_rotations is not None:
+                import pickle
+
+                a.save_rotations.mkdir(parents=True, exist_ok=True)
+                with open(a.save_rotations / f"{path.stem}_rot.pkl", "wb") as fh:
+                    pickle.dump({"rot": r.rotations, "truth": truth, "offset_err_s":
+                                 r.t_offset_cam_to_imu - off_true,
+                                 "t_ref_ns": int(ds.streams["fc_attitude"].t_ns[0])}, fh)  # fmt: skip
+            continue
         rot = r.rotations
         t_ref = int(ds.streams["imu"].t_ns[0])
         kind, tb, wb = _body_samples(ds, "gyro", t_ref)

@@ -13,9 +13,11 @@ smooth jnp function of ``t0, t1`` (the time offset is traced).
 When only the flight controller's attitude ``q_ned_from_body`` is logged (e.g. every 30 ms),
 it is turned into rate samples first: ``w = Log(q_i^-1 q_{i+1}) / T`` stamped at the interval
 midpoints (the mean rate over the interval), corrected to point values with the second
-difference of the means, and then treated like a gyro (bias 0). Piecewise-linear rates at
-30 ms limit the accuracy for fast motion (trapezoid error ~T^3 |d3w/dt3| / 12: 5e-5 rad per
-interval for 0.25 rad/s at 1.7 Hz), which is why attitude-only telemetry is less precise.
+difference of the means, and then treated like a gyro (bias 0). The interpolation of 30 ms
+samples costs little (trapezoid error ~T^3 |d3w/dt3| / 12; measured on the simulator's 60 s
+flights: 0.03-0.07 mrad per 0.25 s frame pair on noise-free attitude, the same as a slerp of
+the attitude itself): what limits attitude-only telemetry is the FC attitude's own error
+(docs/calibration.md, "Attitude-only telemetry (session 9)").
 """
 
 from __future__ import annotations

@@ -551,10 +551,16 @@ def _spd(cov: np.ndarray) -> np.ndarray:
 
 
 def _whitening(
-    cov: np.ndarray, dt: np.ndarray, sigma_body: float, sigma_model: float, use: np.ndarray
+    cov: np.ndarray,
+    dt: np.ndarray,
+    sigma_body: float,
+    sigma_model: float,
+    use: np.ndarray,
+    q_cam: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(P, 3, 3) L with L^T L = (cov + (sigma_body^2 dt + sigma_model^2) I)^-1 for the pairs in
-    ``use`` (whose covariances must pass :func:`_spd`); identity for the others (weight 0).
+    """(P, 3, 3) L with L^T L = (cov + (sigma_body^2 dt + sigma_model^2) I + dt q_cam)^-1 for
+    the pairs in ``use`` (whose covariances must pass :func:`_spd`); identity for the others
+    (weight 0). ``q_cam``: (3, 3) rad^2/s body-rotation noise in the camera frame, or None.
 
     L = C^-1 with C C^T = S the Cholesky factor of S itself (S is SPD whenever cov is PSD), so
     no inverse of a possibly ill-conditioned S is factorised."""
@@ -562,10 +568,34 @@ def _whitening(
     c = np.where(use[:, None, None], cov, 0.0)
     c = 0.5 * (c + np.swapaxes(c, 1, 2))
     S = c + (sigma_body**2 * dt + sigma_model**2)[:, None, None] * np.eye(3)
+    if q_cam is not None:
+        S = S + dt[:, None, None] * (0.5 * (q_cam + q_cam.T))[None]
     S = np.where(use[:, None, None], S, np.eye(3))
     C = np.linalg.cholesky(S)  # lower, C C^T = S
     L = np.linalg.solve(C, np.broadcast_to(np.eye(3), (P, 3, 3)))  # C^-1
     return L  # L^T L = C^-T C^-1 = S^-1
+
+
+def _body_noise(
+    e: np.ndarray,
+    R_cb: np.ndarray,
+    cov: np.ndarray,
+    sigma_model: float,
+    dt: np.ndarray,
+    sel: np.ndarray,
+    floor: float = 1e-4,
+) -> np.ndarray:
+    """(3, 3) rad^2/s body-frame rotation noise of the telemetry from the pair residuals
+    ``e`` (P, 3) rad (camera frame) of the pairs in ``sel``: the mean of
+    ``(R^T e e^T R - R^T (cov + sigma_model^2 I) R) / dt`` (a variance-component estimate: what
+    the camera covariance does not explain), made positive definite with eigenvalues at least
+    ``floor^2`` (rad/sqrt(s)). For attitude-only telemetry: the FC attitude error's random-walk
+    part differs per body axis and is not known beforehand."""
+    eb = e[sel] @ R_cb  # R^T e per pair
+    cb = np.einsum("ji,kjl,lm->kim", R_cb, cov[sel] + sigma_model**2 * np.eye(3), R_cb)
+    Q = np.mean((eb[:, :, None] * eb[:, None, :] - cb) / dt[sel, None, None], axis=0)
+    ev, V = np.linalg.eigh(0.5 * (Q + Q.T))
+    return (V * np.maximum(ev, floor**2)) @ V.T
 
 
 def _clean_pairs(rot: CameraRotations, use: np.ndarray):  # noqa: ANN202
@@ -949,10 +979,17 @@ def calibrate_from_rotations(
     sol = None
     steps_total = 0
     sigma_model = noise
+    # attitude-only: the body noise per body axis is estimated from the residuals after the
+    # first round (its random-walk density dominates the camera noise 10-50x and differs per
+    # axis, e.g. yaw; docs/calibration.md "Attitude-only telemetry (session 9)")
+    q_body = None
     with jax.enable_x64(True):
         for rnd in range(4):
             rates = _padded_rates(tb, wb, bias_c)
-            L = _whitening(cov_c, dt_pair, sigma_body, sigma_model, use)
+            if q_body is None:
+                L = _whitening(cov_c, dt_pair, sigma_body, sigma_model, use)
+            else:
+                L = _whitening(cov_c, dt_pair, 0.0, sigma_model, use, Rc @ q_body @ Rc.T)
             cov_ok = (rot.t0_cam + offset_c >= tb[0]) & (rot.t1_cam + offset_c <= tb[-1])
             w_eff = robust_w * cov_ok
             args = {
@@ -992,6 +1029,16 @@ def calibrate_from_rotations(
             c = 2.385 * 1.4826 * med / 0.83  # median of a 3-dof chi norm ~ 1.54 sigma
             robust_w = use / (1.0 + (rn / max(c, 1e-12)) ** 2)
             bias_c = bias_new
+            if kind != "gyro":
+                from ._body_rotation import relative_rotation
+
+                pb_ = np.asarray(relative_rotation(rates, jnp.asarray(rot.t0_cam + offset_c),
+                                                   jnp.asarray(rot.t1_cam + offset_c)))  # fmt: skip
+                e_ = phi_c + dphi_c * (s_new - rot.focal_scale) - pb_ @ Rc.T
+                # pairs within twice the Cauchy scale (the gross outliers left out)
+                sel = (w_eff > 0) & (rn < 2.0 * max(c, 1e-12))
+                if sel.sum() >= 10:
+                    q_body = _body_noise(e_, Rc, cov_c, sigma_model, dt_pair, sel)
             if "focal" in free_t and abs(s_new - rot.focal_scale) > 2e-3:
                 rot2 = fit_pairs(camera, rot.centers, rot.flow, rot.weight, s_new)
                 rot.phi, rot.cov, rot.dphi_dscale = rot2["phi"], rot2["cov"], rot2["dphi"]
@@ -1055,6 +1102,12 @@ def calibrate_from_rotations(
                 f"mount rotation about camera axis {_AXES[k]} poorly determined "
                 f"(std {np.degrees(rot_std[k]):.2f} deg)"
             )
+    if kind != "gyro":
+        warn.append(
+            "attitude-only telemetry: the mount rotation is relative to the flight controller's "
+            "attitude estimate, whose slowly varying error (0.5-2 deg on the simulator's FC; "
+            "its mean over the flight) enters it one to one and is not in its std"
+        )
     if ev[0] < 1e-3 * ev[2]:
         ax = evec[:, 0]
         warn.append(
@@ -1104,7 +1157,9 @@ def calibrate_from_rotations(
         rms_rad=rms,
         warnings=warn,
         solver={"result": optx.RESULTS[sol.result], "steps": steps_total, "rounds": 4,
-                "chi2_per_dof": chi2, "free": list(free_t)},  # fmt: skip
+                "chi2_per_dof": chi2, "free": list(free_t),
+                **({} if q_body is None else {"body_noise_rad_per_sqrt_s":
+                                              np.sqrt(np.diag(q_body)).tolist()})},  # fmt: skip
         timings_s=timings,
         rotations=rot if keep_rotations else None,
     )
