@@ -545,7 +545,10 @@ def match_patches(
         jax.ShapeDtypeStruct((n,), jnp.float32),
         jax.ShapeDtypeStruct((n,), jnp.bool_),
     )
-    xy, sc, se = jax.pure_callback(cb, shapes, frame, patch0, patch1, pred, S, active)
+    # vmapped (e.g. over the flights of a tuning batch): one host call per batch element
+    xy, sc, se = jax.pure_callback(
+        cb, shapes, frame, patch0, patch1, pred, S, active, vmap_method="sequential"
+    )
     return xy.astype(dt), sc.astype(dt), se
 
 

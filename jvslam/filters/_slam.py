@@ -167,6 +167,8 @@ class SlamOutput(NamedTuple):
         step_status: (S,) int32 ``jvslam._status.Status`` bits of the step.
         sensor_status: (S, 5) int32 status bits of gps, gps_vel, attitude, baro, vision.
         nis: (S, 5) normalised innovation squared of those updates (0 when none).
+        log_likelihood: (S,) sum of the step's accepted innovation log-likelihoods
+            (telemetry and visual updates; 0 for a step that was not kept).
         n_active, n_new, n_matched, n_inliers, n_deleted, n_reobserved, n_searched,
             n_visible, n_to_persistent: (S,) int32 counts.
         mount_error, mount_error_std: (S, 3) the online mount correction ``d`` (rad, body
@@ -198,6 +200,7 @@ class SlamOutput(NamedTuple):
     step_status: np.ndarray
     sensor_status: np.ndarray
     nis: np.ndarray
+    log_likelihood: np.ndarray
     n_active: np.ndarray
     n_new: np.ndarray
     n_matched: np.ndarray
@@ -283,11 +286,21 @@ def _updaters(config: SlamConfig):
 
 
 class _Static(NamedTuple):
-    """Camera and geometry passed as traced arrays (no recompilation on a new calibration)."""
+    """Camera and geometry passed as traced arrays (no recompilation on a new calibration).
+
+    ``pixel_sigma`` (px, traced) overrides ``SlamConfig.pixel_sigma`` when given (the tuner
+    differentiates through it); None uses the configuration's value."""
 
     camera: object  # jvslam.models.Camera
     R_cam_from_body: Array
     p_cam_in_body: Array
+    pixel_sigma: Array | None = None
+
+
+def _pixel_var(config: SlamConfig, geo: _Static, dtype) -> Array:
+    """Pixel noise variance (px^2) of a matched landmark: ``geo.pixel_sigma`` or the config's."""
+    s = config.pixel_sigma if geo.pixel_sigma is None else geo.pixel_sigma
+    return jnp.square(jnp.asarray(s, dtype))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -726,8 +739,9 @@ def slam_step(
     ups = _updaters(config)
     full_st = jnp.zeros((4,), jnp.int32)
     full_nis = jnp.zeros((4,), belief.mean.dtype)
+    ll_tel = jnp.zeros((), belief.mean.dtype)
     if ups:
-        belief, st_tel, nis_tel, _ = apply_robot_updates_stacked(
+        belief, st_tel, nis_tel, ll_tel = apply_robot_updates_stacked(
             noise, belief, layout, ups, ins, symmetrize_result=False
         )
     names = ("gps", "gps_vel", "attitude", "baro")
@@ -770,7 +784,8 @@ def slam_step(
     idx13 = jnp.concatenate([jnp.broadcast_to(jnp.asarray(pidx), (L, npose)), lm_idx], axis=1)
     Pb = P[idx13[:, :, None], idx13[:, None, :]]  # (L, 13, 13)
     Hb = jnp.concatenate([J_r, J_l], axis=2)  # (L, 2, 13)
-    R_px = (config.pixel_sigma**2) * jnp.eye(2, dtype=x.dtype)
+    px_var = _pixel_var(config, geo, x.dtype)
+    R_px = px_var * jnp.eye(2, dtype=x.dtype)
     S = jnp.einsum("lia,lab,ljb->lij", Hb, Pb, Hb) + R_px
     S = 0.5 * (S + jnp.swapaxes(S, 1, 2))
     finite_pred = jnp.all(jnp.isfinite(uv), -1) & jnp.all(jnp.isfinite(S), (-1, -2))
@@ -788,10 +803,13 @@ def slam_step(
     if stop_after == "predict":
         return state._replace(belief=belief), {"S": S[sel], "uv": uv[sel], "ok": sel_ok}
     matcher = match_patches_xla if config.matcher == "xla" else match_patches  # host
+    # the matched pixels are data: no derivative flows into the search (the tuner's
+    # decisions-held semantics; forward values unchanged)
     z, zncc, searched = matcher(
-        frame, slots.patch0[sel], slots.patch1[sel], uv[sel], S[sel], sel_ok,
-        config.n_sigma, config.search_radius_px,
+        frame, slots.patch0[sel], slots.patch1[sel], jax.lax.stop_gradient(uv[sel]),
+        jax.lax.stop_gradient(S[sel]), sel_ok, config.n_sigma, config.search_radius_px,
     )
+    z = jax.lax.stop_gradient(z)
     searched = searched & sel_ok
     if stop_after == "search":
         return state._replace(belief=belief), {"z": z, "score": zncc, "S": S[sel]}
@@ -828,7 +846,7 @@ def slam_step(
     inlier = jnp.zeros((K,), bool).at[u_sel].set(u_ok, mode="drop")
     rows = (2 * u_c[:, None] + jnp.arange(2)[None, :]).reshape(-1)
     mask_rows = jnp.repeat(u_ok, 2)
-    R_all = (config.pixel_sigma**2) * jnp.eye(2 * U, dtype=x.dtype)
+    R_all = px_var * jnp.eye(2 * U, dtype=x.dtype)
 
     def visual_update(ub: int):  # noqa: ANN202
         # the first ub of the selected inliers (all of them: ub >= their count); masked rows
@@ -852,6 +870,7 @@ def slam_step(
     b_idx = sum((n_u > b).astype(jnp.int32) for b in buckets[:-1])
     post, vinfo = jax.lax.switch(b_idx, [visual_update(b) for b in buckets])
     v_status_1 = jnp.where(jnp.any(inlier), vinfo.status, 0)
+    v_ll = jnp.where(jnp.any(inlier), vinfo.log_likelihood, 0.0)
     if config.rescue_chi2 > 0:
         # Civera et al. 2010, second stage: rescue the high-innovation matches the 1-point
         # hypothesis did not explain, re-tested (linearised) against the partial posterior
@@ -878,6 +897,7 @@ def slam_step(
         )
         rescued = jnp.zeros((K,), bool).at[c_sel].set(c_ok, mode="drop")
         v_status_1 = v_status_1 | jnp.where(jnp.any(rescued), vinfo2.status, 0)
+        v_ll = v_ll + jnp.where(jnp.any(rescued), vinfo2.log_likelihood, 0.0)
         inlier = inlier | rescued
     any_inl = jnp.any(inlier)
     v_status = v_status_1
@@ -1122,7 +1142,7 @@ def slam_step(
 
     lm_new, Gr, Gz = jax.vmap(init_one)(uv_new, rho0)
     Sz = jax.vmap(
-        lambda s: jnp.diag(jnp.stack([config.pixel_sigma**2, config.pixel_sigma**2, s * s]))
+        lambda s: jnp.diag(jnp.stack([px_var, px_var, s * s]))
     )(sig_rho0)
     nw_idx = jnp.where(nw_ok[:, None], layout.landmark_indices(jnp.clip(nw_slot, 0, L - 1)), n)
     A = jnp.einsum("kia,an->kin", Gr, P[pidx, :])  # (Kn, 6, n)
@@ -1212,6 +1232,7 @@ def slam_step(
         lm_innovation=innov_L,
         step_status=st_step,
         sensor_status=sensor_st,
+        log_likelihood=jnp.where(keep & jnp.isfinite(ll_tel + v_ll), ll_tel + v_ll, 0.0),
         nis=nis,
         n_active=jnp.sum(new_state.slots.active).astype(jnp.int32),
         n_new=jnp.sum(nw_ok).astype(jnp.int32),

@@ -2,7 +2,8 @@
 
 A filter plugs in as a *tunable model* ``(values, flight) -> StepOutputs`` (:class:`InsModel`,
 :class:`InsCameraModel` (the INS plus a camera-rotation term: time offset and mount),
-:class:`RandomWalkModel`); :class:`ParamSet` maps an unconstrained vector to its noise levels
+:class:`RandomWalkModel`, :class:`SlamModel` (the EKF-SLAM's own step over prepared frames));
+:class:`ParamSet` maps an unconstrained vector to its noise levels
 and calibration values; :class:`Loss` picks innovation NLL / position / attitude / NEES terms;
 :func:`tune` runs optax Adam over a vmapped, device-sharded batch of flights with early stopping
 on held-out flights; :func:`random_search` is the baseline.
@@ -35,8 +36,13 @@ from ._optimise import tune as tune
 from ._optimise import write_tuned_toml as write_tuned_toml
 from ._params import CALIBRATION_PARAMS as CALIBRATION_PARAMS
 from ._params import INS_PARAMS as INS_PARAMS
+from ._params import SLAM_PARAMS as SLAM_PARAMS
 from ._params import Param as Param
 from ._params import ParamSet as ParamSet
 from ._params import ins_param_set as ins_param_set
 from ._params import noise_from_values as noise_from_values
+from ._params import slam_param_set as slam_param_set
 from ._params import values_from_noise as values_from_noise
+from ._slam_model import SlamFlight as SlamFlight
+from ._slam_model import SlamModel as SlamModel
+from ._slam_model import prepare_slam_flight as prepare_slam_flight

@@ -105,9 +105,20 @@ def _pad_rows(x: np.ndarray, n: int, axis: int = 0) -> np.ndarray:
 
 
 def pad_flight(flight: Any, n_steps: int, n_imu: int | None = None) -> Any:
-    """``flight`` (InsFlight or RandomWalkFlight) padded to ``n_steps`` steps (and ``n_imu``
-    IMU slots for an InsFlight) with inert steps: values repeat the last step (finite), every
-    valid flag and mask False, every dt 0."""
+    """``flight`` (InsFlight, SlamFlight or RandomWalkFlight) padded to ``n_steps`` steps (and
+    ``n_imu`` IMU slots for an InsFlight / SlamFlight) with inert steps: values repeat the
+    last step (finite), every valid flag and mask False, every dt 0."""
+    if _is_slam(flight):
+        S = _n_steps(flight)
+        pad = np.arange(n_steps) >= S
+        cvalid = _pad_rows(flight.corner_valid, n_steps).copy()
+        cvalid[pad] = False
+        return flight._replace(
+            ins=pad_flight(flight.ins, n_steps, n_imu),
+            frames=_pad_rows(flight.frames, n_steps),
+            corners=_pad_rows(flight.corners, n_steps),
+            corner_valid=cvalid,
+        )
     S = int(np.shape(flight.step_valid if hasattr(flight, "step_valid") else flight.t_cam)[0])
     pad = np.arange(n_steps) >= S
     if isinstance(flight, InsFlight):
@@ -169,8 +180,18 @@ def pad_flight(flight: Any, n_steps: int, n_imu: int | None = None) -> Any:
     return type(flight)(**out)
 
 
+def _is_slam(f: Any) -> bool:
+    return type(f).__name__ == "SlamFlight" and hasattr(f, "ins")
+
+
 def _n_steps(f: Any) -> int:
+    if _is_slam(f):
+        f = f.ins
     return int(np.shape(f.inputs.step_valid if isinstance(f, InsFlight) else f.step_valid)[0])
+
+
+def _ins_part(f: Any) -> Any:
+    return f.ins if _is_slam(f) else f
 
 
 def stack_flights(flights: Sequence[Any], chunk: int, n_devices: int = 1) -> Any:
@@ -183,10 +204,14 @@ def stack_flights(flights: Sequence[Any], chunk: int, n_devices: int = 1) -> Any
     if chunk > 0:
         S = -(-S // chunk) * chunk
     kw = {}
-    if isinstance(flights[0], InsFlight):
-        kw["n_imu"] = max(int(f.inputs.mask.shape[1]) for f in flights)
+    if isinstance(_ins_part(flights[0]), InsFlight):
+        kw["n_imu"] = max(int(_ins_part(f).inputs.mask.shape[1]) for f in flights)
     padded = [pad_flight(f, S, **kw) for f in flights]
     n_extra = (-len(padded)) % max(1, n_devices)
     for _ in range(n_extra):
-        padded.append(padded[0]._replace(weight=np.asarray(0.0)))
+        f0 = padded[0]
+        if _is_slam(f0):
+            padded.append(f0._replace(ins=f0.ins._replace(weight=np.asarray(0.0))))
+        else:
+            padded.append(f0._replace(weight=np.asarray(0.0)))
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *padded)

@@ -34,7 +34,9 @@ __all__ = [
     "ParamSet",
     "INS_PARAMS",
     "CALIBRATION_PARAMS",
+    "SLAM_PARAMS",
     "ins_param_set",
+    "slam_param_set",
     "noise_from_values",
     "values_from_noise",
     "slam_config_from_values",
@@ -99,7 +101,13 @@ CALIBRATION_PARAMS: tuple[Param, ...] = (
     Param("focal_scale", "log", "1", 0.5, 2.0, "factor on fx and fy"),
 )
 
-_ALL = {p.name: p for p in INS_PARAMS + CALIBRATION_PARAMS}
+#: Values only the EKF-SLAM reads (:class:`jvslam.tune.SlamModel`; SlamConfig field in brackets).
+SLAM_PARAMS: tuple[Param, ...] = (
+    _p("sigma_pixel", "px", 0.05, 20.0, "std of a matched landmark pixel (pixel_sigma)"),
+)
+_SLAM_FIELDS = {"sigma_pixel": "pixel_sigma"}
+
+_ALL = {p.name: p for p in INS_PARAMS + CALIBRATION_PARAMS + SLAM_PARAMS}
 _INS_NAMES = tuple(p.name for p in INS_PARAMS)
 
 
@@ -308,6 +316,56 @@ def ins_param_set(
     )
 
 
+def slam_noise_names(config) -> tuple[str, ...]:
+    """The INS noise levels the EKF-SLAM of ``config`` reads: all but ``sigma_attitude`` when
+    the FC attitude error is a state (its white part is then ``fc_att_white_sigma``) or the
+    attitude is not fused."""
+    skip = config.fc_attitude_error_state or not config.use_attitude
+    return tuple(n for n in _INS_NAMES if not (skip and n == "sigma_attitude"))
+
+
+def slam_param_set(
+    config=None,
+    initial: Mapping[str, Any] | None = None,
+    tune: Iterable[str] | None = None,
+    calibration: Mapping[str, Any] | None = None,
+    prior_sigma: Mapping[str, float] | None = None,
+) -> ParamSet:
+    """The INS noise levels the SLAM reads (:func:`slam_noise_names`) and ``sigma_pixel``
+    (+ optional calibration values) for
+    :class:`jvslam.tune.SlamModel`, initial values from ``config`` (a
+    :class:`jvslam.filters.SlamConfig`: its ``ins_*`` fields and ``pixel_sigma``; default
+    SlamConfig()) overridden by ``initial``. ``tune``: the names to tune (None: every INS
+    noise and ``sigma_pixel``); ``calibration`` as in :func:`ins_param_set`."""
+    from jvslam.filters import SlamConfig
+
+    cfg = SlamConfig() if config is None else config
+    ins = tuple(p for p in INS_PARAMS if p.name in slam_noise_names(cfg))
+    init: dict[str, Any] = {
+        k: v for k, v in values_from_noise(cfg.ins_noise()).items() if k in slam_noise_names(cfg)
+    }
+    init["sigma_pixel"] = float(cfg.pixel_sigma)
+    params = list(ins + SLAM_PARAMS)
+    for k, v in (calibration or {}).items():
+        if k not in _ALL or _ALL[k] not in CALIBRATION_PARAMS:
+            known = [p.name for p in CALIBRATION_PARAMS]
+            raise ValueError(f"unknown calibration parameter {k!r}; known: {known}")
+        params.append(_ALL[k])
+        init[k] = v
+    unknown = sorted(set(initial or {}) - set(init))
+    if unknown:
+        raise ValueError(f"unknown parameters {unknown}; known: {sorted(init)}")
+    init |= dict(initial or {})
+    names = [p.name for p in params]
+    tune_set = set(slam_noise_names(cfg)) | {"sigma_pixel"} if tune is None else set(tune)
+    bad = sorted(tune_set - set(names))
+    if bad:
+        raise ValueError(f"cannot tune {bad}: not parameters of this set {names}")
+    if not tune_set:
+        raise ValueError("nothing to tune: give at least one parameter")
+    return ParamSet(tuple(params), init, frozenset(set(names) - tune_set), dict(prior_sigma or {}))
+
+
 def noise_from_values(log_values: Mapping[str, Array], gate_scale: float = 4.0):
     """:class:`jvslam.filters.InsNoise` from name -> log natural value (traceable)."""
     import equinox as eqx
@@ -346,17 +404,21 @@ def values_from_noise(noise) -> dict[str, float]:
 
 
 def slam_config_from_values(values: Mapping[str, Any], base=None):
-    """A :class:`jvslam.filters.SlamConfig` with the ``ins_*`` fields set from ``values``
+    """A :class:`jvslam.filters.SlamConfig` with the ``ins_*`` fields (and ``pixel_sigma`` from
+    ``sigma_pixel``) set from ``values``
     (other fields from ``base``, default SlamConfig()). Calibration values are not SlamConfig
     fields; they are returned by the tuner separately."""
     from jvslam.filters import SlamConfig
 
     base = SlamConfig() if base is None else base
     kw = {f"ins_{k}": float(v) for k, v in values.items() if k in _INS_NAMES}
+    kw |= {_SLAM_FIELDS[k]: float(v) for k, v in values.items() if k in _SLAM_FIELDS}
     return base.replace(**kw)
 
 
-def param_table(params: Sequence[Param] = INS_PARAMS + CALIBRATION_PARAMS) -> str:
+def param_table(
+    params: Sequence[Param] = INS_PARAMS + CALIBRATION_PARAMS + SLAM_PARAMS,
+) -> str:
     """Markdown table of the parameters (docs)."""
     rows = ["| name | transform | unit | bounds | meaning |", "|---|---|---|---|---|"]
     for p in params:
