@@ -37,8 +37,8 @@ def main() -> None:
                     help="the FC attitude stream instead of the gyro (body='fc_attitude'), true "
                     "lens only: the attitude-only acceptance row")  # fmt: skip
     ap.add_argument("--save-rotations", type=Path, default=None,
-                    help="with --attitude-only: pickle the pair rotations per flight into DIR "
-                    "(attitude_bound.py re-runs stages 2-5 on them)")  # fmt: skip
+                    help="pickle the pair rotations per flight into DIR (attitude_bound.py "
+                    "re-runs stages 2-5 on them)")  # fmt: skip
     a = ap.parse_args()
     warnings.simplefilter("ignore")
     from jvslam._cache import enable_compilation_cache
@@ -109,15 +109,17 @@ def main() -> None:
         ts = r.timings_s
         row("true" + (", FC attitude" if a.attitude_only else ""), False, r, f_true,
             ts.get("flow_and_pairs", float("nan")), ts.get("estimate", float("nan")), t_tot)  # fmt: skip
-        if a.attitude_only:
-            if a.save_rotations is not None:
-                import pickle
+        if a.save_rotations is not None:
+            import pickle
 
-                a.save_rotations.mkdir(parents=True, exist_ok=True)
-                with open(a.save_rotations / f"{path.stem}_rot.pkl", "wb") as fh:
-                    pickle.dump({"rot": r.rotations, "truth": truth, "offset_err_s":
-                                 r.t_offset_cam_to_imu - off_true,
-                                 "t_ref_ns": int(ds.streams["fc_attitude"].t_ns[0])}, fh)  # fmt: skip
+            a.save_rotations.mkdir(parents=True, exist_ok=True)
+            name = f"{path.stem}_rot.pkl" if a.attitude_only else f"{path.stem}_gyro_rot.pkl"
+            with open(a.save_rotations / name, "wb") as fh:
+                pickle.dump({"rot": r.rotations, "truth": truth, "offset_err_s":
+                             r.t_offset_cam_to_imu - off_true, "t_ref_ns":
+                             int(ds.streams["fc_attitude" if a.attitude_only else "imu"].t_ns[0])},
+                            fh)  # fmt: skip
+        if a.attitude_only:
             continue
         rot = r.rotations
         t_ref = int(ds.streams["imu"].t_ns[0])
