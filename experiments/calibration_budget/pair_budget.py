@@ -6,7 +6,8 @@ For flights with saved pair rotations (``acceptance_seeds.py --save-rotations DI
 error against the simulator's exact camera rotation (``R_cb Log(R_b0_from_b1)`` from
 ``gt_pose`` at the pair times shifted by the true offset) per camera axis (mean, std, the fit's
 predicted std, least-squares scale est/true), and stages 2-5 on the flow rotations and on the
-exact ones (what the estimator alone leaves).
+exact ones (what the estimator alone leaves), and the flow estimate from each third of the
+flight alone (is the error spread over the flight or one phase of it?).
 
     python experiments/calibration_budget/pair_budget.py /tmp/h5/seed05.mcap --rotations /tmp/att9
 """
@@ -32,7 +33,7 @@ def main() -> None:
     warnings.simplefilter("ignore")
     from attitude_bound import rel, slerp_at
     from jvslam.calibration import rotation_error_deg
-    from jvslam.calibration._flight import _body_samples, calibrate_from_rotations
+    from jvslam.calibration._flight import _body_samples, calibrate_from_rotations, so3_log_np
     from jvslam.io import read_mcap
 
     for path in a.flights:
@@ -60,7 +61,21 @@ def main() -> None:
             r = calibrate_from_rotations(r_in, tb, wb, kind)
             print(f"  {lab}: offset err {(r.t_offset_cam_to_imu - off) * 1e3:+.3f} ms, mount err "
                   f"{rotation_error_deg(r.R_cam_from_body, R_cb):.3f} deg (std "
-                  f"{np.degrees(np.max(r.rotation_std)):.3f})", flush=True)  # fmt: skip
+                  f"{np.degrees(np.max(r.rotation_std)):.3f}), error vector (camera axes) "
+                  f"{np.round(np.degrees(so3_log_np(r.R_cam_from_body @ R_cb.T)), 3)} deg",
+                  flush=True)  # fmt: skip
+        # the flow estimate from each third of the flight alone (~20 s of a 60 s flight)
+        P = rot.phi.shape[0]
+        thirds = []
+        for k in range(3):
+            other = np.ones(P, bool)
+            other[k * P // 3 : (k + 1) * P // 3] = False
+            r = calibrate_from_rotations(
+                dataclasses.replace(rot, low_texture=rot.low_texture | other), tb, wb, kind
+            )
+            thirds.append(np.degrees(so3_log_np(r.R_cam_from_body @ R_cb.T)))
+        print(f"  flow, each third alone: mount error vectors {np.round(thirds, 3).tolist()} deg",
+              flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":
