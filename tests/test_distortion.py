@@ -135,6 +135,25 @@ def test_jacobians_match_fd(name, dist, extent):
     assert_jacobian_matches_fd(f, np.concatenate([xy.ravel(), xy_d.ravel(), p0]), atol=1e-8)
 
 
+@pytest.mark.parametrize("name,dist,extent", JAC_CASES, ids=[c[0] for c in JAC_CASES])
+def test_undistort_second_derivatives_match_fd(name, dist, extent):
+    """The derivative of undistort's Jacobian (in the point and the coefficients) vs central
+    differences of that Jacobian: the EKF's Jacobians contain undistort (landmark
+    initialisation), and a gradient through the filter differentiates them once more."""
+    xy = np.array([[0.31, -0.17], [0.8 * extent, -0.6 * extent]])
+    xy_d = np.asarray(jax.jit(lambda x: dist.distort(x))(jnp.asarray(xy)))
+    p0, build = _param_fn(dist, "distort")
+    n = xy_d.size
+
+    def und(z):
+        return build(z[n:]).undistort(z[:n].reshape(-1, 2)).ravel()
+
+    jac = jax.jit(jax.jacfwd(und))
+    assert_jacobian_matches_fd(
+        lambda z: jac(z).ravel(), np.concatenate([xy_d.ravel(), p0]), rtol=1e-5, atol=1e-6
+    )
+
+
 def test_radtan_jacobian_analytic_matches_autodiff():
     dist = CATALOGUE[2][1]
     xy = jnp.asarray(np.random.default_rng(3).uniform(-0.6, 0.6, (N_BATCH, 2)))

@@ -7,10 +7,13 @@ x right, y down, z forward) to *distorted* normalised coordinates ``xy_d``; pixe
 to it) and never returns NaN/Inf for finite inputs.
 
 Inverses (``undistort``) run a fixed number of Newton iterations under ``stop_gradient`` and
-finish with one differentiable Newton step from the converged point. At a converged root that
-last step has exactly the implicit-function derivative ``d xy_n = J^-1 (d xy_d - dD/dtheta
-dtheta)``, so reverse mode does not differentiate through the loop and forward/reverse
-Jacobians are exact (not "derivative of an iteration") at convergence.
+finish with two differentiable Newton steps (the full Newton map, its Jacobian differentiated
+too) from the converged point. At a root the Newton map N has ``dN/dx = 0``, so one step has
+exactly the implicit-function derivative ``d xy_n = J^-1 (d xy_d - dD/dtheta dtheta)`` and two
+steps also the exact second derivatives (what a gradient through an EKF whose Jacobians contain
+``undistort`` needs, e.g. the tuner's gradient through landmark initialisation: one step with a
+frozen Jacobian got them wrong by ~1e-3 relative); reverse mode does not differentiate through
+the loop, and the derivatives are exact (not "derivatives of an iteration") at convergence.
 
 Formulas:
 - ``RadialPolynomial``: RT-SLAM (Sola et al., "Impact of landmark parametrization on monocular
@@ -69,7 +72,8 @@ def _radial_inverse_scale(c: Array, rd2: Array, iters: int, s0: Array | None = N
 
     This is the inverse of any odd radial model r_d = r (1 + P(r^2)): r = s * r_d. It needs
     only rd2 = r_d^2, so it is smooth (and exact: s = 1) on the optical axis. Newton under
-    stop_gradient, then one differentiable step (implicit-function gradient).
+    stop_gradient, then two differentiable steps (exact first and second derivatives at the
+    root, module docstring).
     """
     c_ng = lax.stop_gradient(c)
     rd2_ng = lax.stop_gradient(rd2)
@@ -86,9 +90,10 @@ def _radial_inverse_scale(c: Array, rd2: Array, iters: int, s0: Array | None = N
 
     s = jnp.ones_like(rd2) if s0 is None else lax.stop_gradient(s0)
     s = lax.stop_gradient(lax.fori_loop(0, iters, body, s))
-    f, _ = f_df(s, c, rd2)
-    _, df = f_df(s, c_ng, rd2_ng)
-    return s - safe_div(f, df)
+    for _ in range(2):
+        f, df = f_df(s, c, rd2)
+        s = s - safe_div(f, df)
+    return s
 
 
 def _radial_monotonic(c: Array, r2: Array) -> Array:
@@ -243,7 +248,8 @@ class RadTan(AbstractDistortion):
             return jnp.clip(jnp.nan_to_num(xy), -_CLIP, _CLIP)
 
         xy = lax.stop_gradient(lax.fori_loop(0, self.iters, body, xyd_ng))
-        return self._newton_step(xy, xy_d, coeffs, c_ng)
+        xy = self._newton_step(xy, xy_d, coeffs, coeffs)
+        return self._newton_step(xy, xy_d, coeffs, coeffs)
 
     def distort_valid(self, xy_n: Array) -> Array:
         xy_n = jnp.asarray(xy_n, dtype=_dtype(xy_n))
