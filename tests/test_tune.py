@@ -260,3 +260,26 @@ def test_cli_tune_help_and_bad_arguments(tmp_path):
     assert e.value.code == 0
     assert main(["tune", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "t.toml")]) == 2
     assert main(["tune", "x.mcap", "--out", str(tmp_path / "t.toml"), "--params", "nope"]) == 2
+
+
+def test_cli_tune_slam_arguments_are_checked_before_any_work(tmp_path, capsys):
+    from jvslam.cli import main
+
+    out = str(tmp_path / "t.toml")
+    # --calibration / --config belong to --filter slam
+    assert main(["tune", "x.mcap", "--out", out, "--calibration", "truth"]) == 2
+    assert "--filter slam" in capsys.readouterr().err
+    # the SLAM's own parameters are known with --filter slam only; sigma_attitude is not
+    # read while the FC attitude error is a state (the default)
+    assert main(["tune", "x.mcap", "--out", out, "--params", "sigma_pixel"]) == 2
+    assert "sigma_pixel" in capsys.readouterr().err
+    assert main(["tune", "x.mcap", "--out", out, "--filter", "slam",
+                 "--params", "sigma_attitude"]) == 2
+    assert "unknown ['sigma_attitude']" in capsys.readouterr().err
+    assert main(["tune", "x.mcap", "--out", out, "--filter", "slam",
+                 "--config", str(tmp_path / "none.toml")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    # valid SLAM arguments reach the file check
+    assert main(["tune", str(tmp_path / "missing.mcap"), "--out", out, "--filter", "slam",
+                 "--params", "sigma_pixel,sigma_gps_h,R_cam_from_body"]) == 2
+    assert "file not found" in capsys.readouterr().err

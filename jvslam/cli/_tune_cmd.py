@@ -1,4 +1,5 @@
-"""``jvslam tune FLIGHT...``: tune the INS noise levels by gradient through whole replays."""
+"""``jvslam tune FLIGHT...``: tune noise levels and calibration values by gradient through
+whole INS or EKF-SLAM replays."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ _INS = (
     "sigma_gps_bias_h sigma_gps_bias_v tau_gps_bias sigma_gps_vel sigma_attitude sigma_baro "
     "sigma_baro_bias"
 ).split()
+_SLAM_EXTRA = ["sigma_pixel", "t_offset_cam_to_imu", "R_cam_from_body"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -21,8 +23,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="tune filter noise levels by gradient through whole flight replays",
         description=(
             "Tune the GPS / attitude / baro aided INS's noise levels (and the camera time "
-            "offset) by gradient descent (optax Adam) through the whole replay of every "
-            "FLIGHT, batched in one compiled call and sharded over every JAX device. Loss: "
+            "offset) -- or, with --filter slam, the EKF-SLAM's (plus the pixel noise and the "
+            "camera mount) -- by gradient descent (optax Adam) through the whole replay of "
+            "every FLIGHT, batched in one compiled call and sharded over every JAX device. "
+            "The SLAM's discrete decisions (search, gates, RANSAC, births, deletions) are "
+            "held at their values in each evaluation. Loss: "
             "innovation negative log-likelihood (nll, needs no ground truth), position error "
             "against ground truth (ate), NEES consistency (nees) or ate+nees. Early stopping "
             "on the --validate flights (held out). Writes the tuned values as a SlamConfig "
@@ -38,8 +43,19 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default="all",
         metavar="A,B",
         help="comma-separated parameters to tune (default all INS noise levels; "
-        f"known: {', '.join(_INS)}, t_offset_cam_to_imu)",
+        f"known: {', '.join(_INS)}, t_offset_cam_to_imu; with --filter slam also "
+        "sigma_pixel, R_cam_from_body, and not sigma_attitude while the FC attitude error is "
+        "a state)",
     )
+    p.add_argument("--filter", choices=("ins", "slam"), default="ins",
+                   help="the filter replayed (default ins; slam decodes every frame: ~0.5 GB "
+                   "per 30 s of 640x480 video, and its gradient costs minutes per flight)")
+    p.add_argument("--calibration", default=None, metavar="CALIB.yaml|truth",
+                   help="--filter slam: the camera calibration (a YAML from jvslam calibrate, "
+                   "or 'truth' for simulated files); default: estimated from each flight")
+    p.add_argument("--config", type=Path, default=None, metavar="SLAM.toml",
+                   help="--filter slam: the SlamConfig TOML (capacities, gates; default: "
+                   "defaults); its ins_* values and pixel_sigma are the starting values")
     p.add_argument("--validate", nargs="+", type=Path, default=[], metavar="FLIGHT",
                    help="held-out flights for early stopping and the reported scores")
     p.add_argument("--init", type=Path, default=None, metavar="TOML",
@@ -61,7 +77,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
-def _load_flight(path: Path, topics, settle: float):
+def _load_flight(path: Path, topics, settle: float, slam=None):
+    """(flight, dataset); ``slam`` = (SlamConfig, calibration spec) prepares a SlamFlight."""
     import warnings
 
     from jvslam.io import DatasetError, read_mcap
@@ -73,7 +90,17 @@ def _load_flight(path: Path, topics, settle: float):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             ds = read_mcap(str(path), topics)
-        return prepare_ins_flight(ds, settle_s=settle), ds
+        if slam is None:
+            return prepare_ins_flight(ds, settle_s=settle), ds
+        from jvslam.pipeline import RunError, resolve_calibration
+        from jvslam.tune import prepare_slam_flight
+
+        cfg, spec = slam
+        try:
+            calib, _ = resolve_calibration(ds, spec, info)
+        except RunError as e:
+            raise CliError(str(e)) from None
+        return prepare_slam_flight(ds, calib, cfg, settle_s=settle), ds
     except (DatasetError, ValueError, KeyError) as e:
         raise CliError(f"{path}: {e}") from None
 
@@ -83,10 +110,32 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--iterations must be >= 1, got {args.iterations}")
     if not args.lr > 0:
         raise CliError(f"--lr must be > 0, got {args.lr}")
-    names = _INS if args.params == "all" else [s.strip() for s in args.params.split(",") if s]
-    bad = [n for n in names if n not in _INS + ["t_offset_cam_to_imu"]]
+    slam = args.filter == "slam"
+    if not slam and (args.calibration is not None or args.config is not None):
+        raise CliError("--calibration and --config are for --filter slam")
+    cfg = None
+    if slam:
+        from jvslam.filters import SlamConfig
+
+        if args.config is not None and not args.config.exists():
+            raise CliError(f"--config: no such file {args.config}")
+        try:
+            cfg = SlamConfig.from_toml(args.config) if args.config else SlamConfig()
+        except (ValueError, TypeError, OSError) as e:
+            raise CliError(f"--config {args.config}: {e}") from None
+        if args.calibration not in (None, "truth") and not Path(args.calibration).exists():
+            raise CliError(f"--calibration: no such file {args.calibration}")
+    if slam:
+        from jvslam.tune._params import slam_noise_names
+
+        known = list(slam_noise_names(cfg)) + _SLAM_EXTRA
+        default = list(slam_noise_names(cfg))
+    else:
+        known, default = _INS + ["t_offset_cam_to_imu"], _INS
+    names = default if args.params == "all" else [s.strip() for s in args.params.split(",") if s]
+    bad = [n for n in names if n not in known]
     if bad:
-        raise CliError(f"--params: unknown {bad}; known: {_INS + ['t_offset_cam_to_imu']}")
+        raise CliError(f"--params: unknown {bad} for --filter {args.filter}; known: {known}")
     if not args.out.parent.exists():
         raise CliError(f"--out: folder {args.out.parent} does not exist")
     initial = {}
@@ -101,26 +150,47 @@ def run(args: argparse.Namespace) -> int:
         initial = {
             k[4:]: float(v) for k, v in data.items() if k.startswith("ins_") and k[4:] in _INS
         }
+        if slam:
+            initial = {k: v for k, v in initial.items() if k in slam_noise_names(cfg)}
+            if "pixel_sigma" in data:
+                initial["sigma_pixel"] = float(data["pixel_sigma"])
 
     from jvslam import enable_compilation_cache
-    from jvslam.tune import InsModel, Loss, ins_param_set, tune, write_tuned_toml
+    from jvslam.tune import (
+        InsModel,
+        Loss,
+        SlamModel,
+        ins_param_set,
+        slam_param_set,
+        tune,
+        write_tuned_toml,
+    )
 
     enable_compilation_cache()
     quiet = args.quiet or args.json
     if not quiet:
         info(f"reading {len(args.flights) + len(args.validate)} flight(s)...")
-    train = [_load_flight(f, args.topics, args.settle)[0] for f in args.flights]
-    val = [_load_flight(f, args.topics, args.settle)[0] for f in args.validate]
+    spec = (cfg, args.calibration) if slam else None
+    train = [_load_flight(f, args.topics, args.settle, spec)[0] for f in args.flights]
+    val = [_load_flight(f, args.topics, args.settle, spec)[0] for f in args.validate]
+    ins_parts = [fl.ins if slam else fl for fl in train + val]
     loss = Loss.named(args.loss)
     if loss.needs_ground_truth:
-        for f, fl in zip(args.flights + args.validate, train + val, strict=True):
+        for f, fl in zip(args.flights + args.validate, ins_parts, strict=True):
             if not bool(fl.gt_valid.any()):
                 raise CliError(f"{f}: --loss {args.loss} needs ground truth (gt_pose); none here")
     calib = {}
     if "t_offset_cam_to_imu" in names:
-        calib["t_offset_cam_to_imu"] = float(train[0].offset0)
+        calib["t_offset_cam_to_imu"] = float(ins_parts[0].offset0)
+    if "R_cam_from_body" in names:
+        import numpy as np
+
+        calib["R_cam_from_body"] = np.asarray(train[0].R_cam_from_body, np.float64)
     try:
-        pset = ins_param_set(initial, tune=names, calibration=calib)
+        if slam:
+            pset = slam_param_set(cfg, initial, tune=names, calibration=calib)
+        else:
+            pset = ins_param_set(initial, tune=names, calibration=calib)
     except ValueError as e:
         raise CliError(str(e)) from None
     if not quiet:
@@ -128,13 +198,15 @@ def run(args: argparse.Namespace) -> int:
 
         info(
             f"tuning {len(pset.free)} parameter(s) on {len(train)} flight(s) "
-            f"({sum(len(f.t_cam) for f in train)} steps) over {len(jax.devices())} device(s); "
-            "the first iteration compiles the gradient (minutes)..."
+            f"({sum(len(f.t_cam) for f in ins_parts[: len(train)])} steps) over "
+            f"{len(jax.devices())} device(s); the first iteration compiles the gradient "
+            "(minutes)..."
         )
+    model = SlamModel(cfg, chunk=min(args.chunk, 32)) if slam else InsModel(chunk=args.chunk)
     res = tune(
         train,
         pset,
-        model=InsModel(chunk=args.chunk),
+        model=model,
         loss=loss,
         validate=val,
         max_iterations=args.iterations,
@@ -147,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
         f"loss {args.loss}, {len(train)} training / {len(val)} validation flight(s), "
         f"best iteration {res.best_iteration} of {len(res.history)} ({res.stopped})"
     )
-    write_tuned_toml(res, args.out, comment=comment)
+    write_tuned_toml(res, args.out, base=cfg, comment=comment)
     summary = res.summary() | {"out": str(args.out), "loss": args.loss}
     summary.pop("initial", None)
     summary["initial_values"] = res.initial
@@ -161,7 +233,15 @@ def run(args: argparse.Namespace) -> int:
               f"({len(res.history)} iterations, {res.stopped}); wrote {args.out}")
         print(f"{'parameter':22s} {'initial':>12s} {'tuned':>12s}")
         for p in pset.free:
-            print(f"{p.name:22s} {res.initial[p.name]:12.4g} {res.values[p.name]:12.4g}")
+            a, b = res.initial[p.name], res.values[p.name]
+            if p.transform == "so3":  # a rotation: how far it moved
+                import numpy as np
+
+                R = np.asarray(a, np.float64).T @ np.asarray(b, np.float64)
+                ang = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+                print(f"{p.name:22s} {'R0':>12s} {f'R0 + {ang:.3f} deg':>12s}")
+            else:
+                print(f"{p.name:22s} {a:12.4g} {b:12.4g}")
         print(f"{key}: NLL/step {m0['nll_per_step']:.4f} -> {m1['nll_per_step']:.4f}", end="")
         if m1["n_gt"] > 0:
             print(f", position RMSE {m0['position_rmse_m']:.3f} -> {m1['position_rmse_m']:.3f} m"
