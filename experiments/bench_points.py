@@ -18,11 +18,18 @@ Methods, every one timed with its pyramid (the frames arrive as uint8 RGB):
 - ``flow_at_points standalone``: both 3-level pyramids and ``flow_at_points`` (default: the
   per-window path, all 3 levels) in one jit;
 - ``flow_at_points in step``: the previous frame's pyramid carried, the current one built;
-- ``flow_at_points search_cov ...``: the same with ``search_cov`` (the block-slice path,
-  ``jvslam.flow._points.point_flow``; levels per point from the
-  search ellipse, as the tracker; standalone: level 0 of each frame given, the coarser levels
-  built inside only when a point needs them; in step: levels that no point uses are dropped
-  by XLA since the step does not return the pyramid);
+- ``flow_at_points search_cov standalone``: ``search_cov`` (the block-slice path,
+  ``jvslam.flow._points.point_flow``; levels per point from the search ellipse, as the
+  tracker): both uint8 host frames given as level 0 (``(img,)``; only the blocks read are
+  converted to float, coarser levels built inside only when a point needs them);
+- ``flow_at_points search_cov in step``: the same in a jitted step whose state is the previous
+  uint8 frame (a device array), the current one arriving from the host;
+- ``flow_at_points search_cov in step, float pyramids``: as sessions before 9: the previous
+  frame's float 3-level pyramid carried, the current one built in the step (``build_pyramid``:
+  the whole frame converted to float; levels no point uses dropped by XLA);
+- ``... unaligned host frames``: the standalone call on frames that are not 64-byte aligned
+  (the default frames are: JAX's CPU client then uses the host buffer without a copy;
+  otherwise entering the call copies each frame, ~0.25 ms for 640x480 RGB);
 - ``--slices-all``: also the block-slice path at all 3 levels (``point_slices=True``).
 
 Timing: all methods of one N interleaved round-robin (``--repeats`` rounds after warm-up),
@@ -56,6 +63,24 @@ def load_pair():  # noqa: ANN201 - FlowPair
 
     pair = syn.real_warp_pair("gopro", 60)
     return pair if pair is not None else syn.procedural_pair(0)
+
+
+def aligned_frame(img: np.ndarray, align: int = 64) -> np.ndarray:
+    """A copy of ``img`` whose buffer starts on an ``align``-byte boundary."""
+    buf = np.empty(img.nbytes + align, np.uint8)
+    off = (-buf.ctypes.data) % align
+    out = buf[off : off + img.nbytes].view(img.dtype).reshape(img.shape)
+    out[...] = img
+    return out
+
+
+def unaligned_frame(img: np.ndarray) -> np.ndarray:
+    """A copy of ``img`` whose buffer starts 16 bytes after a 64-byte boundary."""
+    buf = np.empty(img.nbytes + 128, np.uint8)
+    off = (-buf.ctypes.data) % 64 + 16
+    out = buf[off : off + img.nbytes].view(img.dtype).reshape(img.shape)
+    out[...] = img
+    return out
 
 
 def sample_points(pair, n: int, offset: float):  # noqa: ANN001, ANN201
@@ -100,7 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     from jvslam._status import Status
 
     pair = load_pair()
-    img0, img1 = pair.img0, pair.img1
+    # 64-byte-aligned host frames (as a decoder writing into a preallocated buffer gives):
+    # JAX's CPU client reads them in place; unaligned ones are copied on every call
+    img0, img1 = aligned_frame(pair.img0), aligned_frame(pair.img1)
+    un0, un1 = unaligned_frame(pair.img0), unaligned_frame(pair.img1)
     h, w = img0.shape[:2]
     cfg = F.FlowConfig()
     if args.rectify_deg is not None:
@@ -122,11 +150,13 @@ def main(argv: list[str] | None = None) -> int:
         t_step = jax.jit(lambda im, t, p, c: F.track_point_templates(build(im), t, p, c, cfg))
         f_alone = jax.jit(lambda a, b, x, i: F.flow_at_points(build(a), build(b), x, i, cfg))
         f_step = jax.jit(lambda p0, b, x, i: F.flow_at_points(p0, build(b), x, i, cfg))
-        # levels from the search ellipse (coarser levels built inside only when needed)
+        # levels from the search ellipse (coarser levels built inside only when needed); the
+        # uint8 frames as level 0 (only the blocks read are converted)
         c_alone = jax.jit(lambda a, b, x, i, c: F.flow_at_points(
-            (F.to_float_image(a),), (F.to_float_image(b),), x, i, cfg, search_cov=c))  # fmt: skip
-        c_step = jax.jit(lambda p0, b, x, i, c: F.flow_at_points(
+            (a,), (b,), x, i, cfg, search_cov=c))  # fmt: skip
+        c_pyr = jax.jit(lambda p0, b, x, i, c: F.flow_at_points(
             p0, build(b), x, i, cfg, search_cov=c))  # fmt: skip
+        dev0 = jax.device_put(img0)  # the step's state: the previous frame, on the device
 
         def lk(pts=pts, pred=pred):  # noqa: ANN001, ANN202
             g0 = cv2.cvtColor(img0, cv2.COLOR_RGB2GRAY)
@@ -143,8 +173,12 @@ def main(argv: list[str] | None = None) -> int:
             "flow_at_points standalone": partial(f_alone, img0, img1, pts, init),
             "flow_at_points in step": partial(f_step, pyr0, img1, pts, init),
             "flow_at_points search_cov standalone": partial(c_alone, img0, img1, pts, init, cov),
-            "flow_at_points search_cov in step": partial(c_step, pyr0, img1, pts, init, cov),
-        }
+            "flow_at_points search_cov in step": partial(c_alone, dev0, img1, pts, init, cov),
+            "flow_at_points search_cov in step, float pyramids": partial(
+                c_pyr, pyr0, img1, pts, init, cov),
+            "flow_at_points search_cov standalone, unaligned host frames": partial(
+                c_alone, un0, un1, pts, init, cov),
+        }  # fmt: skip
         if args.slices_all:  # the block-slice path at all point_levels (no search_cov)
             w_step = jax.jit(lambda p0, b, x, i, w=dataclasses.replace(cfg, point_slices=True):
                              F.flow_at_points(p0, build(b), x, i, w))  # fmt: skip
@@ -175,7 +209,10 @@ def main(argv: list[str] | None = None) -> int:
         epe["flow_at_points in step"] = epe["flow_at_points standalone"]
         epe["flow_at_points search_cov standalone"] = np.linalg.norm(
             pts + np.asarray(fc.flow) - gt, axis=1)  # fmt: skip
-        epe["flow_at_points search_cov in step"] = epe["flow_at_points search_cov standalone"]
+        for k in ("in step", "in step, float pyramids", "standalone, unaligned host frames"):
+            epe[f"flow_at_points search_cov {k}"] = epe["flow_at_points search_cov standalone"]
+        fp = c_pyr(pyr0, img1, pts, init, cov)  # float frames: the same flow to float rounding
+        assert np.allclose(np.asarray(fp.flow), np.asarray(fc.flow), atol=1e-3)
         if args.slices_all:
             fw = w_step(pyr0, img1, pts, init)
             epe["flow_at_points point_slices, all levels, in step"] = np.linalg.norm(

@@ -262,3 +262,29 @@ def test_flow_at_points_slices_known_shift_and_rotation(synthetic):
         assert np.max(err) < 0.05 and np.median(err) < 0.02, err
         np.testing.assert_allclose(np.degrees(np.asarray(r.alpha)), 2.0, atol=0.1)
         assert not np.any(np.asarray(r.failed)) and np.all(np.isfinite(np.asarray(r.cov)))
+
+
+def test_point_samplers_uint8_frame_match_float():
+    """The block-slice samplers read a uint8 frame by converting only the blocks (issue 14):
+    the same values as on the float frame ``to_float_image`` makes of it, for the plain
+    blocks, the sheared (rotated) blocks with 3 and 1 extra rows/columns, the border
+    gathers and a coarser level built from the uint8 frame."""
+    from jvslam.flow import _points as P
+
+    rng = np.random.default_rng(3)
+    u8 = rng.integers(0, 256, (80, 100, 3), dtype=np.uint8)
+    f32 = F.to_float_image(u8)
+    tl = jnp.asarray(rng.uniform(8.0, 40.0, (5, 2)), jnp.float32)  # blocks inside the frame
+    np.testing.assert_array_equal(P._slice_blocks(u8, tl, 20, 15), P._slice_blocks(f32, tl, 20, 15))
+    alpha = jnp.asarray(rng.uniform(-0.04, 0.04, 5), jnp.float32)
+    d = jnp.asarray(rng.uniform(-1.0, 1.0, (5, 2)), jnp.float32)
+    o = tl + 12.0
+    s8 = P._shear_sampler(u8, o, (20, 15), 3, alpha)(d)
+    np.testing.assert_array_equal(s8, P._shear_sampler(f32, o, (20, 15), 3, alpha)(d))
+    small = alpha * (0.9 * P._shear_max_rad((20, 15), 1) / 0.04)  # within the 1-row bound
+    np.testing.assert_allclose(P._shear_sampler(u8, o, (20, 15), 3, small, 1)(d),
+                               P._shear_sampler(f32, o, (20, 15), 3, small)(d), atol=1e-6)  # fmt: skip
+    xy = jnp.asarray(rng.uniform(-2.0, 82.0, (5, 4, 6, 2)), jnp.float32)  # some outside
+    for a, b in zip(P._grid_gather(u8, xy), P._grid_gather(f32, xy), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(P._level_image((u8,), 2), F.build_pyramid(u8, 3)[2], atol=1e-6)

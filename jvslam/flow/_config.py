@@ -107,6 +107,9 @@ class FlowConfig(eqx.Module):
         point_rounds: :func:`track_point_templates`: at most this many resampling rounds per
             level (a point that reached the patch margin, or rotated further, is resampled
             around its new estimate).
+        point_rot_iters: :func:`flow_at_points` (block-slice path): Gauss-Newton steps of the
+            rotated round at the finest level (1 step: EPE mean 0.058 instead of 0.051 px on
+            the ``bench_points`` pair, ~20 % less time).
         point_min_quality: :func:`track_point_templates`: a match with a lower ``quality``
             is ``LOST`` (0.2: a standard deviation of ~1 px along the weakest direction).
         neighbour_levels: on the finest ``neighbour_levels`` window levels each window
@@ -185,6 +188,7 @@ class FlowConfig(eqx.Module):
     point_min_quality: float = 0.2
     point_rectify_deg: float = 1.0
     point_rounds: int = 2
+    point_rot_iters: int = 2
     neighbour_levels: int = 2
     neighbour_stride: int = 3
     neighbour_margin: float = 0.75

@@ -28,7 +28,7 @@ import numpy as np
 from ._config import FlowConfig
 from ._inverse_compositional import inverse_compositional
 from ._points import levels_for_radius, point_flow, search_radius
-from ._pyramid import build_pyramid, pyramid_shapes
+from ._pyramid import build_pyramid, pyramid_shapes, to_float_image
 from ._quality import MatchQuality, combined_quality, match_quality, median_test
 from ._search import SearchResult, descent, gauss_newton, particles
 from ._template import (
@@ -486,10 +486,12 @@ def flow_at_points(
     matcher (``point_gn_iters`` iterations per level).
 
     Args:
-        pyr0, pyr1: pyramids of both frames (:func:`build_pyramid`). Without ``search_cov``
-            the levels used are ``min(point_levels, len(pyr0), len(pyr1))``; with it, levels
-            beyond the ones given are built inside, only when a point needs them (so ``(img,)``
-            suffices when every search ellipse is small).
+        pyr0, pyr1: pyramids of both frames (:func:`build_pyramid`); a level may also be the
+            (H, W, 3) uint8 frame itself (0..255): the block-slice path then converts only the
+            blocks it reads, not the frame (the per-window path converts the levels). Without
+            ``search_cov`` the levels used are ``min(point_levels, len(pyr0), len(pyr1))``;
+            with it, levels beyond the ones given are built inside, only when a point needs
+            them (so ``(img,)`` suffices when every search ellipse is small).
         points_xy: (N, 2) window centres in frame-0 level-0 px.
         init: (N, 3) initial ``(tx, ty, alpha)``, level-0 px and rad (e.g. the EKF prediction).
         config: static settings. key: PRNG key for the descent/particle strategies.
@@ -536,6 +538,7 @@ def flow_at_points(
         )(res, tmpl)
         return _result(pts, res, q, 1.0, (), (n, 1), config.fail_quality)
     key = jax.random.PRNGKey(0) if key is None else key
+    pyr0, pyr1 = (tuple(to_float_image(p) for p in pyr) for pyr in (pyr0, pyr1))
     n_lv = min(config.point_levels, len(pyr0), len(pyr1))
     for i, p in enumerate(range(n_lv - 1, -1, -1)):
         scale = float(2**p)

@@ -250,12 +250,31 @@ def levels_for_radius(radius: Array, config: FlowConfig = FlowConfig()) -> Array
     return n
 
 
+def _unit(x: Array) -> Array:
+    """float32 in [0, 1] of image values: uint8 0..255 scaled by 1/255 (as
+    :func:`~jvslam.flow.to_float_image`, bit-identical), float unchanged."""
+    if x.dtype == jnp.uint8:
+        return x.astype(jnp.float32) * np.float32(1.0 / 255.0)
+    return x.astype(jnp.float32)
+
+
+def _materialise(tree):  # noqa: ANN001, ANN202
+    """``tree`` unchanged, but computed before what reads it: XLA:CPU fuses cheap elementwise
+    producers into every consumer (a per-point sine or a pyramid level is then recomputed per
+    sampled pixel and tap) and drops ``lax.optimization_barrier``; a conditional is a fusion
+    boundary (one extra thunk, ~2-5 us)."""
+    leaf = next(x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating))
+    leaf = leaf.reshape(-1)[0]  # a float: ``x == x`` is not folded (NaN), an int's would be
+    return jax.lax.cond(leaf == leaf, lambda: tree, lambda: jax.tree.map(jnp.zeros_like, tree))
+
+
 def _level_image(pyr: tuple[Array, ...], lv: int) -> Array:
-    """Pyramid level ``lv`` (float32), built from the finest given level when ``pyr`` is
-    shorter (so that a level no point needs is never computed: call this inside a branch)."""
+    """Pyramid level ``lv`` (float32 in [0, 1]; a uint8 level is converted), built from the
+    finest given level when ``pyr`` is shorter (so that a level no point needs is never
+    computed: call this inside a branch)."""
     if lv < len(pyr):
-        return jnp.asarray(pyr[lv], jnp.float32)
-    img = jnp.asarray(pyr[-1], jnp.float32)
+        return _unit(jnp.asarray(pyr[lv]))
+    img = _unit(jnp.asarray(pyr[-1]))
     for _ in range(lv - len(pyr) + 1):
         img = pyr_down(img)
     return img
@@ -289,59 +308,71 @@ def _slice_sampler(img: Array, origin: Array, window: tuple[int, int], m: int): 
 SHEAR_PAD = 3
 
 
-def _shear_max_rad(window: tuple[int, int]) -> float:
-    """Largest rotation (rad) :func:`_shear_sampler` handles for a template of ``window``."""
-    side = max(window) + 2 + SHEAR_PAD
-    return float(np.arctan((SHEAR_PAD - 1) / side))
-
-
-def _shear_sampler(img: Array, origin: Array, window: tuple[int, int], m: int, alpha: Array):  # noqa: ANN202
-    """Like :func:`_slice_sampler` for a grid rotated by small ``alpha`` (N,) rad (at most
-    :func:`_shear_max_rad`): the rotation is applied as a vertical shear per block column
-    followed by a horizontal shear per row (two passes of linear interpolation with one
-    weight per column / row), on one block slice per point, so rotated points need no
-    per-pixel gathers. Exact for ``alpha = 0``; for ``alpha != 0`` the sample positions are
-    ``o + (ux - sin(a) uy, uy + tan(a) (X - ox))`` instead of ``o + R(a) u``: a scale error of
-    order ``a^2`` about the template centre (< 0.01 px at 2 deg over a 20 px template), no
-    shift bias. Only for points whose block stays inside the frame (``_near_border`` with
-    margin ``m + SHEAR_PAD + 1``)."""
+def _shear_max_rad(window: tuple[int, int], e: int = SHEAR_PAD) -> float:
+    """Largest rotation (rad) :func:`_shear_sampler` handles for a template of ``window`` with
+    ``e`` extra block rows/columns (the per-column / per-row integer offsets of the two shears
+    stay within ``0..e``: ``|tan a| (tw + e) <= e`` and ``|sin a| (th - 1) <= e``; 5 % margin;
+    ``e = SHEAR_PAD``: the original, more conservative bound, 4.6 deg for 20x15)."""
     tw, th = window
-    e = SHEAR_PAD
+    if e == SHEAR_PAD:
+        side = max(window) + 2 + SHEAR_PAD
+        return float(np.arctan((SHEAR_PAD - 1) / side))
+    rows = np.arcsin(min(0.95 * e / max(th - 1, 1), 1.0))
+    return float(min(np.arctan(0.95 * e / (tw + e)), rows))
+
+
+def _shear_sampler(img: Array, origin: Array, window: tuple[int, int], m: int, alpha: Array,
+                   e: int = SHEAR_PAD):  # fmt: skip  # noqa: ANN202
+    """Like :func:`_slice_sampler` for a grid rotated by small ``alpha`` (N,) rad (at most
+    :func:`_shear_max_rad` for ``e``): the rotation is applied as a vertical shear per block
+    column followed by a horizontal shear per row (two passes of linear interpolation with one
+    weight per column / row), on one block slice per point (``e`` extra rows and columns), so
+    rotated points need no per-pixel gathers. Exact for ``alpha = 0``; for ``alpha != 0`` the
+    sample positions are ``o + (ux - sin(a) uy, uy + tan(a) (X - ox))`` instead of
+    ``o + R(a) u``: a scale error of order ``a^2`` about the template centre (< 0.01 px at
+    2 deg over a 20 px template), no shift bias. Only for points whose block stays inside the
+    frame (``_near_border`` with margin ``m + SHEAR_PAD + 1``). ``img`` float or uint8 (only
+    the blocks are converted). Batched over the points in the (N, rows, 3 cols) layout of the
+    frame's rows (no (.., 3) reshapes inside the pixel loops)."""
+    tw, th = window
     hb, wb = th + 1 + e, tw + 1 + e
     h, w, _ = img.shape
     rows = img.reshape(h, w * 3)
     half = np.array([(tw - 1) / 2.0, (th - 1) / 2.0], np.float32)
-    qy = np.arange(th, dtype=np.float32) - half[1]
+    qy = (np.arange(th, dtype=np.float32) - half[1])[None]
+    xcol = np.arange(wb, dtype=np.float32)[None]
 
-    def one(o: Array, a: Array, d: Array) -> Array:
-        dd = jnp.clip(d, -float(m), float(m))
-        sn, t = jnp.sin(a), jnp.tan(a)
+    def sample(delta: Array) -> Array:
+        dd = jnp.clip(delta, -float(m), float(m))
+        sn, t = jnp.sin(alpha)[:, None], jnp.tan(alpha)[:, None]
         # pass 2 (rows): X of row j's first pixel
-        xl = o[0] - half[0] + dd[0] - sn * (qy + dd[1])  # (th,)
+        xl = origin[:, 0:1] - half[0] + dd[:, 0:1] - sn * (qy + dd[:, 1:2])  # (N, th)
         ic = jnp.floor(xl)
-        c0 = jnp.min(ic)
-        e2 = jnp.clip(ic - c0, 0, e).astype(jnp.int32)
-        fc = xl - ic
+        c0 = jnp.min(ic, axis=1, keepdims=True)
+        e2 = jnp.clip(ic - c0, 0, e).astype(jnp.int32)[:, :, None]
+        fc = (xl - ic)[:, :, None]
         # pass 1 (columns X = c0 .. c0 + wb - 1): Y of row 0
-        xs = c0 + jnp.arange(wb, dtype=jnp.float32)
-        yt = o[1] - half[1] + dd[1] + t * (xs - o[0])  # (wb,)
+        yt = origin[:, 1:2] - half[1] + dd[:, 1:2] + t * (c0 + xcol - origin[:, 0:1])  # (N, wb)
         ib = jnp.floor(yt)
-        r0 = jnp.min(ib)
-        e1 = jnp.clip(ib - r0, 0, e).astype(jnp.int32)
-        fb = yt - ib
-        b = jax.lax.dynamic_slice(rows, (r0.astype(jnp.int32), 3 * c0.astype(jnp.int32)),
-                                  (hb, 3 * wb)).reshape(hb, wb, 3)  # fmt: skip
-        k = b[0 : th + 1]
+        r0 = jnp.min(ib, axis=1, keepdims=True)
+        e1 = jnp.repeat(jnp.clip(ib - r0, 0, e).astype(jnp.int32), 3, axis=1)[:, None, :]
+        fb = jnp.repeat(yt - ib, 3, axis=1)[:, None, :]
+        st = jnp.concatenate([r0, 3.0 * c0], axis=1).astype(jnp.int32)
+        # materialised: fused into the pixel loops, XLA:CPU recomputes sin, tan and the
+        # offsets per pixel and tap
+        e1, fb, e2, fc, st = _materialise((e1, fb, e2, fc, st))
+        b = jax.vmap(lambda s_: jax.lax.dynamic_slice(rows, (s_[0], s_[1]), (hb, 3 * wb)))(st)
+        b = _unit(b)  # (N, hb, 3 wb)
+        k = b[:, 0 : th + 1]
         for i in range(1, e + 1):
-            k = jnp.where((e1 == i)[None, :, None], b[i : i + th + 1], k)
-        k = k[:-1] + fb[None, :, None] * (k[1:] - k[:-1])  # (th, wb, 3)
-        ll = k[:, 0 : tw + 1]
+            k = jnp.where(e1 == i, b[:, i : i + th + 1], k)
+        k = k[:, :-1] + fb * (k[:, 1:] - k[:, :-1])  # (N, th, 3 wb)
+        ll = k[:, :, 0 : 3 * (tw + 1)]
         for i in range(1, e + 1):
-            ll = jnp.where((e2 == i)[:, None, None], k[:, i : i + tw + 1], ll)
-        out = ll[:, :-1] + fc[:, None, None] * (ll[:, 1:] - ll[:, :-1])  # (th, tw, 3)
-        return out.reshape(th, tw * 3)
+            ll = jnp.where(e2 == i, k[:, :, 3 * i : 3 * (i + tw + 1)], ll)
+        return ll[:, :, :-3] + fc * (ll[:, :, 3:] - ll[:, :, :-3])  # (N, th, 3 tw)
 
-    return lambda delta: jax.vmap(one)(origin, alpha, delta)
+    return sample
 
 
 def _near_border(origin: Array, hw: tuple[int, int], window: tuple[int, int], m: int) -> Array:
@@ -704,13 +735,15 @@ def _empty_eval(n: int) -> Evaluation:
 def _slice_blocks(img: Array, top_left: Array, gw: int, gh: int) -> Array:
     """(N, gh, gw * 3) bilinear samples of ``img`` (H, W, 3) on unrotated ``gw x gh`` grids whose
     first sample is at ``top_left`` (N, 2) (x, y; level px): one (gh + 1, gw + 1)-pixel block slice
-    per point, the same weights for all its pixels. Only for blocks inside the frame."""
+    per point, the same weights for all its pixels. Only for blocks inside the frame. ``img``
+    float in [0, 1] or uint8 (only the blocks are converted, :func:`_unit`)."""
     h, w, _ = img.shape
     rows = img.reshape(h, w * 3)
     k = jnp.floor(top_left)
     f = top_left - k
     k = k.astype(jnp.int32)
     b = jax.vmap(lambda t: jax.lax.dynamic_slice(rows, (t[1], 3 * t[0]), (gh + 1, 3 * (gw + 1))))(k)
+    b = _unit(b)  # a uint8 frame: only the blocks are converted
     fx, fy = f[:, 0, None, None], f[:, 1, None, None]
     bx = b[:, :, :-3] + fx * (b[:, :, 3:] - b[:, :, :-3])
     return bx[:, :-1] + fy * (bx[:, 1:] - bx[:, :-1])
@@ -726,8 +759,9 @@ def _blocks_inside(top_left: Array, hw: tuple[int, int], gw: int, gh: int, m: fl
 
 
 def _grid_gather(img: Array, xy: Array) -> tuple[Array, Array]:
-    """Bilinear samples (N, gh, gw * 3) and validity (same, float) at points (N, gh, gw, 2)."""
-    v, ok = bilinear_sample(img, xy)
+    """Bilinear samples (N, gh, gw * 3) and validity (same, float) at points (N, gh, gw, 2)
+    (``img`` float, or uint8: converted whole, this is the rare border / large-rotation path)."""
+    v, ok = bilinear_sample(_unit(img), xy)
     n, gh, gw = ok.shape
     okf = jnp.repeat(ok.astype(jnp.float32), 3, axis=-1)
     return v.reshape(n, gh, gw * 3), okf.reshape(n, gh, gw * 3)
@@ -918,11 +952,6 @@ def _flow_round(img: Array, tp: _PointTemplate, window: tuple[int, int], pos: Ar
     return new_pos, a_x, step, ev
 
 
-#: Gauss-Newton steps of :func:`point_flow`'s rotated round at the finest level (1 step: mean
-#: EPE 0.060 instead of 0.051 px on the bench_points pair).
-ROT_ROUND_ITERS = 2
-
-
 def point_flow(
     pyr0: tuple[Array, ...],
     pyr1: tuple[Array, ...],
@@ -938,7 +967,7 @@ def point_flow(
     point (``config.window``; ``fine_window`` at level 0) and ``point_track_iters_at(level)``
     inverse-compositional Gauss-Newton steps of frame 1's grid, on a grid rotated by the current
     rotation (shears) where that exceeds ``point_rectify_deg``; at level 0 one more round
-    (``ROT_ROUND_ITERS`` steps) on the grid rotated by the estimate when any point's rotation
+    (``point_rot_iters`` steps) on the grid rotated by the estimate when any point's rotation
     estimate moved by more than ``point_rectify_deg`` (``point_rounds >= 2``). Levels >= 1
     get a zero margin so that every point is sliced; level 0 is sliced unless a point is near
     the border (then gathers for all, ``lax.cond``); steps are clipped to ``PATCH_MARGIN`` px
@@ -969,8 +998,9 @@ def point_flow(
             wl = windows[lv]
             mp = max(wl) + PATCH_MARGIN + SHEAR_PAD + 3  # zero margin: every block sliced
             # materialised once (fused into the block gathers, XLA:CPU would recompute the
-            # pyramid level per gathered pixel and iteration: ~6 ms per level for 64 points)
-            i0, i1 = jax.lax.optimization_barrier(
+            # pyramid level per gathered pixel and iteration: ~6 ms per level for 64 points;
+            # lax.optimization_barrier does not prevent that on XLA:CPU)
+            i0, i1 = _materialise(
                 tuple(jnp.pad(_level_image(p_, lv), ((mp, mp), (mp, mp), (0, 0)))
                       for p_ in (pyr0, pyr1)))  # fmt: skip
             tp = _point_template(i0, pts / s, wl, config, mp)
@@ -988,7 +1018,8 @@ def point_flow(
             p_l, a_l = jax.lax.cond(jnp.any(use), run, lambda pos=pos, alpha=alpha: (pos, alpha))
         pos = jnp.where(use[:, None], p_l, pos)
         alpha = jnp.where(use, a_l, alpha)
-    i0, i1 = _level_image(pyr0, 0), _level_image(pyr1, 0)
+    # level 0 as given (uint8 or float): the samplers convert only the blocks they read
+    i0, i1 = jnp.asarray(pyr0[0]), jnp.asarray(pyr1[0])
     tp = _point_template(i0, pts, windows[0], config)
     n_it = config.point_track_iters_at(0)
 
@@ -1005,9 +1036,10 @@ def point_flow(
     if config.point_rounds >= 2:
         a_r2 = jnp.where(jnp.abs(alpha) > thr, alpha, 0.0)
         again = jnp.any(jnp.abs(a_r2 - a_r) > thr)
+        n_rot = config.point_rot_iters
         pos, alpha, step, ev = jax.lax.cond(
             again,
-            lambda: (lambda r: (r[0], a_r2 + r[1], r[2], r[3]))(fine(pos, a_r2, ROT_ROUND_ITERS)),
+            lambda: (lambda r: (r[0], a_r2 + r[1], r[2], r[3]))(fine(pos, a_r2, n_rot)),
             lambda: (pos, alpha, step, ev),
         )
     params = jnp.concatenate([pos - pts, alpha[:, None]], 1)
