@@ -1105,8 +1105,8 @@ def calibrate_from_rotations(
     if kind != "gyro":
         warn.append(
             "attitude-only telemetry: the mount rotation is relative to the flight controller's "
-            "attitude estimate, whose slowly varying error (0.5-2 deg on the simulator's FC; "
-            "its mean over the flight) enters it one to one and is not in its std"
+            "attitude estimate, whose slowly varying error (its mean over the flight: 0.3-3.7 "
+            "deg on the simulator's 60 s flights) enters it one to one and is not in its std"
         )
     if ev[0] < 1e-3 * ev[2]:
         ax = evec[:, 0]
