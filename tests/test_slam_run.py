@@ -36,11 +36,15 @@ CHUNK = 48
 
 
 @pytest.fixture(scope="module")
-def flight():
+def sim_ds():
     from jvslam.sim import SimConfig, Simulation
 
-    sim = Simulation(SimConfig(duration_s=7.0, seed=4))
-    ds = sim.dataset()
+    return Simulation(SimConfig(duration_s=7.0, seed=4)).dataset()
+
+
+@pytest.fixture(scope="module")
+def flight(sim_ds):
+    ds = sim_ds
     calib = CameraCalibration.from_dataset_truth(ds)
     steps = build_replay_steps(ds, t_offset_cam_to_imu=calib.t_offset_cam_to_imu)
     meas = prepare_ins_measurements(steps, ds.reference_lla)
@@ -154,3 +158,42 @@ def test_black_flight_follows_telemetry_and_stays_consistent(flight):
     err = out.robot_mean[s, 0:3] - p_gt[s]
     sd = np.sqrt(out.robot_cov_diag[s, 0:3])
     assert np.mean(np.abs(err) < 3 * sd) > 0.9
+
+
+def test_slam_model_is_run_slams_step_and_its_loss_terms_equal_run_slams_outputs(
+    sim_ds, flight, clean
+):
+    """jvslam.tune.SlamModel replays slam_step itself (not a copy): on the same flight its
+    NLL and position-error terms equal those of run_slam's outputs (the gradient of this
+    replay against central differences: experiments/slam_grad_check.py, docs/tuning.md)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jvslam.tune import (
+        Loss,
+        SlamModel,
+        make_objective,
+        prepare_slam_flight,
+        put_batch,
+        slam_param_set,
+        stack_flights,
+    )
+
+    steps, _, calib, _, _ = flight
+    fl = prepare_slam_flight(sim_ds, calib, CFG, settle_s=1.0)
+    assert fl.frames.shape[0] == len(steps)
+    pset = slam_param_set(CFG, tune=["sigma_pixel", "sigma_gps_h"])
+    assert "sigma_attitude" not in pset.names  # the FC attitude error state's white part
+    with jax.enable_x64(True):
+        batch = put_batch(stack_flights([fl], CHUNK))
+        val, _ = make_objective(SlamModel(CFG, chunk=CHUNK), pset, Loss(nll=1.0, position=1.0))
+        _, m0 = val(jnp.asarray(pset.to_unconstrained()), batch)
+    out = clean
+    assert np.sum(out.n_inliers) > 50  # visual updates are part of the replay
+    assert np.all(np.isfinite(out.log_likelihood)) and np.sum(out.log_likelihood != 0) > 0
+    nll = -np.sum(out.log_likelihood) / np.sum(np.asarray(steps.step_valid))
+    np.testing.assert_allclose(float(m0["nll_per_step"]), nll, rtol=1e-9)
+    gv = np.asarray(fl.ins.gt_valid)
+    e = out.robot_mean[gv, 0:3] - np.asarray(fl.ins.p_gt)[gv]
+    rmse = np.sqrt(np.mean(np.sum(e * e, 1)))
+    np.testing.assert_allclose(float(m0["position_rmse_m"]), rmse, rtol=1e-9)
