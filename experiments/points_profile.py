@@ -12,6 +12,13 @@ PyrLK's median in the same rounds, EPE against the exact flow.
 ``--floor``: instead, the fixed costs any jitted point tracker pays on this CPU next to
 PyrLK's own pieces (one jitted call with a host uint8 frame, uint8 -> float, 1-3-level RGB
 pyramids, one ``pyr_down``, cv2 grey conversion and grey pyramid, 1-level LK), medians / minima.
+
+``--trace``: instead, an XLA profiler trace (``jax.profiler.trace``) of ``--repeats`` calls of
+``flow_at_points(..., search_cov=sigma^2 I)`` on the uint8 frames (the bench's standalone
+row) per N, and the thunks (fusions, dots, conditionals) by self time per call, summed over
+XLA's threads (the tracing itself slows small thunks; read the shares, not the sums):
+
+    nice -n 10 .venv/bin/python experiments/points_profile.py --trace --points 64 [--sigma 0.58]
 """
 
 from __future__ import annotations
@@ -34,9 +41,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--points", type=int, nargs="+", default=[1, 64, 256])
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--floor", action="store_true", help="time the fixed costs only")
+    ap.add_argument("--trace", action="store_true", help="XLA profile of the search_cov call")
+    ap.add_argument("--sigma", type=float, default=0.58, help="--trace: search std, px")
+    ap.add_argument("--top", type=int, default=25, help="--trace: thunks listed")
     args = ap.parse_args(argv)
     if args.floor:
         return floor(args.points, args.repeats)
+    if args.trace:
+        return trace(args.points, args.repeats, args.sigma, args.top)
 
     import cv2
     import jax
@@ -157,6 +169,68 @@ def floor(points: list[int], repeats: int) -> int:
     print("| piece | ms median | ms min |\n|---|---|---|")
     for k, v in times.items():
         print(f"| {k} | {np.median(v):.3f} | {np.min(v):.3f} |")
+    return 0
+
+
+def trace(points: list[int], repeats: int, sigma: float, top: int) -> int:
+    """Per-thunk self times of the search_cov call from an XLA profiler trace (module doc)."""
+    import collections
+    import tempfile
+
+    import jax
+
+    import jvslam.flow as F
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_points import aligned_frame, load_pair, sample_points
+
+    pair = load_pair()
+    img0, img1 = aligned_frame(pair.img0), aligned_frame(pair.img1)
+    cfg = F.FlowConfig()
+    f = jax.jit(lambda a, b, x, i, c: F.flow_at_points((a,), (b,), x, i, cfg, search_cov=c))
+    for n in points:
+        pts, _, pred = sample_points(pair, n, 1.0)
+        cov = np.tile(np.eye(2, dtype=np.float32) * sigma**2, (n, 1, 1))
+        init = np.concatenate([pred - pts, np.zeros((n, 1), np.float32)], 1)
+        args = (img0, img1, pts, init, cov)
+        for _ in range(3):
+            jax.block_until_ready(f(*args))
+        with tempfile.TemporaryDirectory() as d:
+            with jax.profiler.trace(d):
+                for _ in range(repeats):
+                    jax.block_until_ready(f(*args))
+            fn = next(Path(d).rglob("*.xplane.pb"))
+            prof = jax.profiler.ProfileData.from_file(str(fn))
+        self_ns: collections.Counter = collections.Counter()
+        count: collections.Counter = collections.Counter()
+        for plane in prof.planes:
+            for line in plane.lines:
+                if line.name == "python":
+                    continue
+                evs = sorted(((e.start_ns, e.start_ns + e.duration_ns, e.name)
+                              for e in line.events), key=lambda t: (t[0], -t[1]))  # fmt: skip
+                stack: list[list] = []  # [end, name, children's time, duration]
+                for s0, e0, name in evs:
+                    while stack and stack[-1][0] <= s0:
+                        _end, nm, ch, dur = stack.pop()
+                        self_ns[nm] += dur - ch
+                    if stack:
+                        stack[-1][2] += e0 - s0
+                    stack.append([e0, name, 0, e0 - s0])
+                    count[name] += 1
+                for _end, nm, ch, dur in stack:
+                    self_ns[nm] += dur - ch
+        thunks = {k: v for k, v in self_ns.items() if not k.startswith(("ThunkExecutor", "end:",
+                                                                          "Threadpool"))}  # fmt: skip
+        total = sum(thunks.values())
+        print(f"\nN={n}, sigma {sigma} px, {repeats} traced calls, load {os.getloadavg()[0]:.1f}; "
+              f"{sum(count[k] for k in thunks) / repeats:.0f} thunks per call, their self time "
+              f"{total / repeats / 1e3:.0f} us per call; executor self time "
+              f"{self_ns['ThunkExecutor::Execute'] / repeats / 1e3:.0f} us\n")  # fmt: skip
+        print("| thunk | us per call (self) | share of thunks | per call |\n|---|---|---|---|")
+        for k, v in sorted(thunks.items(), key=lambda kv: -kv[1])[:top]:
+            print(f"| {k} | {v / repeats / 1e3:.1f} | {v / total:.3f} | "
+                  f"{count[k] / repeats:.1f} |")  # fmt: skip
     return 0
 
 
