@@ -729,7 +729,9 @@ def _empty_eval(n: int) -> Evaluation:
 # frame 1 read as one block slice per point with the same bilinear weights for the whole block
 # (no per-pixel gathers unless a point is near the border), a fixed number of plain
 # inverse-compositional Gauss-Newton steps per level (no while loops), the rotation estimated to
-# first order and applied by shears in one more round at the finest level.
+# first order and applied by shears in one more round at the finest level. Level 0 may be the
+# uint8 frame itself: only the blocks read are converted (converting both 640x480 frames was
+# ~1/3 of a 64-point call).
 
 
 def _slice_blocks(img: Array, top_left: Array, gw: int, gh: int) -> Array:
@@ -961,7 +963,8 @@ def point_flow(
     n_lv: Array | None = None,
 ) -> tuple[SearchResult, Template]:
     """Fast coarse-to-fine flow of N points from frame 0 to frame 1 (the engine of
-    :func:`jvslam.flow.flow_at_points`).
+    :func:`jvslam.flow.flow_at_points`). ``pyr0[0]``, ``pyr1[0]``: float32 in [0, 1] or the
+    (H, W, 3) uint8 frames (only the blocks read are converted, :func:`_unit`).
 
     Per pyramid level ``L - 1 .. 0`` (``L = config.point_levels``): frame 0's template at the
     point (``config.window``; ``fine_window`` at level 0) and ``point_track_iters_at(level)``
