@@ -95,17 +95,7 @@ def flights(seeds, duration, settle):
 
 
 def recovery(a) -> None:
-    import jax
-
-    from jvslam.tune import (
-        InsModel,
-        Loss,
-        evaluate,
-        ins_param_set,
-        make_objective,
-        random_search,
-        tune,
-    )
+    from jvslam.tune import InsModel, ins_param_set
 
     truth = true_values(sim_config(0, a.duration))
     names = list(truth) if a.params == "all" else a.params.split(",")
@@ -117,6 +107,22 @@ def recovery(a) -> None:
     test = flights(a.test, a.duration, a.settle)
     model = InsModel(chunk=a.chunk)
     pset = ins_param_set(start, tune=names)
+    compare_with_random_search(
+        train, test, pset, model, truth, start, names, a,
+        f"{len(train)} training seeds {a.train}, {len(test)} held-out seeds {a.test}, "
+        f"{a.duration:g} s flights, loss NLL; position RMSE after {a.settle:g} s",
+    )  # fmt: skip
+
+
+def compare_with_random_search(train, test, pset, model, truth, start, names, a, title):
+    """Gradient tuning (NLL) vs random search with the same post-compilation wall clock, on
+    ``train``; both scored on ``train`` and the held-out ``test`` flights next to the bad
+    start and the true values; prints the tables (``a``: iterations, lr, patience).
+    Returns ``(tune result, random-search result)``."""
+    import jax
+
+    from jvslam.tune import Loss, evaluate, make_objective, random_search, tune
+
     loss = Loss.named("nll")
     with jax.enable_x64(True):
         obj = make_objective(model, pset, loss)
@@ -145,8 +151,7 @@ def recovery(a) -> None:
         te, tem = score(vals, test)
         rows[label] = (tr, trm, te, tem)
 
-    print(f"\n{len(train)} training seeds {a.train}, {len(test)} held-out seeds {a.test}, "
-          f"{a.duration:g} s flights, loss NLL; position RMSE after {a.settle:g} s")
+    print(f"\n{title}")
     print("| values | train NLL/step | held-out NLL/step | held-out position RMSE m | "
           "held-out NEES/dof | held-out attitude RMSE deg |")
     print("|---|---|---|---|---|---|")
@@ -164,6 +169,7 @@ def recovery(a) -> None:
         ok = "yes" if abs(g / truth[n] - 1) <= 0.25 else "no"
         print(f"| {n} | {truth[n]:.3g} | {start[n]:.3g} | {g:.3g} | {g / truth[n]:.2f} | {ok} | "
               f"{r:.3g} | {r / truth[n]:.2f} |")
+    return res, rs
 
 
 def _memory(compiled) -> float:

@@ -66,8 +66,7 @@ def main() -> None:
     ap.add_argument("--calib-loss", default="nll", choices=("nll", "ate"))
     a = ap.parse_args()
 
-    import jax
-    from bench_tune import true_values
+    from bench_tune import compare_with_random_search, true_values
 
     from jvslam._cache import enable_compilation_cache
     from jvslam.filters import SlamConfig
@@ -76,8 +75,6 @@ def main() -> None:
         Loss,
         SlamModel,
         evaluate,
-        make_objective,
-        random_search,
         slam_param_set,
         tune,
     )
@@ -95,49 +92,11 @@ def main() -> None:
     # the other noise levels at the simulator's truth where it has one (frozen)
     init = {k: v for k, v in truth_all.items() if k in slam_param_set(cfg).names} | start
     pset = slam_param_set(cfg, initial=init, tune=list(PARAMS))
-    loss = Loss.named("nll")
-    with jax.enable_x64(True):
-        obj = make_objective(model, pset, loss)
-    t0 = time.perf_counter()
-    res = tune(train, pset, model=model, loss=loss, max_iterations=a.iterations,
-               learning_rate=a.lr, patience=a.patience, objective=obj, progress=True)
-    t_grad = time.perf_counter() - t0
-    print(f"gradient tuning: {len(res.history)} iterations in {t_grad:.0f} s (first, "
-          f"compiling: {res.compile_s:.0f} s), stopped: {res.stopped}", flush=True)
-    budget = t_grad - res.compile_s
-    rs = random_search(train, pset, model=model, loss=loss, time_budget_s=budget, seed=0,
-                       objective=obj, count_compile=False)
-    print(f"random search: {len(rs.history)} evaluations in {rs.wall_s - rs.compile_s:.0f} s "
-          f"after its compilation ({rs.compile_s:.0f} s)", flush=True)
-
-    def score(values, fl):
-        return evaluate(fl, pset, values, model=model, loss=loss, objective=obj)
-
-    rows = {}
-    for label, vals in (("bad defaults (10x)", start), ("true noise", truth),
-                        ("gradient tuned", res.values), ("random search", rs.values)):
-        tr, _ = score(vals, train)
-        te, tem = score(vals, test)
-        rows[label] = (tr, te, tem)
-    print(f"\nEKF-SLAM ({a.capacity} slots), training seeds {a.train}, held-out seeds {a.test}, "
-          f"{a.duration:g} s flights, loss NLL; errors after {a.settle:g} s")
-    print("| values | train NLL/step | held-out NLL/step | held-out position RMSE m | "
-          "held-out NEES/dof | held-out attitude RMSE deg |")
-    print("|---|---|---|---|---|---|")
-    for label, (tr, te, tem) in rows.items():
-        print(f"| {label} | {tr:.4f} | {te:.4f} | {tem['position_rmse_m']:.3f} | "
-              f"{tem['nees_per_dof']:.2f} | {tem['attitude_rmse_deg']:.3f} |")
-    bad = rows["bad defaults (10x)"][2]["position_rmse_m"]
-    for label in ("gradient tuned", "random search", "true noise"):
-        print(f"position error vs bad defaults, {label}: "
-              f"{100 * (rows[label][2]['position_rmse_m'] / bad - 1):+.0f} %")
-    print("\n| parameter | true | start | gradient | ratio | within 25 % | random search | ratio |")
-    print("|---|---|---|---|---|---|---|---|")
-    for n in PARAMS:
-        g, r = res.values[n], rs.values[n]
-        ok = "yes" if abs(g / truth[n] - 1) <= 0.25 else "no"
-        print(f"| {n} | {truth[n]:.3g} | {start[n]:.3g} | {g:.3g} | {g / truth[n]:.2f} | {ok} | "
-              f"{r:.3g} | {r / truth[n]:.2f} |", flush=True)
+    res, rs = compare_with_random_search(
+        train, test, pset, model, truth, start, list(PARAMS), a,
+        f"EKF-SLAM ({a.capacity} slots), training seeds {a.train}, held-out seeds {a.test}, "
+        f"{a.duration:g} s flights, loss NLL; errors after {a.settle:g} s",
+    )  # fmt: skip
 
     if not a.calibration:
         return

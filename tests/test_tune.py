@@ -283,3 +283,23 @@ def test_cli_tune_slam_arguments_are_checked_before_any_work(tmp_path, capsys):
     assert main(["tune", str(tmp_path / "missing.mcap"), "--out", out, "--filter", "slam",
                  "--params", "sigma_pixel,sigma_gps_h,R_cam_from_body"]) == 2
     assert "file not found" in capsys.readouterr().err
+
+
+def test_slam_param_set_reads_what_the_slam_reads_and_maps_back_to_its_config():
+    from jvslam.filters import SlamConfig
+    from jvslam.tune import SlamModel, slam_param_set
+    from jvslam.tune._params import slam_config_from_values
+
+    cfg = SlamConfig(pixel_sigma=1.5, ins_sigma_gps_h=0.4)
+    pset = slam_param_set(cfg, tune=["sigma_pixel", "sigma_gps_h"])
+    assert set(pset.names) <= set(SlamModel(cfg).param_names)
+    assert "sigma_attitude" not in pset.names  # the FC attitude error state's white part
+    assert pset.initial["sigma_pixel"] == 1.5 and pset.initial["sigma_gps_h"] == 0.4
+    assert pset.size == 2
+    plain = SlamConfig(fc_attitude_error_state=False)
+    assert "sigma_attitude" in slam_param_set(plain).names
+    assert "sigma_attitude" in SlamModel(plain).param_names
+    back = slam_config_from_values({"sigma_pixel": 0.7, "sigma_gps_h": 0.3}, cfg)
+    assert back.pixel_sigma == 0.7 and back.ins_sigma_gps_h == 0.3
+    with pytest.raises(ValueError, match="unknown calibration"):
+        slam_param_set(cfg, calibration={"sigma_pixel": 1.0})

@@ -290,9 +290,23 @@ def ins_param_set(
     from jvslam.filters import InsNoise
 
     init: dict[str, Any] = dict(values_from_noise(InsNoise()))
-    params = list(INS_PARAMS)
+    return _param_set(INS_PARAMS, init, _INS_NAMES, initial, tune, calibration, prior_sigma)
+
+
+def _param_set(
+    base: Sequence[Param],
+    init: dict[str, Any],
+    default_tune: Iterable[str],
+    initial: Mapping[str, Any] | None,
+    tune: Iterable[str] | None,
+    calibration: Mapping[str, Any] | None,
+    prior_sigma: Mapping[str, float] | None,
+) -> ParamSet:
+    """``base`` parameters (initial values ``init``) + calibration values, overridden by
+    ``initial``, ``tune`` (default ``default_tune``) free, the rest frozen."""
+    params = list(base)
     for k, v in (calibration or {}).items():
-        if k not in _ALL or _ALL[k] in INS_PARAMS:
+        if k not in _ALL or _ALL[k] not in CALIBRATION_PARAMS:
             known = [p.name for p in CALIBRATION_PARAMS]
             raise ValueError(f"unknown calibration parameter {k!r}; known: {known}")
         params.append(_ALL[k])
@@ -302,18 +316,13 @@ def ins_param_set(
         raise ValueError(f"unknown parameters {unknown}; known: {sorted(init)}")
     init |= dict(initial or {})
     names = [p.name for p in params]
-    tune_set = set(_INS_NAMES) if tune is None else set(tune)
+    tune_set = set(default_tune) if tune is None else set(tune)
     bad = sorted(tune_set - set(names))
     if bad:
         raise ValueError(f"cannot tune {bad}: not parameters of this set {names}")
     if not tune_set:
         raise ValueError("nothing to tune: give at least one parameter")
-    return ParamSet(
-        tuple(params),
-        init,
-        frozenset(set(names) - tune_set),
-        dict(prior_sigma or {}),
-    )
+    return ParamSet(tuple(params), init, frozenset(set(names) - tune_set), dict(prior_sigma or {}))
 
 
 def slam_noise_names(config) -> tuple[str, ...]:
@@ -345,25 +354,8 @@ def slam_param_set(
         k: v for k, v in values_from_noise(cfg.ins_noise()).items() if k in slam_noise_names(cfg)
     }
     init["sigma_pixel"] = float(cfg.pixel_sigma)
-    params = list(ins + SLAM_PARAMS)
-    for k, v in (calibration or {}).items():
-        if k not in _ALL or _ALL[k] not in CALIBRATION_PARAMS:
-            known = [p.name for p in CALIBRATION_PARAMS]
-            raise ValueError(f"unknown calibration parameter {k!r}; known: {known}")
-        params.append(_ALL[k])
-        init[k] = v
-    unknown = sorted(set(initial or {}) - set(init))
-    if unknown:
-        raise ValueError(f"unknown parameters {unknown}; known: {sorted(init)}")
-    init |= dict(initial or {})
-    names = [p.name for p in params]
-    tune_set = set(slam_noise_names(cfg)) | {"sigma_pixel"} if tune is None else set(tune)
-    bad = sorted(tune_set - set(names))
-    if bad:
-        raise ValueError(f"cannot tune {bad}: not parameters of this set {names}")
-    if not tune_set:
-        raise ValueError("nothing to tune: give at least one parameter")
-    return ParamSet(tuple(params), init, frozenset(set(names) - tune_set), dict(prior_sigma or {}))
+    default = slam_noise_names(cfg) + ("sigma_pixel",)
+    return _param_set(ins + SLAM_PARAMS, init, default, initial, tune, calibration, prior_sigma)
 
 
 def noise_from_values(log_values: Mapping[str, Array], gate_scale: float = 4.0):
