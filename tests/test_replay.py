@@ -602,11 +602,13 @@ def test_paced_order_skip_and_wall_duration(ds):
     )
     assert stats.n_delivered == len(ref) == stats.n_scheduled
     span = (ref.t_ns[-1] - ref.t_ns[0]) * 1e-9 / rate
-    # Loose upper bounds: other jobs may load this machine; the lower bound is strict.
-    assert span - 0.002 <= wall <= span + 0.3
-    assert span - 0.002 <= stats.wall_duration_s <= span + 0.25
+    # Never early (strict lower bound). The upper bounds only catch a wrong rate (e.g. a
+    # replay 20x too slow): on a loaded 2-core CI machine a compiling neighbour delayed the
+    # wake-ups by 0.5 s once (wall 0.71 s for a 0.20 s span), so no tight timing here.
+    assert span - 0.002 <= wall <= 3.0 * span + 1.0
+    assert span - 0.002 <= stats.wall_duration_s <= min(wall + 1e-3, 3.0 * span + 1.0)
     assert stats.counts["imu"] == sum(m.stream == "imu" for m in got)
-    assert np.median(stats.lateness_ns) < 5e6  # roughly on time (machine may be loaded)
+    assert np.median(stats.lateness_ns) < 2e7  # roughly on time (machine may be loaded)
 
 
 def test_paced_start_offset_and_iteration(ds):
@@ -637,9 +639,9 @@ def test_paced_slow_consumer_does_not_drift(ds):
     after = t > t[k10] + 0.1
     # ...and then it is back on schedule: a drifting replayer would stay >= 50 ms late (the
     # bound is loose because this machine may be loaded by other jobs).
-    assert np.median(late[after]) < 0.01
+    assert np.median(late[after]) < 0.03
     assert stats.n_late >= 1
-    assert t[-1] - 0.002 <= stats.wall_duration_s <= t[-1] + 0.25
+    assert t[-1] - 0.002 <= stats.wall_duration_s <= t[-1] + 1.0
 
 
 def test_paced_stop_and_ctrl_c(ds):
