@@ -153,6 +153,42 @@ def test_no_nan_in_params_or_grads_with_adversarial_inputs():
         assert all(np.isfinite(h["grad_norm"]) for h in res.history)
 
 
+def test_forward_mode_gradient_equals_reverse_mode_and_stays_finite():
+    """make_objective(mode="forward") (one vmapped jvp per coordinate) gives the reverse-mode
+    value, metrics and gradient; on adversarial data (NaN / huge measurements), where reverse
+    mode's masked NaN branches poison the gradient (ok False, zeroed), forward mode's gradient
+    stays finite and equals central differences of the guarded objective."""
+    from jvslam.tune import gradient_mode_for
+
+    f = rw_flight(3, S=96)
+    z = np.array(f.z)
+    z[::7] = np.nan
+    z[5] = 1e300
+    ps = ParamSet(RW_PARAMS, {"sigma_process": 0.3, "sigma_measurement": 2.0})
+    loss = Loss(nll=1, position=1, nees=1)
+    assert gradient_mode_for(RandomWalkModel(), ps) == "reverse"
+    with pytest.raises(ValueError, match="gradient mode"):
+        gradient_mode_for(RandomWalkModel(), ps, "sideways")
+    with jax.enable_x64(True):
+        val, vg_r = make_objective(RandomWalkModel(chunk=16), ps, loss, mode="reverse")
+        _, vg_f = make_objective(RandomWalkModel(chunk=16), ps, loss, mode="forward")
+        for fl in (f, f._replace(z=z)):
+            batch = put_batch(stack_flights([fl, rw_flight(4, S=80)], 16))
+            for u in (ps.to_unconstrained(), np.array([-3.0, 2.0])):
+                u = jnp.asarray(u, jnp.float64)
+                r, fw = vg_r(u, batch), vg_f(u, batch)
+                assert float(fw[0]) == pytest.approx(float(r[0]), rel=1e-12)
+                for k in r[1]:
+                    assert float(fw[1][k]) == pytest.approx(float(r[1][k]), rel=1e-12)
+                assert bool(fw[3]) and np.all(np.isfinite(np.asarray(fw[2])))
+                if bool(r[3]):
+                    np.testing.assert_allclose(np.asarray(fw[2]), np.asarray(r[2]), rtol=1e-9)
+                eps = 1e-6
+                fd = [(float(val(u + e, batch)[0]) - float(val(u - e, batch)[0])) / (2 * eps)
+                      for e in eps * np.eye(2)]
+                np.testing.assert_allclose(np.asarray(fw[2]), fd, rtol=1e-5)
+
+
 @pytest.fixture(scope="module")
 def ins_flight():
     from jvslam.sim import SimConfig, simulate_flight
@@ -296,6 +332,12 @@ def test_slam_param_set_reads_what_the_slam_reads_and_maps_back_to_its_config():
     assert "sigma_attitude" not in pset.names  # the FC attitude error state's white part
     assert pset.initial["sigma_pixel"] == 1.5 and pset.initial["sigma_gps_h"] == 0.4
     assert pset.size == 2
+    from jvslam.tune import gradient_mode_for
+
+    assert gradient_mode_for(SlamModel(cfg), pset) == "forward"  # few parameters
+    wide = slam_param_set(cfg, tune=list(SlamModel(cfg).param_names),
+                          calibration={"R_cam_from_body": np.eye(3), "t_offset_cam_to_imu": 0.0})
+    assert wide.size == 17 and gradient_mode_for(SlamModel(cfg), wide) == "reverse"
     plain = SlamConfig(fc_attitude_error_state=False)
     assert "sigma_attitude" in slam_param_set(plain).names
     assert "sigma_attitude" in SlamModel(plain).param_names

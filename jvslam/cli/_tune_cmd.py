@@ -69,6 +69,9 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="stop after S seconds of wall clock (compilation included)")
     p.add_argument("--chunk", type=int, default=128,
                    help="steps per rematerialised chunk of the gradient (memory, default 128)")
+    p.add_argument("--gradient-mode", choices=("auto", "reverse", "forward"), default="auto",
+                   help="how the gradient is computed (default auto: forward mode for the "
+                   "SLAM with <= 16 free coordinates, reverse mode otherwise; docs/tuning.md)")
     p.add_argument("--settle", type=float, default=5.0, metavar="S",
                    help="seconds at the start excluded from the ground-truth losses")
     add_topics_flag(p)
@@ -203,6 +206,10 @@ def run(args: argparse.Namespace) -> int:
             "(minutes)..."
         )
     model = SlamModel(cfg, chunk=min(args.chunk, 32)) if slam else InsModel(chunk=args.chunk)
+    if not quiet:
+        from jvslam.tune import gradient_mode_for
+
+        info(f"gradient by {gradient_mode_for(model, pset, args.gradient_mode)} mode")
     res = tune(
         train,
         pset,
@@ -214,6 +221,7 @@ def run(args: argparse.Namespace) -> int:
         patience=args.patience,
         time_budget_s=args.time_budget,
         progress=not quiet,
+        gradient_mode=args.gradient_mode,
     )
     comment = (
         f"loss {args.loss}, {len(train)} training / {len(val)} validation flight(s), "

@@ -27,6 +27,7 @@ from ._objective import LOSSES as LOSSES
 from ._objective import Loss as Loss
 from ._objective import batch_metrics as batch_metrics
 from ._objective import flight_sharding as flight_sharding
+from ._objective import gradient_mode_for as gradient_mode_for
 from ._objective import make_objective as make_objective
 from ._objective import put_batch as put_batch
 from ._optimise import TuneResult as TuneResult

@@ -34,7 +34,10 @@ from jvslam.tune._params import ParamSet
 
 Array = jax.Array
 
-__all__ = ["Loss", "LOSSES", "make_objective", "flight_sharding", "batch_metrics"]
+__all__ = [
+    "Loss", "LOSSES", "GRADIENT_MODES", "gradient_mode_for", "make_objective",
+    "flight_sharding", "batch_metrics",
+]  # fmt: skip
 
 _BAD = 1e12  # objective value standing for "non-finite" (finite, so comparisons work)
 
@@ -138,8 +141,25 @@ def batch_metrics(model, values: dict[str, Array], batch: Any, loss: Loss):
     return _combine(sums, loss)
 
 
+GRADIENT_MODES = ("auto", "reverse", "forward")
+FORWARD_MODE_MAX_PARAMS = 16
+
+
+def gradient_mode_for(model, pset: ParamSet, mode: str = "auto") -> str:
+    """The differentiation mode ``make_objective`` uses: ``mode`` itself, or for ``"auto"``
+    forward mode when the model prefers it (``model.gradient_mode == "forward"``, e.g.
+    :class:`~jvslam.tune.SlamModel`) and ``pset`` has at most ``FORWARD_MODE_MAX_PARAMS``
+    free unconstrained coordinates, reverse mode otherwise."""
+    if mode not in GRADIENT_MODES:
+        raise ValueError(f"gradient mode {mode!r}: choose one of {GRADIENT_MODES}")
+    if mode != "auto":
+        return mode
+    prefers = getattr(model, "gradient_mode", "reverse")
+    return "forward" if prefers == "forward" and pset.size <= FORWARD_MODE_MAX_PARAMS else "reverse"
+
+
 def make_objective(
-    model, pset: ParamSet, loss: Loss
+    model, pset: ParamSet, loss: Loss, mode: str = "auto"
 ) -> tuple[Callable[[Array, Any], tuple[Array, dict]], Callable[[Array, Any], tuple]]:
     """``(objective, value_and_grad)`` of the unconstrained vector ``u`` over a batch.
 
@@ -147,6 +167,14 @@ def make_objective(
     metrics, grad, ok)`` with the gradient sanitised (non-finite entries 0) and ``ok`` False
     when the value or any gradient entry was non-finite. Both jit-compiled, one compilation
     per batch shape.
+
+    ``mode`` (:func:`gradient_mode_for`): ``"reverse"`` (``jax.value_and_grad``: one backward
+    pass through the rematerialised replay, cost independent of the parameter count) or
+    ``"forward"`` (one ``jax.jvp`` per free coordinate, vmapped so the primal replay runs
+    once: no residuals stored, no rematerialisation, cheaper to compile; for a few
+    parameters through a replay of many small operations -- the EKF-SLAM: 4 noise levels
+    3.7x faster than reverse mode at equal values, docs/tuning.md). Both give the same
+    gradient to rounding.
     """
     unknown = sorted(set(pset.names) - set(model.param_names))
     if unknown:
@@ -154,6 +182,7 @@ def make_objective(
             f"{type(model).__name__} does not use {unknown}; its parameters: "
             f"{list(model.param_names)}"
         )
+    mode = gradient_mode_for(model, pset, mode)
 
     def value(u: Array, batch: Any) -> tuple[Array, dict]:
         u = pset.project(u)
@@ -164,8 +193,20 @@ def make_objective(
         v = jnp.where(jnp.isfinite(v), v, _BAD)
         return v, metrics
 
+    def value_and_grad(u: Array, batch: Any):
+        if mode == "reverse":
+            return jax.value_and_grad(value, has_aux=True)(u, batch)
+
+        def along(t: Array):
+            (v, metrics), (dv, _) = jax.jvp(lambda w: value(w, batch), (u,), (t,))
+            return v, metrics, dv
+
+        basis = jnp.eye(u.shape[0], dtype=u.dtype)
+        v, metrics, g = jax.vmap(along, out_axes=(None, None, 0))(basis)
+        return (v, metrics), g
+
     def vg(u: Array, batch: Any):
-        (v, metrics), g = jax.value_and_grad(value, has_aux=True)(u, batch)
+        (v, metrics), g = value_and_grad(u, batch)
         ok = (v < _BAD) & jnp.all(jnp.isfinite(g))
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         return v, metrics, g, ok

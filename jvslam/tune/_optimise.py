@@ -107,14 +107,17 @@ def write_tuned_toml(result: TuneResult, path: str | Path, base=None, comment: s
 class _Evaluator:
     """Compiled objective / gradient for one training batch and an optional validation batch."""
 
-    def __init__(self, model, pset, loss, flights, validate, devices, dtype, objective=None):
+    def __init__(self, model, pset, loss, flights, validate, devices, dtype, objective=None,
+                 gradient_mode="auto"):
         chunk = int(getattr(model, "chunk", 0))
         n_dev = len(jax.devices() if devices is None else devices)
         self.batch = put_batch(stack_flights(list(flights), chunk, n_dev), devices, dtype)
         self.vbatch = None
         if validate:
             self.vbatch = put_batch(stack_flights(list(validate), chunk, n_dev), devices, dtype)
-        self.value, self.vg = make_objective(model, pset, loss) if objective is None else objective
+        if objective is None:
+            objective = make_objective(model, pset, loss, gradient_mode)
+        self.value, self.vg = objective
         self.dtype = dtype
 
     def val(self, u):
@@ -139,6 +142,7 @@ def tune(
     devices: Any = None,
     progress: bool | Callable[[dict], None] = True,
     objective: tuple | None = None,
+    gradient_mode: str = "auto",
 ) -> TuneResult:
     """Tune ``pset``'s free parameters by gradient descent through whole-flight replays.
 
@@ -156,6 +160,8 @@ def tune(
         progress: True for a tqdm bar on stderr, or a callback receiving each history row.
         objective: ``make_objective(model, pset, loss)`` to reuse (its compiled code is
             shared with other calls on batches of the same shape).
+        gradient_mode: ``"auto"`` / ``"reverse"`` / ``"forward"`` (:func:`make_objective`;
+            auto: forward mode for a model that prefers it with <= 16 free coordinates).
 
     Runs in float64 (the caller's x64 setting is restored afterwards).
     """
@@ -165,7 +171,8 @@ def tune(
     loss = Loss.named(loss) if isinstance(loss, str) else loss
     t_start = time.perf_counter()
     with jax.enable_x64(True):
-        ev = _Evaluator(model, pset, loss, flights, validate, devices, jnp.float64, objective)
+        ev = _Evaluator(model, pset, loss, flights, validate, devices, jnp.float64, objective,
+                        gradient_mode)
         u = jnp.asarray(pset.to_unconstrained(), jnp.float64)
         opt = optax.apply_if_finite(
             optax.chain(optax.adam(learning_rate), optax.clip(max_step)), max_consecutive_errors=5

@@ -34,7 +34,7 @@ to tune ``sigma_pixel`` and the mount, ``nll`` for the telemetry noises (docs/tu
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -102,6 +102,10 @@ class SlamModel(eqx.Module):
 
     config: object = eqx.field(static=True)
     chunk: int = eqx.field(static=True, default=32)
+    #: ``make_objective``'s "auto" differentiates this model in forward mode (a few
+    #: parameters through thousands of small operations per step: 3.7x faster than reverse
+    #: mode for 4 noise levels, 3x faster to compile; docs/tuning.md)
+    gradient_mode: ClassVar[str] = "forward"
 
     @property
     def param_names(self) -> tuple[str, ...]:
