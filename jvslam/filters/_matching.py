@@ -526,30 +526,37 @@ def match_patches(
     in the dtype of ``pred``."""
     n = pred.shape[0]
     dt = pred.dtype
+    # few operands and one result: each costs a host conversion in the callback (packing
+    # saved ~0.15 ms per call); the values are unchanged (bool <-> 0 / 1 exactly)
+    qt = jnp.result_type(pred.dtype, S.dtype)
+    q = jnp.concatenate(
+        [pred.astype(qt), S.reshape(n, 4).astype(qt), active.reshape(n, 1).astype(qt)], 1
+    )
 
-    def cb(f, a, b, p, s, m):
+    def cb(f, ab, q_):
+        q_ = np.asarray(q_, np.float64)
+        ab = np.asarray(ab)
         nt = cv2.getNumThreads()
         cv2.setNumThreads(1)  # tiny images: OpenCV's thread pool only adds overhead
         try:
             xy, sc, se = match_patches_host(
-                np.asarray(f), np.asarray(a), np.asarray(b), np.asarray(p, np.float64),
-                np.asarray(s, np.float64), np.asarray(m), n_sigma, radius,
+                np.asarray(f), ab[:, 0], ab[:, 1], q_[:, 0:2], q_[:, 2:6].reshape(-1, 2, 2),
+                q_[:, 6] > 0.5, n_sigma, radius,
             )
         finally:
             cv2.setNumThreads(nt)
         # float32 out: the callback thread may not see the caller's x64 setting
-        return xy.astype(np.float32), sc.astype(np.float32), se
+        return np.concatenate(
+            [xy.astype(np.float32), sc.astype(np.float32)[:, None], se.astype(np.float32)[:, None]],
+            1,
+        )
 
-    shapes = (
-        jax.ShapeDtypeStruct((n, 2), jnp.float32),
-        jax.ShapeDtypeStruct((n,), jnp.float32),
-        jax.ShapeDtypeStruct((n,), jnp.bool_),
-    )
     # vmapped (e.g. over the flights of a tuning batch): one host call per batch element
-    xy, sc, se = jax.pure_callback(
-        cb, shapes, frame, patch0, patch1, pred, S, active, vmap_method="sequential"
+    r = jax.pure_callback(
+        cb, jax.ShapeDtypeStruct((n, 4), jnp.float32), frame, jnp.stack([patch0, patch1], 1), q,
+        vmap_method="sequential",
     )
-    return xy.astype(dt), sc.astype(dt), se
+    return r[:, 0:2].astype(dt), r[:, 2].astype(dt), r[:, 3] > 0.5
 
 
 # --- in-scan matcher (XLA) ----------------------------------------------------------------

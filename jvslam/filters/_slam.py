@@ -1054,10 +1054,11 @@ def slam_step(
     tgt_new = (pm.ptr + rank) % M
     tgt = jnp.where(slots.pm_index >= 0, slots.pm_index, tgt_new).astype(jnp.int32)
     tgt_w = jnp.where(leave, tgt, M)  # M = dropped
-    pm_xyz = pm.xyz.at[tgt_w].set(pe_all, mode="drop")
-    pm_cov = pm.cov.at[tgt_w].set(cov_all, mode="drop")
-    pm_p0 = pm.patch0.at[tgt_w].set(slots.patch0, mode="drop")
-    pm_p1 = pm.patch1.at[tgt_w].set(slots.patch1, mode="drop")
+    # The large arrays (estimate, covariance, patches) are written once at the end of the
+    # step, only when it is kept (one in-place scatter of <= L rows, no select over the M
+    # rows: 0.7 ms per step at M = 2048); reads of the written map (re-entry, below) go
+    # through _pm_written. Leaving slots have distinct targets.
+    pm_writes = (pe_all, cov_all, slots.patch0, slots.patch1)
     pm_id = pm.id.at[tgt_w].set(slots.id, mode="drop")
     pm_valid = pm.valid.at[tgt_w].set(True, mode="drop")
     pm_nm = pm.n_match.at[tgt_w].set(n_match, mode="drop")
@@ -1103,11 +1104,21 @@ def slam_step(
     # re-entry: Euclidean with the stored (inflated) marginal; no cross-correlations
     # ("independent") or the robot position's ("relative")
     re_idx = jnp.where(re_ok[:, None], layout.landmark_indices(jnp.clip(re_slot, 0, L - 1)), n)
-    pm_pts = pm_xyz[pm_sel]
+    # the re-entering rows, read before the write at the end
+    pm_read = tuple(a[pm_sel] for a in (pm.xyz, pm.cov, pm.patch0, pm.patch1))
+    hit = tgt_w[None, :] == pm_sel[:, None]  # (Kr, L)
+    j_hit, any_hit = jnp.argmax(hit, axis=1), jnp.any(hit, axis=1)
+
+    def _pm_written(k: int, new_rows: Array) -> Array:
+        # (pm.xyz, pm.cov, pm.patch0, pm.patch1)[k].at[tgt_w].set(new_rows)[pm_sel], unwritten
+        old = pm_read[k]
+        return jnp.where(any_hit.reshape((-1,) + (1,) * (old.ndim - 1)), new_rows[j_hit], old)
+
+    pm_pts = _pm_written(0, pe_all)
     re_mean = jnp.concatenate([pm_pts, jnp.zeros_like(pm_pts)], 1)
     x = x.at[re_idx].set(re_mean, mode="drop")
     blk = jnp.zeros((Kr, 6, 6), x.dtype).at[:, 0:3, 0:3].set(
-        config.reentry_inflation * pm_cov[pm_sel]
+        config.reentry_inflation * _pm_written(1, cov_all)
     )
     rows_re = reentry_rows(
         P, re_idx, jnp.asarray(layout.indices("p")), blk, config.reentry == "relative"
@@ -1119,8 +1130,8 @@ def slam_step(
     euclid = euclid.at[re_w].set(True, mode="drop")
     ids = ids.at[re_w].set(pm_id[pm_sel], mode="drop")
     pm_index = pm_index.at[re_w].set(pm_sel.astype(jnp.int32), mode="drop")
-    patch0 = slots.patch0.at[re_w].set(pm_p0[pm_sel], mode="drop")
-    patch1 = slots.patch1.at[re_w].set(pm_p1[pm_sel], mode="drop")
+    patch0 = slots.patch0.at[re_w].set(_pm_written(2, slots.patch0), mode="drop")
+    patch1 = slots.patch1.at[re_w].set(_pm_written(3, slots.patch1), mode="drop")
     n_match = n_match.at[re_w].set(pm_nm[pm_sel], mode="drop")
     n_search = n_search.at[re_w].set(pm_nm[pm_sel], mode="drop")
     pm_in = pm_in.at[jnp.where(re_ok, pm_sel, M)].set(True, mode="drop")
@@ -1196,7 +1207,7 @@ def slam_step(
     new_slots = LandmarkSlots(
         active, euclid, ids, pm_index, patch0, patch1, n_search, n_match, n_unseen
     )
-    new_pm = PersistentMap(pm_xyz, pm_cov, pm_p0, pm_p1, pm_id, pm_valid, pm_in, pm_nm, ptr)
+    new_pm = PersistentMap(None, None, None, None, pm_id, pm_valid, pm_in, pm_nm, ptr)
     new_state = SlamState(
         Gaussian(x, P), new_slots, new_pm, next_id, ground,
         jnp.where(use_img | unusable, thumb, state.prev_thumb),
@@ -1205,7 +1216,19 @@ def slam_step(
     fallback = state0._replace(
         belief=Gaussian(jnp.where(jnp.isfinite(state.belief.mean), state.belief.mean, 0.0), P)
     )
+    # (the persistent map's large arrays are written below, only when the step is kept)
+    big = ("xyz", "cov", "patch0", "patch1")
+    fallback = fallback._replace(pmap=fallback.pmap._replace(**{k: None for k in big}))
     new_state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_state, fallback)
+    # (the write's indices depend on the patch reads too (an always-true test): XLA then
+    # orders those reads before the in-place write instead of copying the carried arrays)
+    read_done = jnp.sum(pm_read[2], dtype=jnp.int32) + jnp.sum(pm_read[3], dtype=jnp.int32) >= 0
+    tgt_k = jnp.where(keep & read_done, tgt_w, M)
+    pm_big = {
+        k: getattr(pm, k).at[tgt_k].set(v, mode="drop")
+        for k, v in zip(big, pm_writes, strict=True)
+    }
+    new_state = new_state._replace(pmap=new_state.pmap._replace(**pm_big))
 
     # outputs
     x, P = new_state.belief

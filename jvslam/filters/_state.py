@@ -127,8 +127,9 @@ def propagate_robot_block(
     P_rr = symmetrize(F @ P[:r, :r] @ F.T + Q)
     if P.shape[0] == r:
         return Gaussian(x, P_rr)
-    P_rm = F @ P[:r, r:]
-    P = P.at[:r, :r].set(P_rr).at[:r, r:].set(P_rm).at[r:, :r].set(P_rm.T)
+    rows = jnp.concatenate([P_rr, F @ P[:r, r:]], axis=1)  # (r, n): [P_rr, P_rm]
+    P = jax.lax.dynamic_update_slice(P, rows, (0, 0))
+    P = jax.lax.dynamic_update_slice(P, rows.T, (0, 0))  # P_rr is exactly symmetric
     return Gaussian(x, P)
 
 
@@ -143,5 +144,9 @@ def normalise_quaternion_block(belief: Gaussian, layout: StateLayout, name: str 
     J = (jnp.eye(4, dtype=x.dtype) - jnp.outer(qn, qn)) / nq
     rows = J @ P[s, :]  # (4, n): J P_q.
     qq = symmetrize(rows[:, s] @ J.T)  # J P_qq J^T
-    P = P.at[s, :].set(rows).at[:, s].set(rows.T).at[s, s].set(qq)
+    rows = rows.at[:, s].set(qq)
+    # explicit dynamic-update-slices: XLA writes them in place (the scatter form of the column
+    # write became a loop over all of P: 0.15-0.17 ms per call at n = 630)
+    P = jax.lax.dynamic_update_slice(P, rows, (s.start, 0))
+    P = jax.lax.dynamic_update_slice(P, rows.T, (0, s.start))
     return Gaussian(x.at[s].set(qn), P)
