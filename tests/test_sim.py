@@ -270,6 +270,35 @@ def test_gauss_markov_statistics():
     assert abs(r - math.exp(-10.0 / 90.0)) < 0.05
 
 
+def test_fc_attitude_lowpass_model_statistics():
+    """fc_att_model="lowpass": the default's slow amplitude, short-lag increments as the closed
+    form (8-10x below the default at 30 ms); the default model is the plain Gauss-Markov draw."""
+    from jvslam.sim._sensors import fc_attitude_error, fc_attitude_increment_rms
+
+    dt, t = 0.03, np.arange(0.0, 600.0, 0.03)
+    cfg = SimConfig(fc_att_model="lowpass")
+    es = [fc_attitude_error(np.random.default_rng(k), cfg, t) for k in range(20)]
+    sig = np.radians(np.asarray(cfg.fc_att_sigma_deg))
+    # amplitude: the slow part carries it (fast + white add < 1e-3 relative)
+    np.testing.assert_allclose(np.concatenate(es).std(0), sig, rtol=0.15)
+    for lag in (0.03, 0.3, 1.0):
+        k = int(round(lag / dt))
+        d = np.concatenate([e[k:] - e[:-k] for e in es])
+        np.testing.assert_allclose(
+            np.sqrt(np.mean(d**2, 0)), fc_attitude_increment_rms(cfg, lag), rtol=0.05
+        )
+    dflt = SimConfig()
+    assert np.all(
+        fc_attitude_increment_rms(cfg, 0.03) < 0.2 * fc_attitude_increment_rms(dflt, 0.03)
+    )
+    # the default model is unchanged: the same draws as gauss_markov on the same generator
+    a = fc_attitude_error(np.random.default_rng(3), dflt, t[:500])
+    b = gauss_markov(np.random.default_rng(3), 500, dt, dflt.fc_att_tau_s, sig, dim=3)
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="fc_att_model"):
+        SimConfig(fc_att_model="ekf")
+
+
 def test_gps_and_baro_errors(sim_small):
     import jax
     import jax.numpy as jnp

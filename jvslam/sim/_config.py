@@ -169,6 +169,21 @@ class SimConfig:
     fc_rate_hz: float = 50.0
     fc_att_sigma_deg: tuple[float, float, float] = (0.8, 0.8, 1.8)
     fc_att_tau_s: float = 20.0
+    fc_att_model: str = "gauss_markov"
+    """FC attitude error model (``jvslam.sim._sensors.fc_attitude_error``): "gauss_markov"
+    (default: first-order Gauss-Markov, std ``fc_att_sigma_deg``, ``fc_att_tau_s``; locally a
+    random walk of ``sigma sqrt(2 / tau)``) or "lowpass" (the same slow amplitude, smooth at
+    short lags as a real FC's gyro-propagated estimate: the Gauss-Markov process low-passed by
+    ``fc_att_lowpass_s`` + a fast random-walk part + white; measured on PX4 logs,
+    docs/calibration.md "Attitude-only telemetry against a real FC's attitude noise")."""
+    fc_att_lowpass_s: float = 20.0
+    """"lowpass" model: time constant (s) of the first-order low-pass on the slow part."""
+    fc_att_walk_rad_per_sqrt_s: tuple[float, float, float] = (3.0e-4, 3.0e-4, 7.0e-4)
+    """"lowpass" model: fast part, a random walk (rad/sqrt(s)) below ``fc_att_walk_tau_s``."""
+    fc_att_walk_tau_s: float = 1.0
+    """"lowpass" model: correlation time (s) of the fast part (the FC's correction time)."""
+    fc_att_white_rad: tuple[float, float, float] = (7.0e-5, 7.0e-5, 7.0e-5)
+    """"lowpass" model: white error per FC sample (rad)."""
     fc_pos_smooth_s: float = 2.0
     fc_pos_noise_m: float = 0.05
     fc_vel_sigma_mps: float = 0.12
@@ -203,6 +218,12 @@ class SimConfig:
             raise ValueError("motion_blur_subframes must be >= 1")
         if self.supersample < 1 or self.supersample % 2 == 0:
             raise ValueError(f"supersample must be an odd number >= 1, got {self.supersample}")
+        if self.fc_att_model not in ("gauss_markov", "lowpass"):
+            raise ValueError(
+                f"fc_att_model must be 'gauss_markov' or 'lowpass', got {self.fc_att_model!r}"
+            )
+        if self.fc_att_lowpass_s <= 0 or self.fc_att_walk_tau_s <= 0:
+            raise ValueError("fc_att_lowpass_s and fc_att_walk_tau_s must be > 0")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-compatible dict (tuples become lists)."""
@@ -244,6 +265,8 @@ class SimConfig:
             gps_white_m=0.0,
             gps_vel_noise_mps=0.0,
             fc_att_sigma_deg=(0.0, 0.0, 0.0),
+            fc_att_walk_rad_per_sqrt_s=(0.0, 0.0, 0.0),
+            fc_att_white_rad=(0.0, 0.0, 0.0),
             fc_pos_noise_m=0.0,
             fc_vel_sigma_mps=0.0,
         )

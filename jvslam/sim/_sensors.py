@@ -14,8 +14,10 @@ SI, jvslam frames (body FRD, NED), times in seconds since the start of the fligh
 - GPS: truth + first-order Gauss-Markov error (what a receiver's internal filter produces,
   correlation time ``gps_tau_s``) + small white noise; velocity truth + white noise. The
   receiver's time of week, rounded to whole seconds, goes to the ``gps_time`` stream.
-- FC EKF: attitude = truth * exp(slow Gauss-Markov error per body axis); position = truth +
-  the GPS error low-passed (the EKF follows GPS) + noise; velocity = truth + Gauss-Markov error.
+- FC EKF: attitude = truth * exp(slow Gauss-Markov error per body axis; ``fc_att_model``
+  "lowpass": the same amplitude, smooth at short lags, see :func:`fc_attitude_error`);
+  position = truth + the GPS error low-passed (the EKF follows GPS) + noise; velocity =
+  truth + Gauss-Markov error.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ __all__ = [
     "baro_samples",
     "gps_samples",
     "fc_samples",
+    "fc_attitude_error",
+    "fc_attitude_increment_rms",
     "isa_pressure",
 ]
 
@@ -153,6 +157,70 @@ def gps_samples(traj: Trajectory, cfg: SimConfig, rng: np.random.Generator, t: n
     return p + err + white, v + vn, err, cov
 
 
+def fc_attitude_error(rng: np.random.Generator, cfg: SimConfig, t: np.ndarray) -> np.ndarray:
+    """(K, 3) rad: the FC attitude error ``e`` (``q_fc = q_true Exp(e)``, body frame) at the
+    uniform times ``t`` (s), per body axis, stationary, model ``cfg.fc_att_model``:
+
+    - "gauss_markov" (default): first-order Gauss-Markov, std ``s = fc_att_sigma_deg``,
+      correlation time ``fc_att_tau_s`` (increments over a lag L: ``s sqrt(2 (1 - exp(-L/tau)))``,
+      a random walk of ``s sqrt(2 / tau)`` at short lags: 4.4 / 9.9 mrad/sqrt(s)).
+    - "lowpass": the sum of (1) that Gauss-Markov process low-passed (first order, time constant
+      ``T = fc_att_lowpass_s``) and rescaled to the same stationary std ``s`` (a second-order
+      process: smooth, increments ``s L / sqrt(tau T)`` at short lags), (2) a fast
+      Gauss-Markov part of density ``q = fc_att_walk_rad_per_sqrt_s`` and correlation time
+      ``fc_att_walk_tau_s`` (a random walk below it), (3) white ``fc_att_white_rad`` per sample.
+      Measured (experiments/calibration_budget/fc_attitude_noise.py): PX4 logs' attitude
+      against their own gyro differ by 0.02-0.09 mrad rms over 30 ms and 0.04-0.9 mrad over
+      1 s (random walk 0.05-0.66 mrad/sqrt(s), white <= 0.074 mrad), 8-19x below the default
+      model at 30 ms; ``q`` adds the gyro's own 0.2 mrad/sqrt(s), which a comparison with the
+      same gyro cannot see. With T = tau = 20 s the slow part is rougher than the logs at
+      1 s (0.7 / 1.6 mrad): conservative. :func:`fc_attitude_increment_rms` is the closed form.
+    """
+    n = t.shape[0]
+    dt = float(t[1] - t[0]) if n > 1 else 1.0
+    sig = np.radians(np.asarray(cfg.fc_att_sigma_deg, np.float64))
+    if cfg.fc_att_model == "gauss_markov":
+        if np.any(sig > 0):
+            return gauss_markov(rng, n, dt, cfg.fc_att_tau_s, sig, dim=3)
+        return np.zeros((n, 3))
+    from scipy.signal import lfilter
+
+    tau, T = float(cfg.fc_att_tau_s), float(cfg.fc_att_lowpass_s)
+    # (1) slow: x' = (g - x) / T on g ~ GM(tau, s0), var(x) = s0^2 tau / (tau + T) -> s0 so that
+    # var(x) = s^2. Exact discretisation of the cascade: start the low-pass after a burn-in of
+    # 5 max(tau, T) (prepended samples, dropped) so that x is stationary at t[0].
+    s0 = sig * math.sqrt((tau + T) / tau)
+    nb = int(math.ceil(5.0 * max(tau, T) / dt))
+    g = gauss_markov(rng, n + nb, dt, tau, s0, dim=3)
+    a = math.exp(-dt / T)
+    x = lfilter([1.0 - a], [1.0, -a], g, axis=0, zi=(a * g[:1]))[0][nb:]
+    # (2) fast: GM with std q sqrt(tf / 2) (density q), (3) white
+    q = np.asarray(cfg.fc_att_walk_rad_per_sqrt_s, np.float64)
+    tf = float(cfg.fc_att_walk_tau_s)
+    fast = gauss_markov(rng, n, dt, tf, q * math.sqrt(tf / 2.0), dim=3)
+    white = rng.standard_normal((n, 3)) * np.asarray(cfg.fc_att_white_rad, np.float64)
+    return x + fast + white
+
+
+def fc_attitude_increment_rms(cfg: SimConfig, lag: float) -> np.ndarray:
+    """(3,) rad: rms of ``e(t + lag) - e(t)`` per axis for :func:`fc_attitude_error`'s model
+    (continuous time; the "lowpass" slow part's discretisation: exact to O(dt / T))."""
+    s = np.radians(np.asarray(cfg.fc_att_sigma_deg, np.float64))
+    tau = float(cfg.fc_att_tau_s)
+    if cfg.fc_att_model == "gauss_markov":
+        return s * math.sqrt(2.0 * (1.0 - math.exp(-lag / tau)))
+    T = float(cfg.fc_att_lowpass_s)
+    if abs(tau - T) < 1e-9 * tau:  # critically damped: rho = (1 + L/tau) exp(-L/tau)
+        rho = (1.0 + lag / tau) * math.exp(-lag / tau)
+    else:
+        rho = (tau * math.exp(-lag / tau) - T * math.exp(-lag / T)) / (tau - T)
+    q = np.asarray(cfg.fc_att_walk_rad_per_sqrt_s, np.float64)
+    tf = float(cfg.fc_att_walk_tau_s)
+    w = np.asarray(cfg.fc_att_white_rad, np.float64)
+    var = 2 * s**2 * (1 - rho) + q**2 * tf * (1 - math.exp(-lag / tf)) + 2 * w**2
+    return np.sqrt(var)
+
+
 def fc_samples(
     traj: Trajectory,
     cfg: SimConfig,
@@ -164,11 +232,7 @@ def fc_samples(
     """Flight-controller EKF outputs at times t: (q (K, 4), p (K, 3), v (K, 3), att_err (K, 3))."""
     p, v, q = traj.state_at(t)
     dt = float(t[1] - t[0]) if t.shape[0] > 1 else 1.0
-    sig = np.radians(np.asarray(cfg.fc_att_sigma_deg, np.float64))
-    if np.any(sig > 0):
-        att_err = gauss_markov(rng, t.shape[0], dt, cfg.fc_att_tau_s, sig, dim=3)
-    else:
-        att_err = np.zeros((t.shape[0], 3))
+    att_err = fc_attitude_error(rng, cfg, t)
     q_fc = quat_multiply_np(q, quat_exp_np(att_err))
     q_fc = np.where(q_fc[:, :1] < 0, -q_fc, q_fc)
     e = np.stack([np.interp(t, t_gps, gps_err[:, i]) for i in range(3)], -1)
