@@ -112,9 +112,16 @@ def error_model(ds) -> dict:  # noqa: ANN001
 
 
 def bounds(rot, R_cb: np.ndarray, off: float, t_ref_s: float, ds, em: dict,  # noqa: ANN001
-           cam_factor: float = 1.0) -> dict:  # fmt: skip
+           cam_factor: float = 1.0, cov=None) -> dict:  # noqa: ANN001  # fmt: skip
     """Part 2: CRB of (offset, mount) with the correlated attitude error, and with its
-    increments only (white between pairs)."""
+    increments only (white between pairs). ``cov(a, dt)``: the error's covariance on body
+    axis ``a`` at time differences ``dt`` (array, s; rad^2); default the Gauss-Markov
+    ``proc_std^2 exp(-|dt| / proc_tau)`` (fc_attitude_noise.py passes the "lowpass" model's)."""
+    if cov is None:
+
+        def cov(a: int, d: np.ndarray) -> np.ndarray:
+            return em["proc_std"][a] ** 2 * np.exp(-np.abs(d) / em["proc_tau"][a])
+
     gt = ds.streams["gt_pose"]
     t_gt = gt.t_ns * 1e-9 - t_ref_s
     q_gt = np.asarray(gt["q_ned_from_body"], np.float64)
@@ -134,11 +141,10 @@ def bounds(rot, R_cb: np.ndarray, off: float, t_ref_s: float, ds, em: dict,  # n
         J[3 * k : 3 * k + 3, 0] = R_cb @ dpb[k]
         J[3 * k : 3 * k + 3, 1:] = -skew(R_cb @ pb[k])
     cov_cam = np.nan_to_num(rot.cov[use]) * cam_factor
-    s2 = em["proc_std"] ** 2  # the process (the simulator's config), not one 60 s sample
-    tau = em["proc_tau"]
+    # the process (the simulator's config), not one 60 s sample
     # attitude error at the 2P end times (shared ends appear twice: the covariance handles it)
     times = np.concatenate([t0, t1])
-    rho = np.exp(-np.abs(times[:, None] - times[None, :]) / tau[:, None, None])  # (3, 2P, 2P)
+    dmat = times[:, None] - times[None, :]
     A0 = np.zeros((3 * P, 3))
     A1 = np.zeros((3 * P, 3))
     out = {}
@@ -159,11 +165,11 @@ def bounds(rot, R_cb: np.ndarray, off: float, t_ref_s: float, ds, em: dict,  # n
             for k in range(P):
                 B[3 * k : 3 * k + 3, k] = A0[3 * k : 3 * k + 3, a]
                 B[3 * k : 3 * k + 3, P + k] = A1[3 * k : 3 * k + 3, a]
-            C = s2[a] * rho[a]
-            if white:  # only the increment over each pair: var 2 s^2 (1 - rho(dt)), independent
+            C = cov(a, dmat)
+            if white:  # only the increment over each pair: var 2 (c(0) - c(dt)), independent
                 C = np.zeros((2 * P, 2 * P))
                 dtp = t1 - t0
-                v = s2[a] * (1 - np.exp(-dtp / tau[a]))
+                v = cov(a, np.zeros(1))[0] - cov(a, dtp)
                 idx = np.arange(P)
                 C[idx, idx] = v
                 C[P + idx, P + idx] = v
