@@ -149,6 +149,7 @@ def ekf_update_factored(
     mask: Array | None = None,
     finite_jacobian: Array | bool = True,
     symmetrize_result: bool = True,
+    increment: bool = False,
 ) -> tuple[Gaussian, UpdateInfo]:
     """The EKF update from ``P H^T`` (n, m) and ``H P H^T`` (m, m) (block-sparse Jacobians).
 
@@ -168,6 +169,8 @@ def ekf_update_factored(
     at the cost of one n x n transpose (the SLAM symmetrises once per step instead). A
     rejected update adds a zero factor, so it returns the prior exactly; the result's
     finiteness is tested on the (n, 2m) factors, not on the n x n covariance.
+    ``increment`` returns the covariance change ``C M C^T`` (0 when rejected) instead of the
+    posterior covariance (the caller adds it to ``P``; ``symmetrize_result`` is ignored).
     """
     m = innovation.shape[0]
     dtype = belief.cov.dtype
@@ -225,7 +228,11 @@ def ekf_update_factored(
     accept = active & finite_in & spd & ~gated & finite_out
     # a rejected update adds a zero factor: P exactly, without an n x n select
     Ca = jnp.where(accept, C, 0.0)
-    cov_new = P + jnp.where(accept, CM, 0.0) @ Ca.T
+    delta = jnp.where(accept, CM, 0.0) @ Ca.T
+    if increment:
+        post = Gaussian(jnp.where(accept, mean_new, belief.mean), delta)
+        return post, UpdateInfo(status.astype(jnp.int32), d2, jnp.where(accept, loglik, 0.0))
+    cov_new = P + delta
     if symmetrize_result:
         cov_new = symmetrize(cov_new)
     post = Gaussian(jnp.where(accept, mean_new, belief.mean), cov_new)

@@ -575,8 +575,9 @@ def _normalised_transition(
 
 def _update_buckets(u_max: int) -> tuple[int, ...]:
     """Static sizes of the visual update (number of inliers): 8, 16, ... up to ``u_max`` (at
-    most three compiled sizes; no empty branch: a branch returning its operand makes XLA copy
-    the n x n covariance into the conditional)."""
+    most three compiled sizes). The branches return the covariance increment, never the
+    covariance itself: a branch returning its operand makes XLA copy the n x n covariance
+    into the conditional (11 ms at 300 slots)."""
     step = max(8, -(-u_max // 3))
     return (*range(step, u_max, step), u_max) if u_max > 0 else (0,)
 
@@ -850,25 +851,30 @@ def slam_step(
 
     def visual_update(ub: int):  # noqa: ANN202
         # the first ub of the selected inliers (all of them: ub >= their count); masked rows
-        # are removed exactly, so every bucket gives the same update (O(n^2 ub) each)
+        # are removed exactly, so every bucket gives the same update (O(n^2 ub) each). The
+        # branches return the covariance increment (n x n), not P (see _update_buckets).
         def f():  # noqa: ANN202
-            if ub == 0:
-                return Gaussian(x, P), UpdateInfo(
+            if ub == 0:  # no inlier: a zero increment, no n x n product
+                return Gaussian(x, jnp.zeros_like(P)), UpdateInfo(
                     jnp.asarray(0, jnp.int32), jnp.zeros((), x.dtype), jnp.zeros((), x.dtype)
                 )
             rb = rows[: 2 * ub]
             return ekf_update_factored(
                 Gaussian(x, P), HP[rb].T, HPHt[rb][:, rb], r_px[u_c[:ub]].reshape(-1),
                 R_all[: 2 * ub, : 2 * ub], None, mask_rows[: 2 * ub], True, False,
+                increment=True,
             )
 
         return f
 
-    # the update's size follows the number of inliers (static buckets, lax.switch)
+    # the update's size follows the number of inliers (static buckets, lax.switch; branch 0:
+    # no inlier, e.g. a lost frame, where every bucket's update returns the prior exactly)
     buckets = _update_buckets(U)
     n_u = jnp.sum(u_ok)
-    b_idx = sum((n_u > b).astype(jnp.int32) for b in buckets[:-1])
-    post, vinfo = jax.lax.switch(b_idx, [visual_update(b) for b in buckets])
+    b_idx = (n_u > 0).astype(jnp.int32) + sum((n_u > b).astype(jnp.int32) for b in buckets[:-1])
+    branches = [visual_update(0)] + [visual_update(b) for b in buckets]
+    post, vinfo = jax.lax.switch(b_idx, branches)
+    post = Gaussian(post.mean, P + post.cov)
     v_status_1 = jnp.where(jnp.any(inlier), vinfo.status, 0)
     v_ll = jnp.where(jnp.any(inlier), vinfo.log_likelihood, 0.0)
     if config.rescue_chi2 > 0:
