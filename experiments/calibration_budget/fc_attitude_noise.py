@@ -275,16 +275,17 @@ def print_structure(a: argparse.Namespace) -> dict:
     return cols
 
 
-def _regenerated_stream(ds, model: str, seed: int, return_error: bool = False):  # noqa: ANN001, ANN202
+def _regenerated_stream(ds, model: str, seed: int, return_error: bool = False, override=None):  # noqa: ANN001, ANN202
     """(K, 4): the flight's FC attitude regenerated at its stamps from its ground truth
     (``gt_pose``, slerp; the FC stamps lie on the truth grid) with the error model ``model``
-    and the flight's config otherwise; with ``return_error`` also the error e (K, 3) rad."""
+    and the flight's config otherwise (``override``: SimConfig fields on top); with
+    ``return_error`` also the error e (K, 3) rad."""
     from jvslam.sim import SimConfig
     from jvslam.sim._sensors import fc_attitude_error
 
     qexp, _, qmul = _qops()
     d = json.loads(ds.metadata["jvslam.sim.config"])
-    cfg = SimConfig.from_dict({**d, "fc_att_model": model})
+    cfg = SimConfig.from_dict({**d, "fc_att_model": model, **(override or {})})
     fc, gt = ds.streams["fc_attitude"], ds.streams["gt_pose"]
     t = (fc.t_ns - fc.t_ns[0]) * 1e-9
     q_t = slerp_at(gt.t_ns * 1e-9, np.asarray(gt["q_ned_from_body"], np.float64), fc.t_ns * 1e-9)
@@ -350,7 +351,7 @@ def acceptance(a: argparse.Namespace) -> None:
         assert t_ref == int(fc.t_ns[0]), "rotations saved with another time origin"
         cfg0 = SimConfig.from_dict(json.loads(ds.metadata["jvslam.sim.config"]))
         seed = 1000 + int(cfg0.seed)  # a new draw per flight, reproducible
-        q_new = _regenerated_stream(ds, a.model, seed)
+        q_new = _regenerated_stream(ds, a.model, seed, override=a.override)
         ds_new = dataclasses.replace(ds, streams=dict(ds.streams))
         ds_new.streams["fc_attitude"] = Stream(
             "fc_attitude", fc.t_ns, {"q_ned_from_body": q_new}, fc.topic, fc.frame_id
@@ -361,7 +362,9 @@ def acceptance(a: argparse.Namespace) -> None:
             kind, tb, wb = _body_samples(dsm, "fc_attitude", t_ref)
             r = calibrate_from_rotations(d["rot"], tb, wb, kind)
             em = ab.error_model(dsm)
-            cfg = dataclasses.replace(cfg0, fc_att_model="gauss_markov" if m == "default" else m)
+            cfg = dataclasses.replace(cfg0, fc_att_model="gauss_markov")
+            if m != "default":
+                cfg = SimConfig.from_dict({**cfg.to_dict(), "fc_att_model": m, **a.override})
             em["proc_std"] = np.radians(np.asarray(cfg.fc_att_sigma_deg, np.float64))
             em["proc_tau"] = np.full(3, float(cfg.fc_att_tau_s))
             b = ab.bounds(d["rot"], R_cb, off, t_ref * 1e-9, dsm, em, cov=model_cov(cfg))
@@ -415,6 +418,13 @@ def main() -> None:
     ap.add_argument("--acceptance", type=Path, nargs="*", default=None)
     ap.add_argument("--rotations", type=Path, default=Path("/tmp/att9"))
     ap.add_argument("--model", default="lowpass")
+    ap.add_argument(
+        "--override",
+        type=json.loads,
+        default={},
+        help='SimConfig fields for the regenerated model, JSON, e.g. \'{"fc_att_white_rad": '
+        "[2e-4, 2e-4, 2e-4]}'",
+    )
     ap.add_argument("--no-structure", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
