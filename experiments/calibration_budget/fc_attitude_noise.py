@@ -28,7 +28,8 @@ calibration (``calibrate_from_rotations`` on the saved pair rotations of
 ``acceptance_seeds.py --attitude-only --save-rotations``, i.e. stages 2-5 of
 ``calibrate_flight``; stage 1, the flow, does not depend on the body stream) with the flight's
 FC attitude as recorded (the default model) and regenerated from the flight's ground truth
-with the low-pass model (``--model``), per seed.
+with the low-pass model (``--model``, ``--override`` JSON SimConfig fields), per seed;
+``--end-to-end``: also ``calibrate_flight`` on the regenerated flight (flow included).
 """
 
 import argparse
@@ -383,6 +384,18 @@ def acceptance(a: argparse.Namespace) -> None:
                          f"{v['mount_err_deg']:.3f} ({v['mount_std_deg']:.2f}) | "
                          f"{v['mount_err_fc_frame_deg']:.3f} | {v['crb_offset_ms']:.3f} / "
                          f"{v['crb_mount_deg']:.2f}")  # fmt: skip
+        if a.end_to_end:  # the check that stage 1 does not depend on the body stream
+            from jvslam.calibration import calibrate_flight
+            from jvslam.sim import make_camera
+
+            t_e = time.perf_counter()
+            r = calibrate_flight(ds_new, camera=make_camera(cfg0), body="fc_attitude")
+            oe = (r.t_offset_cam_to_imu - off) * 1e3
+            me = rotation_error_deg(r.R_cam_from_body, R_cb)
+            row["end_to_end"] = {"offset_err_ms": oe, "mount_err_deg": me}
+            print(f"  {path.stem} end to end ({a.model}): offset err {oe:+.3f} ms, mount err "
+                  f"{me:.3f} deg (saved rotations: {row[a.model]['offset_err_ms']:+.3f}, "
+                  f"{row[a.model]['mount_err_deg']:.3f}), {time.perf_counter() - t_e:.1f} s")  # fmt: skip
         rows.append(row)
         print(f"| {path.stem} | {off * 1e3:+.2f} | " + " | ".join(cells)
               + f" | {time.perf_counter() - t_w:.1f} |", flush=True)  # fmt: skip
@@ -426,6 +439,11 @@ def main() -> None:
         "[2e-4, 2e-4, 2e-4]}'",
     )
     ap.add_argument("--no-structure", action="store_true")
+    ap.add_argument(
+        "--end-to-end",
+        action="store_true",
+        help="also run calibrate_flight (flow included) on the regenerated flight",
+    )
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     warnings.simplefilter("ignore")
