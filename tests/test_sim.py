@@ -295,6 +295,7 @@ def test_fc_attitude_lowpass_model_statistics():
     a = fc_attitude_error(np.random.default_rng(3), dflt, t[:500])
     b = gauss_markov(np.random.default_rng(3), 500, dt, dflt.fc_att_tau_s, sig, dim=3)
     np.testing.assert_array_equal(a, b)
+    assert not np.any(fc_attitude_error(np.random.default_rng(0), cfg.noise_free(), t[:100]))
     with pytest.raises(ValueError, match="fc_att_model"):
         SimConfig(fc_att_model="ekf")
 

@@ -171,10 +171,11 @@ def fc_attitude_error(rng: np.random.Generator, cfg: SimConfig, t: np.ndarray) -
       ``fc_att_walk_tau_s`` (a random walk below it), (3) white ``fc_att_white_rad`` per sample.
       Measured (experiments/calibration_budget/fc_attitude_noise.py): PX4 logs' attitude
       against their own gyro differ by 0.02-0.09 mrad rms over 30 ms and 0.04-0.9 mrad over
-      1 s (random walk 0.05-0.66 mrad/sqrt(s), white <= 0.074 mrad), 8-19x below the default
-      model at 30 ms; ``q`` adds the gyro's own 0.2 mrad/sqrt(s), which a comparison with the
-      same gyro cannot see. With T = tau = 20 s the slow part is rougher than the logs at
-      1 s (0.7 / 1.6 mrad): conservative. :func:`fc_attitude_increment_rms` is the closed form.
+      1 s (random walk 0.05-0.66 mrad/sqrt(s), white <= 0.074 mrad); the default model is
+      9-19x (sample.ulg) and 18-118x (sample_appended_multiple.ulg) rougher at 30 ms. ``q``
+      adds the gyro's own 0.2 mrad/sqrt(s), which a comparison with the same gyro cannot
+      see. With T = tau = 20 s the slow part is rougher than the logs at 1 s (0.7 / 1.6
+      mrad): conservative. :func:`fc_attitude_increment_rms` is the closed form.
     """
     n = t.shape[0]
     dt = float(t[1] - t[0]) if n > 1 else 1.0
