@@ -582,6 +582,13 @@ def _update_buckets(u_max: int) -> tuple[int, ...]:
     return (*range(step, u_max, step), u_max) if u_max > 0 else (0,)
 
 
+def _match_buckets(k_max: int) -> tuple[int, ...]:
+    """Static sizes of the visual block products (number of matches): quarters of
+    ``k_max`` (at least 8), e.g. 16, 32, 48, 64."""
+    step = max(8, -(-k_max // 4))
+    return (*range(step, k_max, step), k_max)
+
+
 def _top_k_small(v: Array, k: int) -> tuple[Array, Array]:
     """``jax.lax.top_k`` for small ``k`` (same values and indices, ties to the lower index)
     by ``k`` argmax passes: XLA:CPU sorts the whole vector for ``top_k`` (0.4 ms for 2048)."""
@@ -821,14 +828,38 @@ def slam_step(
     matched = searched & (zncc >= config.min_zncc) & (d2 <= config.gate_chi2)
     matched = matched & jnp.all(jnp.isfinite(r_px), -1)
     r_px = jnp.where(matched[:, None], r_px, 0.0)
+    # the matched landmarks first, in search order (a stable permutation of the K searched:
+    # every per-landmark result goes back through sel, RANSAC and the update keep their
+    # order), so that the block products below are sized to the number of matches
+    n_m = jnp.sum(matched)
+    pos = jnp.where(matched, jnp.cumsum(matched) - 1, n_m + jnp.cumsum(~matched) - 1)
+    perm = jnp.zeros((K,), jnp.int32).at[pos].set(jnp.arange(K, dtype=jnp.int32))
+    sel, z, searched, matched, r_px, S_inv = (
+        a[perm] for a in (sel, z, searched, matched, r_px, S_inv)
+    )
 
     # block products H P (2K, n) (row gathers of the symmetric P: column gathers are slow
-    # on CPU) and H P H^T (2K, 2K)
+    # on CPU) and H P H^T (2K, 2K), of the first b (>= n_m) landmarks only (static buckets,
+    # lax.switch; the rows of the others are zero)
     Hr_s, Hl_s, li_s = J_r[sel], J_l[sel], lm_idx[sel]
     Hr_s = jnp.where(matched[:, None, None], Hr_s, 0.0)
     Hl_s = jnp.where(matched[:, None, None], Hl_s, 0.0)
     n = P.shape[0]
-    HP, HPHt = visual_block_products(P, Hr_s, Hl_s, li_s, pidx)
+
+    def block_products(b: int):  # noqa: ANN202
+        def f():  # noqa: ANN202
+            HP_b, HPHt_b = visual_block_products(P, Hr_s[:b], Hl_s[:b], li_s[:b], pidx)
+            if b == K:
+                return HP_b, HPHt_b
+            HP_p = jnp.concatenate([HP_b, jnp.zeros((2 * (K - b), n), P.dtype)], 0)
+            HPHt_p = jnp.zeros((2 * K, 2 * K), P.dtype).at[: 2 * b, : 2 * b].set(HPHt_b)
+            return HP_p, HPHt_p
+
+        return f
+
+    m_buckets = _match_buckets(K)
+    m_idx = sum((n_m > b).astype(jnp.int32) for b in m_buckets[:-1])
+    HP, HPHt = jax.lax.switch(m_idx, [block_products(b) for b in m_buckets])
     # 1-point RANSAC, linearised: hypothesis i moves every prediction by HPHt[:, i] S_ii^-1 r_i
     w = jnp.einsum("kij,kj->ki", S_inv, r_px)  # (K, 2)
     D = jnp.einsum("mki,ki->mk", HPHt.reshape(2 * K, K, 2), w)  # (2K, K): change per hyp
