@@ -13,8 +13,10 @@ same run:
   active search + RANSAC + the visual update;
 - ``search``: the active search alone (the host matcher on the same frame for the same
   number of landmarks, pyramid / half-resolution image included), timed outside the scan;
+- ``inliers``: mean RANSAC inliers per frame, ``lost``: share of the frames with the vision
+  paused (low altitude) or lost (no RANSAC consensus), over the same frames;
 - ``dense numpy``: one EKF update ``P - K S K^T`` with a *dense* H (2 k rows, k = searched
-  landmarks, n columns) at the same n, numpy/OpenBLAS in the same process (the reference
+  landmarks, n columns) at the same n, numpy/OpenBLAS (one thread) in the same process (the reference
   implementation: what an EKF that ignores H's block structure costs for the update alone).
 
 Usage::
@@ -36,6 +38,15 @@ import numpy as np
 
 
 def dense_update_ms(n: int, m: int, repeats: int = 5) -> float:
+    """Best of ``repeats`` dense updates, numpy with OpenBLAS on one thread (as the filter's
+    own BLAS: on the loaded 2-core machine its threads spin-wait, 0.8 -> 17 ms at n = 330)."""
+    from jvslam.filters._blas import single_threaded_blas
+
+    with single_threaded_blas():
+        return _dense_update_ms(n, m, repeats)
+
+
+def _dense_update_ms(n: int, m: int, repeats: int) -> float:
     rng = np.random.default_rng(0)
     A = rng.normal(size=(n, n)) / np.sqrt(n)
     P = A @ A.T + np.eye(n)
@@ -66,10 +77,15 @@ def main() -> int:
     ap.add_argument("--capacities", default="50,100,200,300,500")
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--chunk", type=int, default=32)
+    ap.add_argument(
+        "--no-agl-from-gps", dest="agl_from_gps", action="store_false",
+        help="start with the default initial_agl_m (the session 7 / 8 runs: vision lost)",
+    )
     args = ap.parse_args()
 
     import dataclasses
 
+    from jvslam._status import Status
     from jvslam.filters import CameraCalibration, SlamConfig, prepare_ins_measurements, run_slam
     from jvslam.filters._matching import match_patches_host
     from jvslam.io import build_replay_steps, load_frames, read_mcap
@@ -83,6 +99,15 @@ def main() -> int:
     steps = build_replay_steps(ds, t_offset_cam_to_imu=calib.t_offset_cam_to_imu)
     # start in the air (after 40 % of the flight) so that the map fills with real landmarks
     s0 = int(0.4 * len(steps))
+    # the filter's ground plane starts initial_agl_m below the body: in the air that is the
+    # height above the take-off point (GPS; flat ground), else the vision stays paused (low
+    # altitude) and then lost (landmarks at wrong depths) -- as in the session 7 / 8 runs
+    gps = prepare_ins_measurements(steps, ds.reference_lla)
+    ok = np.flatnonzero(np.asarray(gps.gps_valid))
+    down = np.asarray(gps.gps_ned)[:, 2]
+    agl0 = SlamConfig().initial_agl_m
+    if ok.size and args.agl_from_gps:
+        agl0 += float(down[ok[0]] - down[ok[ok >= s0][0]]) if np.any(ok >= s0) else 0.0
     steps = steps.slice(s0, min(len(steps), s0 + args.frames))
     meas = prepare_ins_measurements(steps, ds.reference_lla)
 
@@ -100,7 +125,8 @@ def main() -> int:
         res = {}
         for name, over in (("full", {}), ("no_vision", {"max_search": 0})):
             cfg = dataclasses.replace(
-                SlamConfig(), map_capacity=L, max_new_per_step=max(6, L // 10), **over
+                SlamConfig(), map_capacity=L, max_new_per_step=max(6, L // 10),
+                initial_agl_m=agl0, **over,
             )
             out = run_slam(steps, load, meas, calib, cfg, chunk=args.chunk)
             full = np.asarray(out.n_active) >= 0.8 * L
@@ -113,6 +139,10 @@ def main() -> int:
             if name == "full":
                 k = int(np.median(np.asarray(out.n_searched)[sel])) if np.any(sel) else 0
                 act = float(np.median(np.asarray(out.n_active)[sel])) if np.any(sel) else 0.0
+                # RANSAC inliers per frame and the share of frames with vision paused / lost
+                inl = float(np.mean(np.asarray(out.n_inliers)[sel])) if np.any(sel) else 0.0
+                st = np.asarray(out.step_status)[sel]
+                lost = float(np.mean((st & (int(Status.LOST) | int(Status.LOW_ALTITUDE))) != 0))
                 compile_s = out.timings["compile_s"]
                 # the search alone on one frame with k landmarks, host matcher
                 k_frame = (
@@ -145,16 +175,20 @@ def main() -> int:
 
         n = slam_layout(cfg).dim  # robot states (INS + FC attitude error + camera) + 6 L
         dense = dense_update_ms(n, 2 * max(k, 1))
-        rows.append((L, act, n, k, res["full"], res["no_vision"], search_ms, dense, compile_s))
+        rows.append(
+            (L, act, n, k, inl, lost, res["full"], res["no_vision"], search_ms, dense, compile_s)
+        )
         print(rows[-1], file=sys.stderr)
     print("EKF-SLAM step time vs map size (median over frames with the map >= 80 % full)")
     print(
-        f"{'slots':>5s} {'active':>6s} {'n':>5s} {'searched':>8s} {'full ms':>8s} {'Hz':>6s} "
+        f"{'slots':>5s} {'active':>6s} {'n':>5s} {'searched':>8s} {'inliers':>7s} {'lost':>5s} "
+        f"{'full ms':>8s} {'Hz':>6s} "
         f"{'no-vision ms':>12s} {'search ms':>9s} {'dense numpy update ms':>21s} {'ratio':>6s} {'compile s':>9s}"
     )
-    for L, act, n, k, full, nov, srch, dense, comp in rows:
+    for L, act, n, k, inl, lost, full, nov, srch, dense, comp in rows:
         print(
-            f"{L:5d} {act:6.0f} {n:5d} {k:8d} {full:8.2f} {1e3 / full:6.1f} {nov:12.2f} {srch:9.2f} "
+            f"{L:5d} {act:6.0f} {n:5d} {k:8d} {inl:7.1f} {lost:5.2f} {full:8.2f} {1e3 / full:6.1f} "
+            f"{nov:12.2f} {srch:9.2f} "
             f"{dense:21.2f} {full / dense:6.2f} {comp:9.1f}"
         )
     return 0
