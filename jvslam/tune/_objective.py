@@ -136,8 +136,13 @@ def _combine(sums: dict[str, Array], loss: Loss) -> tuple[Array, dict[str, Array
 
 
 def batch_metrics(model, values: dict[str, Array], batch: Any, loss: Loss):
-    """(loss value, metrics) of a batch (leading flight axis) at natural ``values``."""
-    sums = jax.vmap(lambda f: _per_flight_sums(model, values, f))(batch)
+    """(loss value, metrics) of a batch (leading flight axis) at natural ``values``.
+
+    The flights are ``vmap``ped, or replayed one after the other (``lax.map``) for a model
+    with ``map_flights = True`` (:class:`~jvslam.tune.SlamModel`: its host matcher callback
+    then runs unbatched, and the working memory is one flight's)."""
+    one = lambda f: _per_flight_sums(model, values, f)  # noqa: E731
+    sums = jax.lax.map(one, batch) if getattr(model, "map_flights", False) else jax.vmap(one)(batch)
     return _combine(sums, loss)
 
 

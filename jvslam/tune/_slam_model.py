@@ -106,6 +106,10 @@ class SlamModel(eqx.Module):
     #: parameters through thousands of small operations per step: 3.7x faster than reverse
     #: mode for 4 noise levels, 3x faster to compile; docs/tuning.md)
     gradient_mode: ClassVar[str] = "forward"
+    #: the flights of a batch are replayed one after the other (``lax.map``), not vmapped:
+    #: the host matcher runs unbatched (a vmapped batch of SLAM replays in forward mode hung
+    #: XLA:CPU's runtime with every thread idle, jax 0.10.2) and memory is one flight's
+    map_flights: ClassVar[bool] = True
 
     @property
     def param_names(self) -> tuple[str, ...]:
