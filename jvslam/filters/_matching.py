@@ -512,6 +512,77 @@ def match_patches_host(
     return xy, score, searched
 
 
+def _host_cb(
+    n_sigma: float, radius: int, f: np.ndarray, ab: np.ndarray, q: np.ndarray
+) -> np.ndarray:
+    """The host side of :func:`match_patches`: (N, 4) float32 [x, y, score, searched]."""
+    q = np.asarray(q, np.float64)
+    ab = np.asarray(ab)
+    nt = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # tiny images: OpenCV's thread pool only adds overhead
+    try:
+        xy, sc, se = match_patches_host(
+            np.asarray(f), ab[:, 0], ab[:, 1], q[:, 0:2], q[:, 2:6].reshape(-1, 2, 2),
+            q[:, 6] > 0.5, n_sigma, radius,
+        )
+    finally:
+        cv2.setNumThreads(nt)
+    # float32 out: the callback thread may not see the caller's x64 setting
+    out = np.empty((q.shape[0], 4), np.float32)
+    out[:, 0:2] = xy
+    out[:, 2] = sc
+    out[:, 3] = se
+    return out
+
+
+def _host_match_abstract(f, ab, q, *, n_sigma, radius):  # noqa: ANN001, ANN202
+    return jax.core.ShapedArray((q.shape[0], 4), jnp.float32)
+
+
+def _host_match_lowering(ctx, f, ab, q, *, n_sigma, radius):  # noqa: ANN001, ANN202
+    def cb(*args):  # noqa: ANN002, ANN202
+        return (_host_cb(n_sigma, radius, *args),)
+
+    res, _, _ = _emit_python_callback(
+        ctx, cb, None, [f, ab, q], ctx.avals_in, ctx.avals_out, has_side_effect=False,
+        returns_token=False,
+    )
+    return res
+
+
+def _host_match_batch(args, dims, *, n_sigma, radius):  # noqa: ANN001, ANN202
+    """vmap: one host call per batch element (``lax.map``, as ``vmap_method="sequential"``)."""
+    moved = [None if d is None else jnp.moveaxis(a, d, 0) for a, d in zip(args, dims, strict=True)]
+
+    def one(xs):  # noqa: ANN001, ANN202
+        it = iter(xs)
+        full = [a if m is None else next(it) for a, m in zip(args, moved, strict=True)]
+        return _host_match_p.bind(*full, n_sigma=n_sigma, radius=radius)
+
+    return jax.lax.map(one, [m for m in moved if m is not None]), 0
+
+
+try:  # jax's own callback lowering, without pure_callback's wrapper (see match_patches)
+    from jax._src.callback import emit_python_callback as _emit_python_callback
+    from jax._src.interpreters import batching as _batching
+    from jax._src.interpreters import mlir as _mlir
+    from jax.extend.core import Primitive as _Primitive
+
+    _host_match_p = _Primitive("jvslam_match_patches_host")
+    _host_match_p.def_impl(
+        lambda f, ab, q, *, n_sigma, radius: jnp.asarray(
+            _host_cb(n_sigma, radius, np.asarray(f), np.asarray(ab), np.asarray(q))
+        )
+    )
+    _host_match_p.def_abstract_eval(_host_match_abstract)
+    # not cacheable: the lowering registers the Python callback with the module (as
+    # pure_callback's)
+    _mlir.register_lowering(_host_match_p, _host_match_lowering, cacheable=False)
+    _batching.primitive_batchers[_host_match_p] = _host_match_batch
+except ImportError:  # pragma: no cover - other jax versions: the public pure_callback
+    _host_match_p = None
+
+
 def match_patches(
     frame: Array,
     patch0: Array,
@@ -522,8 +593,16 @@ def match_patches(
     n_sigma: float = 3.0,
     radius: int = 24,
 ) -> tuple[Array, Array, Array]:
-    """:func:`match_patches_host` callable under jit (``jax.pure_callback``); same outputs,
-    in the dtype of ``pred``."""
+    """:func:`match_patches_host` callable under jit (a host callback); same outputs, in the
+    dtype of ``pred``.
+
+    The callback is jax's own Python-callback lowering (the one ``jax.pure_callback`` uses)
+    behind a primitive that hands the host the operands as numpy arrays:
+    ``jax.pure_callback`` first ``device_put``s them back onto the CPU device and converts
+    its results, ~0.3 ms per call (0.47 -> 0.15 ms for a trivial callback taking a 640x480
+    frame in a scan, same process). Like ``pure_callback``: pure (deterministic), dropped
+    when its result is unused, vmapped as one host call per batch element, no JVP rule
+    (inputs without tangents pass, as ``stop_gradient``ed ones under ``jax.jvp``)."""
     n = pred.shape[0]
     dt = pred.dtype
     # few operands and one result: each costs a host conversion in the callback (packing
@@ -532,30 +611,15 @@ def match_patches(
     q = jnp.concatenate(
         [pred.astype(qt), S.reshape(n, 4).astype(qt), active.reshape(n, 1).astype(qt)], 1
     )
-
-    def cb(f, ab, q_):
-        q_ = np.asarray(q_, np.float64)
-        ab = np.asarray(ab)
-        nt = cv2.getNumThreads()
-        cv2.setNumThreads(1)  # tiny images: OpenCV's thread pool only adds overhead
-        try:
-            xy, sc, se = match_patches_host(
-                np.asarray(f), ab[:, 0], ab[:, 1], q_[:, 0:2], q_[:, 2:6].reshape(-1, 2, 2),
-                q_[:, 6] > 0.5, n_sigma, radius,
-            )
-        finally:
-            cv2.setNumThreads(nt)
-        # float32 out: the callback thread may not see the caller's x64 setting
-        return np.concatenate(
-            [xy.astype(np.float32), sc.astype(np.float32)[:, None], se.astype(np.float32)[:, None]],
-            1,
-        )
-
-    # vmapped (e.g. over the flights of a tuning batch): one host call per batch element
-    r = jax.pure_callback(
-        cb, jax.ShapeDtypeStruct((n, 4), jnp.float32), frame, jnp.stack([patch0, patch1], 1), q,
-        vmap_method="sequential",
-    )
+    ab = jnp.stack([patch0, patch1], 1)
+    if _host_match_p is not None:
+        r = _host_match_p.bind(frame, ab, q, n_sigma=float(n_sigma), radius=int(radius))
+    else:  # pragma: no cover
+        r = jax.pure_callback(
+            lambda f, ab_, q_: _host_cb(float(n_sigma), int(radius), np.asarray(f),
+                                        np.asarray(ab_), np.asarray(q_)),
+            jax.ShapeDtypeStruct((n, 4), jnp.float32), frame, ab, q, vmap_method="sequential",
+        )  # fmt: skip
     return r[:, 0:2].astype(dt), r[:, 2].astype(dt), r[:, 3] > 0.5
 
 
