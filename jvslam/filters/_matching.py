@@ -8,10 +8,11 @@ every integer offset inside the ``n_sigma`` ellipse ``d^T S^-1 d <= n_sigma^2`` 
 a +-2 px search at full resolution and a parabola fit for the sub-pixel peak (MonoSLAM /
 RT-SLAM active search).
 
-The matching runs on the host through ``jax.pure_callback`` from inside the jitted scan
-(:func:`match_patches`): OpenCV's TM_CCOEFF_NORMED score, computed for all landmarks of a
-level at once (:func:`match_patches_host`: batched GEMMs and integral images, the outputs of
-the per-landmark ``cv2.matchTemplate`` loop :func:`_match_patches_loop`, 3-7x faster for 64
+The matching runs on the host through a Python callback from inside the jitted scan
+(:func:`match_patches`: jax's ``pure_callback`` lowering, without its wrapper's operand
+``device_put``s): OpenCV's TM_CCOEFF_NORMED score, computed for all landmarks of a level at
+once (:func:`match_patches_host`: batched GEMMs and integral images, the outputs of the
+per-landmark ``cv2.matchTemplate`` loop :func:`_match_patches_loop`, 3-7x faster for 64
 landmarks). The callback is a pure function of its inputs (deterministic), so the scan stays
 a pure function. :func:`match_patches_xla` is the same search in XLA (no callback).
 """
