@@ -119,6 +119,31 @@ def test_callback_wrapper_same_as_host(case):
     assert np.array_equal(np.asarray(ec), eh)
 
 
+def test_callback_under_vmap_and_jvp(case):
+    """The callback vmapped (one host call per element) and under ``jax.jvp`` with
+    stop_gradient'ed inputs (the tuner's forward mode): the host results, zero tangents."""
+    a = [jnp.asarray(v) for v in (case["img1"], case["p0"], case["p1"], case["pred"],
+                                  case["S"], case["act"])]  # fmt: skip
+    shift = jnp.asarray([[0.0, 0.0], [1.5, -2.0]])
+    xv, sv, ev = jax.jit(
+        jax.vmap(lambda d: match_patches(a[0], a[1], a[2], a[3] + d, a[4], a[5]))
+    )(shift)
+    for i in range(2):
+        xh, sh, eh = match_patches_host(case["img1"], case["p0"], case["p1"],
+                                        case["pred"] + np.asarray(shift[i]), case["S"],
+                                        case["act"])  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(xv[i]), xh.astype(np.float32))
+        np.testing.assert_array_equal(np.asarray(sv[i]), sh.astype(np.float32))
+        assert np.array_equal(np.asarray(ev[i]), eh)
+
+    def f(pred):  # noqa: ANN001, ANN202
+        xy, sc, _ = match_patches(a[0], a[1], a[2], jax.lax.stop_gradient(pred), a[4], a[5])
+        return jnp.sum(jnp.where(jnp.isfinite(xy), xy, 0.0)) + jnp.sum(sc)
+
+    val, tan = jax.jit(lambda p: jax.jvp(f, (p,), (jnp.ones_like(p),)))(a[3])
+    assert np.isfinite(float(val)) and float(tan) == 0.0
+
+
 # --- the batched host matcher against the per-landmark cv2 loop ------------------------------
 
 
