@@ -35,9 +35,15 @@ def main() -> None:
     from jvslam._cache import enable_compilation_cache
     from jvslam.filters import CameraCalibration, SlamConfig
     from jvslam.sim import SimConfig, Simulation
-    from jvslam.tune import Loss, SlamModel, make_objective, prepare_slam_flight, slam_param_set
-    from jvslam.tune._data import stack_flights
-    from jvslam.tune._objective import put_batch
+    from jvslam.tune import (
+        Loss,
+        SlamModel,
+        make_objective,
+        prepare_slam_flight,
+        put_batch,
+        slam_param_set,
+        stack_flights,
+    )
 
     enable_compilation_cache()
     cfg = SlamConfig(map_capacity=a.capacity)

@@ -33,7 +33,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jvslam._numerics import symmetrize
 from jvslam._status import Status
 from jvslam.filters._ekf import Gaussian, chi2_threshold, ekf_update_columns, ekf_update_factored
 from jvslam.filters._state import (
@@ -575,40 +574,6 @@ def apply_robot_updates_stacked(
     return normalise_quaternion_block(post, layout), status, jnp.stack(nis), info.log_likelihood
 
 
-def _integrate_passes(
-    motion: InertialModel, x: Array, accel: Array, gyro: Array, dt: Array, mask: Array
-) -> tuple[Array, Array, Array]:
-    """:meth:`InertialModel.integrate` (same ``(x_new, Phi, Qd)``, the same operations per
-    sample) in three passes: the mean sample by sample, the per-sample Jacobians ``F_k, G_k``
-    and noise ``G_k Q_n G_k^T`` for all samples at once (vmapped), then the products ``Phi``,
-    ``Qd`` sample by sample. The Jacobians were ~60 of the ~65 XLA operations of each
-    sample's loop iteration; one step of ~18 samples now runs ~3x fewer (the SLAM and INS
-    steps are dominated by such small operations on the CPU)."""
-    n_state = motion.state_dim
-    eye = jnp.eye(n_state, dtype=x.dtype)
-    u = jnp.concatenate([accel.astype(x.dtype), gyro.astype(x.dtype)], axis=-1)
-    dt = jnp.asarray(dt, x.dtype)
-
-    def mean_step(xc, inp):
-        uk, h, m = inp
-        return jnp.where(m, motion.propagate(xc, uk, h), xc), xc
-
-    x_new, x_before = jax.lax.scan(mean_step, x, (u, dt, mask))
-    F, G = jax.vmap(motion.jacobians)(x_before, u, dt)
-    Qn = jax.vmap(lambda h: motion.noise_cov(h, x.dtype))(dt)
-    Qk = G @ Qn @ jnp.swapaxes(G, 1, 2)
-    F = jnp.where(mask[:, None, None], F, eye)
-    Qk = jnp.where(mask[:, None, None], Qk, 0.0)
-
-    def cov_step(carry, inp):
-        Phi, Qd = carry
-        Fk, Qkk = inp
-        return (Fk @ Phi, symmetrize(Fk @ Qd @ Fk.T + Qkk)), None
-
-    (Phi, Qd), _ = jax.lax.scan(cov_step, (eye, jnp.zeros_like(eye)), (F, Qk))
-    return x_new, Phi, Qd
-
-
 def ins_process(
     noise: InsNoise, x_robot: Array, inp: InsInputs, layout: StateLayout = None
 ) -> tuple[Array, Array, Array]:
@@ -621,7 +586,7 @@ def ins_process(
     x = x_robot
     mask = inp.mask & inp.step_valid
     ns = InertialModel.state_dim
-    xi, Phi, Qd = _integrate_passes(noise.motion, x[:ns], inp.accel, inp.gyro, inp.dt, mask)
+    xi, Phi, Qd = noise.motion.integrate(x[:ns], inp.accel, inp.gyro, inp.dt, mask)
     n = layout.robot_dim
     F = jnp.eye(n, dtype=x.dtype).at[:ns, :ns].set(Phi)
     Q = jnp.zeros((n, n), x.dtype).at[:ns, :ns].set(Qd)

@@ -380,27 +380,36 @@ class InertialModel(AbstractMotionModel):
         ``Qd = sum Phi_k..K G_k Q_n,k G_k^T Phi_k..K^T``, so that the EKF applies
         ``P_xx <- Phi P_xx Phi^T + Qd`` and ``P_xm <- Phi P_xm`` for the map cross terms.
         Masked samples contribute ``F = I, Q = 0``.
+
+        Three passes with the same operations per sample as a one-loop form: the mean sample by
+        sample, the per-sample Jacobians ``F_k, G_k`` and noise ``G_k Q_n G_k^T`` for all
+        samples at once (vmapped), then ``Phi`` and ``Qd`` sample by sample. The Jacobians
+        were ~60 of the ~65 XLA operations of each sample's loop iteration; a step of ~18
+        samples now runs ~3x fewer (the SLAM and INS steps are dominated by such small
+        operations on the CPU).
         """
         n_state = self.state_dim
         eye = jnp.eye(n_state, dtype=x.dtype)
-
-        def step(carry, inp):
-            xc, Phi, Qd = carry
-            a, w, h, m = inp
-            u = jnp.concatenate([a, w])
-            F, G = self.jacobians(xc, u, h)
-            xn = self.propagate(xc, u, h)
-            Qk = G @ self.noise_cov(h, x.dtype) @ G.T
-            F = jnp.where(m, F, eye)
-            Qk = jnp.where(m, Qk, jnp.zeros_like(Qk))
-            xn = jnp.where(m, xn, xc)
-            return (xn, F @ Phi, symmetrize(F @ Qd @ F.T + Qk)), None
-
+        u = jnp.concatenate([accel.astype(x.dtype), gyro.astype(x.dtype)], axis=-1)
         dt = jnp.asarray(dt, x.dtype)
-        init = (x, eye, jnp.zeros_like(eye))
-        (xn, Phi, Qd), _ = jax.lax.scan(
-            step, init, (accel.astype(x.dtype), gyro.astype(x.dtype), dt, mask)
-        )
+
+        def mean_step(xc, inp):
+            uk, h, m = inp
+            return jnp.where(m, self.propagate(xc, uk, h), xc), xc
+
+        xn, x_before = jax.lax.scan(mean_step, x, (u, dt, mask))
+        F, G = jax.vmap(self.jacobians)(x_before, u, dt)
+        Qn = jax.vmap(lambda h: self.noise_cov(h, x.dtype))(dt)
+        Qk = G @ Qn @ jnp.swapaxes(G, 1, 2)
+        F = jnp.where(mask[:, None, None], F, eye)
+        Qk = jnp.where(mask[:, None, None], Qk, 0.0)
+
+        def cov_step(carry, inp):
+            Phi, Qd = carry
+            Fk, Qkk = inp
+            return (Fk @ Phi, symmetrize(Fk @ Qd @ Fk.T + Qkk)), None
+
+        (Phi, Qd), _ = jax.lax.scan(cov_step, (eye, jnp.zeros_like(eye)), (F, Qk))
         return xn, Phi, Qd
 
 
