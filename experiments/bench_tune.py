@@ -32,6 +32,7 @@ DEFAULT_PARAMS = (
     "sigma_gps_h",
     "sigma_gps_v",
     "sigma_gps_vel",
+    "sigma_gps_vel_v",
     "sigma_attitude",
     "sigma_baro",
     "sigma_accel",
@@ -72,8 +73,8 @@ def true_values(cfg) -> dict[str, float]:
         "sigma_gps_bias_h": cfg.gps_sigma_h_m,
         "sigma_gps_bias_v": cfg.gps_sigma_v_m,
         "tau_gps_bias": cfg.gps_tau_s,
-        # horizontal; the simulator's vertical velocity noise is 1.8x (the filter has one std)
         "sigma_gps_vel": cfg.gps_vel_noise_mps,
+        "sigma_gps_vel_v": cfg.gps_vel_noise_mps * cfg.gps_vel_vertical_factor,
         "sigma_attitude": math.radians(cfg.fc_att_sigma_deg[0]),
         "sigma_baro": cfg.baro_noise_pa * m_per_pa,
         # weather Gauss-Markov (sigma, tau) ~ random walk of density sigma sqrt(2 / tau) over
@@ -197,7 +198,15 @@ def cost(a) -> None:
     import jax
     import jax.numpy as jnp
 
-    from jvslam.tune import InsModel, Loss, ins_param_set, make_objective, put_batch, stack_flights
+    from jvslam.tune import (
+        INS_PARAMS,
+        InsModel,
+        Loss,
+        ins_param_set,
+        make_objective,
+        put_batch,
+        stack_flights,
+    )
 
     print(f"simulating one {a.duration:g} s flight for the cost part", flush=True)
     (fl,) = flights([a.train[0]], a.duration, a.settle)
@@ -205,7 +214,7 @@ def cost(a) -> None:
     sub = _truncate(fl, S)
     span = float(sub.t_cam[-1] - sub.t_cam[0])
     n_imu = int(np.sum(sub.inputs.mask))
-    pset = ins_param_set(tune=list(InsModel.param_names[:13]))
+    pset = ins_param_set(tune=[p.name for p in INS_PARAMS])
     loss = Loss(nll=1.0, position=1.0)
     devs = jax.devices()
     with jax.enable_x64(True):

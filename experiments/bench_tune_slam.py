@@ -26,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-PARAMS = ("sigma_gps_h", "sigma_gps_v", "sigma_gps_vel", "sigma_baro")
+PARAMS = ("sigma_gps_h", "sigma_gps_v", "sigma_gps_vel", "sigma_gps_vel_v", "sigma_baro")
 
 
 def flights(seeds, a, cfg):

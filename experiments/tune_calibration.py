@@ -78,6 +78,7 @@ def main() -> None:
     from jvslam.io import build_replay_steps
     from jvslam.sim import Simulation
     from jvslam.tune import (
+        INS_PARAMS,
         InsCameraFlight,
         InsCameraModel,
         InsModel,
@@ -139,7 +140,7 @@ def main() -> None:
     off0 = off_true + a.start_offset_ms * 1e-3
     axis = np.array([0.6, -0.48, 0.64])
     R0 = _exp(axis / np.linalg.norm(axis) * math.radians(a.start_mount_deg)) @ R_true
-    values = {k: truth[k] for k in InsModel.param_names[:13]}
+    values = {k: truth[k] for k in (p.name for p in INS_PARAMS)}
     pset = ins_param_set(values, tune=["t_offset_cam_to_imu", "R_cam_from_body"],
                          calibration={"t_offset_cam_to_imu": off0, "R_cam_from_body": R0})
     steps0 = build_replay_steps(ds, t_offset_cam_to_imu=off0)

@@ -107,3 +107,34 @@ def test_likelihood_gradient_matches_finite_differences(flight):
         np.testing.assert_allclose(
             [float(g[0]), float(g[1])], [float(fd0), float(fd1)], rtol=1e-4, atol=1e-6
         )
+
+
+def test_vertical_gps_velocity_noise_is_its_own_parameter(flight):
+    """The down axis' GPS velocity std is separate (receivers' VDOP > HDOP): the NLL of a
+    flight whose simulated vertical velocity noise is ``gps_vel_vertical_factor`` x the
+    horizontal one is lower with that factor than with one std for all axes or 1.8x more, and
+    ``sigma_gps_vel_v=None`` means the horizontal value."""
+    from jvslam.filters._ins import GpsVelocityUpdater
+    from jvslam.sim import SimConfig
+
+    sim = SimConfig(duration_s=30.0, seed=3)
+    _, steps, meas, _, _ = flight
+    assert np.allclose(np.diag(GpsVelocityUpdater().noise_cov(InsNoise(sigma_gps_vel=0.2), jnp.float64)),
+                       0.04)  # fmt: skip
+    with jax.enable_x64(True):
+        inputs = _scan_inputs(steps, meas, jnp.float64)
+        b0 = initial_ins_belief(meas)
+        nll = {}
+        for f in (1.0, sim.gps_vel_vertical_factor, sim.gps_vel_vertical_factor**2):
+            noise = InsNoise(
+                sigma_gps_h=sim.gps_white_m, sigma_gps_v=sim.gps_white_m,
+                sigma_gps_bias_h=sim.gps_sigma_h_m, sigma_gps_bias_v=sim.gps_sigma_v_m,
+                tau_gps_bias=sim.gps_tau_s, sigma_gps_vel=sim.gps_vel_noise_mps,
+                sigma_gps_vel_v=sim.gps_vel_noise_mps * f,
+            )  # fmt: skip
+            R = np.diag(GpsVelocityUpdater().noise_cov(noise, jnp.float64))
+            np.testing.assert_allclose(np.sqrt(R), sim.gps_vel_noise_mps * np.array([1, 1, f]))
+            nll[f] = float(ins_negative_log_likelihood(noise, b0, inputs))
+        print(nll)
+        one, true, more = nll.values()
+        assert true < one and true < more

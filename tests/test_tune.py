@@ -337,7 +337,11 @@ def test_slam_param_set_reads_what_the_slam_reads_and_maps_back_to_its_config():
     assert gradient_mode_for(SlamModel(cfg), pset) == "forward"  # few parameters
     wide = slam_param_set(cfg, tune=list(SlamModel(cfg).param_names),
                           calibration={"R_cam_from_body": np.eye(3), "t_offset_cam_to_imu": 0.0})
-    assert wide.size == 17 and gradient_mode_for(SlamModel(cfg), wide) == "reverse"
+    from jvslam.tune._params import slam_noise_names
+
+    # noise levels + sigma_pixel + time offset + 3 rotation coordinates
+    assert wide.size == len(slam_noise_names(cfg)) + 5
+    assert gradient_mode_for(SlamModel(cfg), wide) == "reverse"
     plain = SlamConfig(fc_attitude_error_state=False)
     assert "sigma_attitude" in slam_param_set(plain).names
     assert "sigma_attitude" in SlamModel(plain).param_names

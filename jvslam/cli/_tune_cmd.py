@@ -11,8 +11,8 @@ from jvslam.cli._common import CliError, add_common_flags, add_topics_flag, emit
 
 _INS = (
     "sigma_accel sigma_gyro sigma_accel_bias sigma_gyro_bias sigma_gps_h sigma_gps_v "
-    "sigma_gps_bias_h sigma_gps_bias_v tau_gps_bias sigma_gps_vel sigma_attitude sigma_baro "
-    "sigma_baro_bias"
+    "sigma_gps_bias_h sigma_gps_bias_v tau_gps_bias sigma_gps_vel sigma_gps_vel_v "
+    "sigma_attitude sigma_baro sigma_baro_bias"
 ).split()
 _SLAM_EXTRA = ["sigma_pixel", "t_offset_cam_to_imu", "R_cam_from_body"]
 

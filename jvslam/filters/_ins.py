@@ -91,7 +91,10 @@ class InsNoise(eqx.Module):
             error (m).
         log_sigma_gps_bias_h, log_sigma_gps_bias_v: steady-state std of the correlated GPS
             position error (m); ``log_tau_gps_bias``: its correlation time (s).
-        log_sigma_gps_vel: GPS velocity std per axis (m/s).
+        log_sigma_gps_vel: GPS velocity std of the north and east axes (m/s).
+        log_sigma_gps_vel_v: GPS velocity std of the down axis (m/s); receivers' vertical
+            velocity is noisier than the horizontal (VDOP > HDOP). ``sigma_gps_vel_v=None``
+            in the constructor takes ``sigma_gps_vel``.
         log_sigma_attitude: flight-controller attitude std per axis (rad).
         log_sigma_baro: barometric altitude std (m).
         log_sigma_baro_bias: barometer bias random walk (m/sqrt(s)).
@@ -105,6 +108,7 @@ class InsNoise(eqx.Module):
     log_sigma_gps_bias_v: Array
     log_tau_gps_bias: Array
     log_sigma_gps_vel: Array
+    log_sigma_gps_vel_v: Array
     log_sigma_attitude: Array
     log_sigma_baro: Array
     log_sigma_baro_bias: Array
@@ -119,6 +123,7 @@ class InsNoise(eqx.Module):
         sigma_gps_bias_v: float = 5.0,
         tau_gps_bias: float = 100.0,
         sigma_gps_vel: float = 0.3,
+        sigma_gps_vel_v: float | None = None,
         sigma_attitude: float = 0.03,
         sigma_baro: float = 0.5,
         sigma_baro_bias: float = 0.05,
@@ -131,6 +136,8 @@ class InsNoise(eqx.Module):
         self.log_sigma_gps_bias_v = _log(sigma_gps_bias_v)
         self.log_tau_gps_bias = _log(tau_gps_bias)
         self.log_sigma_gps_vel = _log(sigma_gps_vel)
+        vel_v = sigma_gps_vel if sigma_gps_vel_v is None else sigma_gps_vel_v
+        self.log_sigma_gps_vel_v = _log(vel_v)
         self.log_sigma_attitude = _log(sigma_attitude)
         self.log_sigma_baro = _log(sigma_baro)
         self.log_sigma_baro_bias = _log(sigma_baro_bias)
@@ -384,7 +391,8 @@ class GpsVelocityUpdater(RobotUpdater):
         return inp.gps_vel_valid
 
     def noise_cov(self, noise, dtype):
-        return _s2(noise.log_sigma_gps_vel, dtype) * jnp.eye(3, dtype=dtype)
+        h, v = _s2(noise.log_sigma_gps_vel, dtype), _s2(noise.log_sigma_gps_vel_v, dtype)
+        return jnp.diag(jnp.stack([h, h, v]))
 
     def residual(self, x, inp, layout):
         return inp.gps_vel - x[layout["v"]]

@@ -191,6 +191,7 @@ class SlamConfig:
     ins_sigma_gps_bias_v: float = 5.0
     ins_tau_gps_bias: float = 100.0
     ins_sigma_gps_vel: float = 0.3
+    ins_sigma_gps_vel_v: float = 0.3
     ins_sigma_attitude: float = 0.03
     ins_sigma_baro: float = 0.5
     ins_sigma_baro_bias: float = 0.05
@@ -242,6 +243,7 @@ class SlamConfig:
             sigma_gps_bias_v=self.ins_sigma_gps_bias_v,
             tau_gps_bias=self.ins_tau_gps_bias,
             sigma_gps_vel=self.ins_sigma_gps_vel,
+            sigma_gps_vel_v=self.ins_sigma_gps_vel_v,
             sigma_attitude=self.ins_sigma_attitude,
             sigma_baro=self.ins_sigma_baro,
             sigma_baro_bias=self.ins_sigma_baro_bias,

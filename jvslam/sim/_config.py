@@ -162,6 +162,8 @@ class SimConfig:
     gps_tau_s: float = 90.0
     gps_white_m: float = 0.25
     gps_vel_noise_mps: float = 0.08
+    gps_vel_vertical_factor: float = 1.8
+    """The down axis' GPS velocity noise is ``gps_vel_noise_mps`` times this (VDOP > HDOP)."""
     gps_time_of_week_s: float = 389_213.6
     """Receiver GPS time of week at t = 0 (the receiver reports whole seconds)."""
 

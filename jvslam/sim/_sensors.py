@@ -151,7 +151,8 @@ def gps_samples(traj: Trajectory, cfg: SimConfig, rng: np.random.Generator, t: n
     else:
         err = np.zeros((t.shape[0], 3))
     white = rng.standard_normal((t.shape[0], 3)) * cfg.gps_white_m
-    vn = rng.standard_normal((t.shape[0], 3)) * cfg.gps_vel_noise_mps * np.array([1.0, 1.0, 1.8])
+    axis_factor = np.array([1.0, 1.0, cfg.gps_vel_vertical_factor])
+    vn = rng.standard_normal((t.shape[0], 3)) * cfg.gps_vel_noise_mps * axis_factor
     var = sig**2 + cfg.gps_white_m**2
     cov = np.broadcast_to(np.diag(np.maximum(var, 1e-4)), (t.shape[0], 3, 3)).copy()
     return p + err + white, v + vn, err, cov

@@ -36,7 +36,7 @@ from jvslam.filters import (
     ins_process,
     propagate_robot_block,
 )
-from jvslam.tune._params import noise_from_values
+from jvslam.tune._params import _INS_NAMES, noise_from_values
 
 Array = jax.Array
 
@@ -190,6 +190,7 @@ class InsModel(eqx.Module):
         "sigma_gps_bias_v",
         "tau_gps_bias",
         "sigma_gps_vel",
+        "sigma_gps_vel_v",
         "sigma_attitude",
         "sigma_baro",
         "sigma_baro_bias",
@@ -203,7 +204,7 @@ class InsModel(eqx.Module):
         """The scan; ``with_prior`` also returns the predicted (pre-update) attitude (S, 4)
         at each step: ``(StepOutputs, q_prior)``."""
         dtype = flight.x0.dtype
-        logs = {k: jnp.log(v) for k, v in values.items() if k in self.param_names[:13]}
+        logs = {k: jnp.log(v) for k, v in values.items() if k in _INS_NAMES}
         noise = noise_from_values(logs, self.gate_scale)
         noise = jax.tree.map(lambda a: a.astype(dtype) if eqx.is_inexact_array(a) else a, noise)
         inputs = flight.inputs
