@@ -83,6 +83,49 @@ def _robot_only(ds, steps, meas, calib, cfg):
         return np.asarray(xo), np.asarray(Po)
 
 
+def _save_diag(dirname, name, steps, keep, xo, Po, p_gt, q_gt, e_fc, out) -> None:
+    """Per-frame diagnostics of one SLAM run (scored frames only) to DIR/NAME.npz."""
+    import os
+
+    from scipy.stats import chi2
+
+    os.makedirs(dirname, exist_ok=True)
+    e_p = xo[keep, 0:3] - p_gt[keep]
+    e_a = _att_err(xo[keep, 3:7], q_gt[keep])
+    P = Po[keep]
+    e = np.concatenate([e_p, e_a], 1)
+
+    def nees(v, C):
+        return np.einsum("ni,ni->n", v, np.linalg.solve(C, v[..., None])[..., 0])
+
+    arr = {
+        "t": np.asarray(steps.t)[keep],
+        "e_p": e_p,
+        "e_a": e_a,
+        "e_fc": e_fc,
+        "P": P,
+        "nees_pose": nees(e, P),
+        "nees_pos": nees(e_p, P[:, 0:3, 0:3]),
+        "nees_att": nees(e_a, P[:, 3:6, 3:6]),
+        "band3": np.array(chi2.ppf([0.025, 0.975], 3)),
+        "band6": np.array(chi2.ppf([0.025, 0.975], 6)),
+        "p_gt": p_gt[keep],
+        "q_gt": q_gt[keep],
+        "robot_mean": xo[keep],
+        "robot_cov_diag": np.asarray(out.robot_cov_diag)[keep],
+        "nis": np.asarray(out.nis)[keep],
+        "sensor_status": np.asarray(out.sensor_status)[keep],
+        "mount_error": np.asarray(out.mount_error)[keep],
+        "mount_error_std": np.asarray(out.mount_error_std)[keep],
+        "focal_scale": np.asarray(out.focal_scale)[keep],
+        "focal_scale_std": np.asarray(out.focal_scale_std)[keep],
+    }
+    for k in ("n_active", "n_new", "n_matched", "n_inliers", "n_deleted", "n_reobserved",
+              "n_searched", "n_visible", "n_to_persistent"):  # fmt: skip
+        arr[k] = np.asarray(getattr(out, k))[keep]
+    np.savez_compressed(os.path.join(dirname, f"{name.replace(' ', '_')}.npz"), **arr)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -109,6 +152,14 @@ def main() -> int:
         default=0.0,
         help="run with the first distortion coefficient given as k1 - this (the correct "
         "online k1 correction is then this)",
+    )
+    ap.add_argument(
+        "--diag",
+        default=None,
+        metavar="DIR",
+        help="save per-frame diagnostics of every SLAM variant to DIR/VARIANT.npz (time, "
+        "position / attitude error, pose covariance, NEES per block and the bands, map "
+        "counts, NIS, robot variances)",
     )
     args = ap.parse_intermixed_args()
     from jvslam._cache import enable_compilation_cache
@@ -201,6 +252,8 @@ def main() -> int:
                 ),
                 Po[keep],
             )
+            if args.diag:
+                _save_diag(args.diag, name, steps, keep, xo, Po, p_gt, q_gt, e_fc, out)
             extra = f"{100 * pose_in:9.0f} {g('slam'):5.2f} {g('ins'):5.2f} {g('gps'):5.2f} "
             if e_mount is not None and cfg.mount_error_state:
                 d, sd_d = np.degrees(out.mount_error[-1]), np.degrees(out.mount_error_std[-1])
