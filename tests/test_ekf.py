@@ -187,3 +187,43 @@ def test_column_update_equals_dense_update():
     np.testing.assert_allclose(np.asarray(c.mean), np.asarray(d.mean), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(c.cov), np.asarray(d.cov), rtol=1e-10, atol=1e-13)
     assert float(info_c.log_likelihood) == pytest.approx(float(info_d.log_likelihood), rel=1e-12)
+
+
+def test_gated_update_scores_a_heavy_tail_so_rejecting_data_never_pays():
+    """A gated update keeps the prior but scores ``-0.5 (g + g log(d2 / g) + log det S + m log
+    2 pi)`` (scipy's Gaussian log-density with that exponent); shrinking the measurement noise
+    until the sample is gated lowers the score, and below the gate the score is the exact
+    Gaussian log-density; the score's slope is continuous at the gate."""
+    from scipy.stats import multivariate_normal
+
+    from jvslam.filters import gated_exponent
+
+    with jax.enable_x64(True):
+        P = jnp.diag(jnp.array([0.02, 0.01, 0.2]))
+        H = jnp.eye(2, 3)
+        r = jnp.array([0.9, -0.7])
+        g = chi2_threshold(2)
+        scores, sig_gated = [], []
+        for sigma in (1.0, 0.3, 0.1, 0.03, 0.01):
+            R = sigma**2 * jnp.eye(2)
+            post, info = ekf_update(Gaussian(jnp.zeros(3), P), H, r, R, gate=g)
+            S = np.asarray(H @ P @ H.T + R)
+            d2 = float(r @ np.linalg.solve(S, r))
+            gaussian = multivariate_normal(np.zeros(2), S).logpdf(np.asarray(r))
+            if d2 > g:
+                assert info.status & Status.GATED
+                np.testing.assert_allclose(post.mean, 0.0)
+                expect = gaussian + 0.5 * d2 - 0.5 * (g + g * np.log(d2 / g))
+            else:
+                expect = gaussian
+            np.testing.assert_allclose(float(info.log_likelihood), expect, rtol=1e-10)
+            scores.append(float(info.log_likelihood))
+            sig_gated.append(d2 > g)
+        n_gated = sum(1 for s in sig_gated if s)
+        assert n_gated >= 2 and not sig_gated[0], sig_gated
+        assert scores[-1] < scores[-2] < scores[-3]  # the gated ones: smaller noise, lower
+        # continuous value and slope at the gate
+        eps = 1e-6
+        lo, hi = gated_exponent(g + eps, g), gated_exponent(g + 2 * eps, g)
+        np.testing.assert_allclose(float(lo), g + eps, rtol=1e-12)
+        np.testing.assert_allclose(float(hi - lo) / eps, 1.0, rtol=1e-5)

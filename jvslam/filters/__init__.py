@@ -12,6 +12,7 @@ from ._ekf import ekf_predict as ekf_predict
 from ._ekf import ekf_update as ekf_update
 from ._ekf import ekf_update_columns as ekf_update_columns
 from ._ekf import ekf_update_factored as ekf_update_factored
+from ._ekf import gated_exponent as gated_exponent
 from ._ins import INS_BARO_BIAS as INS_BARO_BIAS
 from ._ins import INS_GPS_ERROR as INS_GPS_ERROR
 from ._ins import INS_STATE_DIM as INS_STATE_DIM

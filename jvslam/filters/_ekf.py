@@ -65,6 +65,21 @@ def chi2_threshold(dof: int) -> float:
     return dof * (1.0 - 2.0 / (9.0 * dof) + z * (2.0 / (9.0 * dof)) ** 0.5) ** 3
 
 
+def gated_exponent(d2: Array, gate: float | Array) -> Array:
+    """The Gaussian log-likelihood's exponent ``d2`` continued beyond the gate ``g`` as
+    ``g + g log(d2 / g)`` (continuous with a continuous slope at ``d2 = g``).
+
+    A gated (rejected) measurement is scored with this exponent in ``log_likelihood``
+    (``-0.5 (expo + log det S + m log 2 pi)``): growing only logarithmically it tolerates
+    real outliers, yet a noise level shrunk until its measurements are gated loses
+    ``(g - m) ln 2`` nats per measurement and halving of its std (``m`` rows), so a loss of
+    the log-likelihood cannot be lowered by rejecting data (scoring gated updates as 0
+    could: docs/tuning.md).
+    """
+    g = jnp.asarray(gate, jnp.result_type(d2))
+    return g + g * jnp.log(jnp.maximum(d2, g) / g)
+
+
 def ekf_predict(belief: Gaussian, F: Array, Q: Array, mean_pred: Array) -> Gaussian:
     """Covariance propagation P+ = F P F^T + Q around an already propagated mean.
 
@@ -205,8 +220,11 @@ def ekf_update_factored(
     d2 = jnp.sum(w * w)
     logdet = 2.0 * jnp.sum(jnp.where(mask, jnp.log(jnp.abs(jnp.diagonal(L))), 0.0))
     n_active = jnp.sum(mask)
-    loglik = -0.5 * (d2 + logdet + n_active * jnp.log(2.0 * jnp.pi))
     gated = jnp.asarray(False) if gate is None else d2 > gate
+    # a gated update scores under a heavy tail beyond the gate (gated_exponent): it is
+    # rejected, but rejecting it is never free for a tuner of the noise levels
+    expo = d2 if gate is None else jnp.where(gated, gated_exponent(d2, gate), d2)
+    loglik = -0.5 * (expo + logdet + n_active * jnp.log(2.0 * jnp.pi))
     P = belief.cov
     mean_new = belief.mean + K @ innovation
     C = jnp.concatenate([K, PHt], axis=1)
@@ -226,14 +244,15 @@ def ekf_update_factored(
     status = status | jnp.where(gated, int(Status.GATED), 0)
     status = status | jnp.where(finite_out, 0, int(Status.NONFINITE_STATE))
     accept = active & finite_in & spd & ~gated & finite_out
+    scored = accept | (active & finite_in & spd & gated)
     # a rejected update adds a zero factor: P exactly, without an n x n select
     Ca = jnp.where(accept, C, 0.0)
     delta = jnp.where(accept, CM, 0.0) @ Ca.T
     if increment:
         post = Gaussian(jnp.where(accept, mean_new, belief.mean), delta)
-        return post, UpdateInfo(status.astype(jnp.int32), d2, jnp.where(accept, loglik, 0.0))
+        return post, UpdateInfo(status.astype(jnp.int32), d2, jnp.where(scored, loglik, 0.0))
     cov_new = P + delta
     if symmetrize_result:
         cov_new = symmetrize(cov_new)
     post = Gaussian(jnp.where(accept, mean_new, belief.mean), cov_new)
-    return post, UpdateInfo(status.astype(jnp.int32), d2, jnp.where(accept, loglik, 0.0))
+    return post, UpdateInfo(status.astype(jnp.int32), d2, jnp.where(scored, loglik, 0.0))

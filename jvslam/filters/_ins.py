@@ -34,7 +34,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jvslam._status import Status
-from jvslam.filters._ekf import Gaussian, chi2_threshold, ekf_update_columns, ekf_update_factored
+from jvslam.filters._ekf import (
+    Gaussian,
+    chi2_threshold,
+    ekf_update_columns,
+    ekf_update_factored,
+    gated_exponent,
+)
 from jvslam.filters._state import (
     INS_LAYOUT,
     StateLayout,
@@ -172,7 +178,8 @@ class InsOutput(NamedTuple):
         status: (S, 4) int32 status bits of the gps, gps_vel, attitude, baro updates
             (``jvslam._status.Status``; 0 also when no sample arrived).
         nis: (S, 4) normalised innovation squared of each update (0 when none).
-        log_likelihood: (S,) sum of the accepted updates' Gaussian log-likelihoods.
+        log_likelihood: (S,) sum of the updates' Gaussian log-likelihoods; a gated update
+            counts with the heavy-tailed exponent of ``jvslam.filters.gated_exponent``.
     """
 
     mean: Array
@@ -552,6 +559,7 @@ def apply_robot_updates_stacked(
     PHt = belief.cov[:, :rdim] @ H.T
     HPHt = H @ PHt[:rdim]
     rows, nis, st, o = [], [], [], 0
+    ll_gated = jnp.zeros((), dtype)
     for u, v, ok, Ri in zip(updaters, valids, finite, Rs, strict=True):
         sl = slice(o, o + u.dof)
         R = R.at[sl, sl].set(Ri)
@@ -564,6 +572,11 @@ def apply_robot_updates_stacked(
         gate = None if noise.gate_scale <= 0 else noise.gate_scale * chi2_threshold(u.dof)
         gated = jnp.asarray(False) if gate is None else d2 > gate
         use = v & ok & ~gated
+        if gate is not None:  # a gated sensor scores under the heavy tail (gated_exponent)
+            Li_ok = jnp.all(jnp.isfinite(Li))
+            logdet = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.where(Li_ok, jnp.diagonal(Li), 1.0))))
+            tail = -0.5 * (gated_exponent(d2, gate) + logdet + u.dof * jnp.log(2.0 * jnp.pi))
+            ll_gated = ll_gated + jnp.where(v & ok & gated & Li_ok, tail, 0.0)
         rows.append(jnp.broadcast_to(use, (u.dof,)))
         nis.append(jnp.where(v, d2, 0.0))
         s_ = jnp.where(v & ~ok, int(Status.NONFINITE_INPUT), 0)
@@ -579,7 +592,8 @@ def apply_robot_updates_stacked(
         [jnp.where(v, s_ | jnp.where(jnp.any(rw), common, 0), 0) for v, s_, rw in zip(
             valids, st, rows, strict=True)]
     ).astype(jnp.int32)
-    return normalise_quaternion_block(post, layout), status, jnp.stack(nis), info.log_likelihood
+    ll = info.log_likelihood + ll_gated
+    return normalise_quaternion_block(post, layout), status, jnp.stack(nis), ll
 
 
 def ins_process(

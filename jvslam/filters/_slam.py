@@ -167,8 +167,9 @@ class SlamOutput(NamedTuple):
         step_status: (S,) int32 ``jvslam._status.Status`` bits of the step.
         sensor_status: (S, 5) int32 status bits of gps, gps_vel, attitude, baro, vision.
         nis: (S, 5) normalised innovation squared of those updates (0 when none).
-        log_likelihood: (S,) sum of the step's accepted innovation log-likelihoods
-            (telemetry and visual updates; 0 for a step that was not kept).
+        log_likelihood: (S,) sum of the step's innovation log-likelihoods (telemetry and
+            visual updates; gated telemetry under the heavy tail of
+            ``jvslam.filters.gated_exponent``; 0 for a step that was not kept).
         n_active, n_new, n_matched, n_inliers, n_deleted, n_reobserved, n_searched,
             n_visible, n_to_persistent: (S,) int32 counts.
         mount_error, mount_error_std: (S, 3) the online mount correction ``d`` (rad, body

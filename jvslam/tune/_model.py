@@ -55,7 +55,8 @@ class StepOutputs(NamedTuple):
     """Per-step outputs every loss reads (step axis first, S steps).
 
     Attributes:
-        log_likelihood: (S,) sum of the step's accepted measurement log-likelihoods.
+        log_likelihood: (S,) sum of the step's measurement log-likelihoods (gated ones under
+            the heavy tail of ``jvslam.filters.gated_exponent``).
         p: (S, d) estimated position (NED m for the INS; d = 1 for the 1-D filter).
         P_p: (S, d, d) its covariance.
         q: (S, 4) estimated ``q_ned_from_body`` (identity quaternions for models without).
