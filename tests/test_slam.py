@@ -373,6 +373,74 @@ def test_relative_reentry_covariance_is_the_linear_map_and_carries_no_absolute_p
     assert np.all(ind[idx[0][:3]][:, :r] == 0.0)
 
 
+def test_pose_relative_reentry_carries_no_absolute_pose():
+    """Re-entry ``l = p + R(q) u`` (``reentry = "relative_pose"``, u fixed in the body frame):
+    the covariance equals A P A^T + B C B^T with A's landmark rows the Jacobian of that map
+    (by central differences), stays PSD, and a measurement of the landmark in the body frame
+    ``R(q)^T (l - p)`` (a pixel is a function of it) has innovation covariance R^T C R and
+    leaves the robot's absolute position and attitude untouched (zero gain on p and q)."""
+    from jvslam.filters._slam import reentry_covariance
+    from jvslam.models import quat_to_rotmat
+
+    rng = np.random.default_rng(4)
+    r, L = 23, 3
+    n = r + 6 * L
+    A0 = rng.standard_normal((n, n))
+    P = A0 @ A0.T / n + 0.1 * np.eye(n)
+    x = np.zeros(n)
+    x[0:3] = [10.0, -5.0, -80.0]
+    x[3:7] = np.asarray(euler_to_quat(jnp.asarray([0.1, -0.05, 0.8])))
+    re_slots = [0, 2]
+    idx = np.array([[r + 6 * k + j for j in range(6)] for k in re_slots])
+    P[idx.reshape(-1), :] = 0.0
+    P[:, idx.reshape(-1)] = 0.0
+    l_hat = np.array([[120.0, 30.0, 5.0], [60.0, -90.0, 2.0]])
+    C = [np.diag([4.0, 2.0, 9.0]), np.diag([1.0, 3.0, 2.0])]
+    blk = np.zeros((2, 6, 6))
+    blk[:, :3, :3] = np.stack(C)
+    ir = np.arange(7)
+
+    def lever(xr, u):
+        q = xr[3:7] / jnp.linalg.norm(xr[3:7])
+        return xr[0:3] + quat_to_rotmat(q) @ u
+
+    with jax.enable_x64(True):
+        R_hat = np.asarray(quat_to_rotmat(jnp.asarray(x[3:7])))
+        u_b = (l_hat - x[0:3]) @ R_hat
+        J = np.stack([np.asarray(jax.jacfwd(lever)(jnp.asarray(x[:7]), jnp.asarray(u)))
+                      for u in u_b])  # fmt: skip
+        eps = 1e-6  # the Jacobian itself vs central differences
+        fd = np.stack([(np.asarray(lever(jnp.asarray(x[:7] + eps * e), jnp.asarray(u_b[0])))
+                        - np.asarray(lever(jnp.asarray(x[:7] - eps * e), jnp.asarray(u_b[0]))))
+                       / (2 * eps) for e in np.eye(7)], 1)  # fmt: skip
+        np.testing.assert_allclose(J[0], fd, atol=1e-6)
+        got = np.asarray(reentry_covariance(jnp.asarray(P), jnp.asarray(idx), jnp.asarray(ir),
+                                            jnp.asarray(blk), True, jnp.asarray(J)))  # fmt: skip
+    A = np.eye(n)
+    B = np.zeros((n, 6))
+    for k, li in enumerate(idx):
+        A[li, :] = 0.0
+        A[np.ix_(li[:3], ir)] = J[k]
+        B[np.ix_(li[:3], np.arange(3 * k, 3 * k + 3))] = np.eye(3)
+    Cn = np.zeros((6, 6))
+    Cn[:3, :3], Cn[3:, 3:] = C[0], C[1]
+    np.testing.assert_allclose(got, A @ P @ A.T + B @ Cn @ B.T, atol=1e-10)
+    assert np.min(np.linalg.eigvalsh(0.5 * (got + got.T))) > -1e-9
+
+    def body_vec(z):  # R(q)^T (l_0 - p) of the full state
+        q = z[3:7] / jnp.linalg.norm(z[3:7])
+        return quat_to_rotmat(q).T @ (z[idx[0, :3]] - z[0:3])
+
+    with jax.enable_x64(True):
+        xz = x.copy()
+        xz[idx[0, :3]] = l_hat[0]
+        H = np.asarray(jax.jacfwd(body_vec)(jnp.asarray(xz)))
+    S = H @ got @ H.T
+    np.testing.assert_allclose(S, R_hat.T @ C[0] @ R_hat, atol=1e-9)
+    gain = (got @ H.T @ np.linalg.inv(S))[:7]
+    np.testing.assert_allclose(gain, 0.0, atol=1e-9)
+
+
 def test_row_writes_synced_once_equal_the_dense_covariance_maps():
     """The step's covariance writes (rows only, columns synced once per frame): converting
     slots to Euclidean equals ``T P T^T`` with the dense block-diagonal T; re-entry rows, new
@@ -457,3 +525,63 @@ def test_small_top_k_equals_lax_top_k_with_ties():
         np.testing.assert_array_equal(np.asarray(got_v), np.asarray(want_v))
         fin = np.isfinite(np.asarray(want_v))
         np.testing.assert_array_equal(np.asarray(got_i)[fin], np.asarray(want_i)[fin])
+
+
+def test_initial_baro_bias_shares_the_first_fix_altitude_error():
+    """The baro bias starts as the first baro altitude plus the first GPS fix's down
+    position, so its error is that fix's altitude error (plus baro noise). Monte Carlo over
+    the filter's own noise model: with ``baro_bias_from_fix`` the sample covariance of the
+    initial errors of [p_down, baro_bias, gps_error_down] equals P0's block and the first baro
+    update adds no information on the absolute altitude (the down variance is unchanged); the
+    independent 5 m bias prior (``baro_bias_from_fix=False``, before session 11) misses the
+    correlation (whitened error covariance off by ~1) and its first baro update halves that
+    variance."""
+    from jvslam.filters import BaroUpdater, initial_ins_belief
+    from jvslam.filters._ins import InsMeasurements
+
+    noise = SlamConfig().ins_noise()
+    ex = lambda a: float(np.exp(np.asarray(a)))  # noqa: E731
+    sb = np.array([ex(noise.log_sigma_gps_bias_h)] * 2 + [ex(noise.log_sigma_gps_bias_v)])
+    sw = np.array([ex(noise.log_sigma_gps_h)] * 2 + [ex(noise.log_sigma_gps_v)])
+    s_baro = ex(noise.log_sigma_baro)
+    rng = np.random.default_rng(11)
+    N, idx = 3000, [2, 19, 22]  # p_down, baro_bias, gps_error_down
+    errs, P0, P0_old = np.zeros((N, 3)), None, None
+    one = np.ones(1, bool)
+    for i in range(N):
+        p, b, w = rng.normal(0, 50, 3), rng.normal(0, sb), rng.normal(0, sw)
+        beta = rng.normal(0, 30)  # true baro bias: any value
+        baro = -p[2] + beta + rng.normal(0, s_baro)
+        m = InsMeasurements(
+            (p + b + w)[None], one, np.zeros(1), np.zeros((1, 3)), one,
+            np.array([[1.0, 0.0, 0.0, 0.0]]), one, np.zeros(1), np.array([baro]), one,
+        )  # fmt: skip
+        b0 = initial_ins_belief(m, noise, baro_bias_from_fix=True)
+        x0 = np.asarray(b0.mean)
+        errs[i] = [x0[2] - p[2], x0[19] - beta, x0[22] - b[2]]
+        P0 = np.asarray(b0.cov)
+        P0_old = np.asarray(initial_ins_belief(m, noise, baro_bias_from_fix=False).cov)
+    S = np.cov(errs.T)
+
+    def whitened(P):  # L^-1 S L^-T: the identity if P is the errors' covariance
+        L = np.linalg.cholesky(P[np.ix_(idx, idx)])
+        return np.linalg.solve(L, np.linalg.solve(L, S).T)
+
+    np.testing.assert_allclose(whitened(P0), np.eye(3), atol=0.12)  # ~4.6 sigma at N = 3000
+    assert np.max(np.abs(whitened(P0_old) - np.eye(3))) > 0.5
+    # the first baro update: no information on the absolute altitude
+    inp = _step_inputs(np.zeros(3), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), (False,) * 3)
+    inp = inp._replace(baro_alt=jnp.asarray(float(x0[19] - x0[2])), baro_valid=jnp.asarray(True))
+    var_d = {}
+    with jax.enable_x64(True):
+        for name, P in (("from fix", P0), ("independent", P0_old)):
+            bel = Gaussian(jnp.asarray(x0), jnp.asarray(P))
+            post = apply_robot_updates(noise, bel, INS_LAYOUT, (BaroUpdater(),), inp)[0]
+            var_d[name] = float(post.cov[2, 2]) / P[2, 2]
+    np.testing.assert_allclose(var_d["from fix"], 1.0, rtol=1e-9)
+    assert var_d["independent"] < 0.6
+    # the tuner's traced copy of P0 is the default (independent) one
+    from jvslam.tune import ins_initial_cov
+
+    P_tune = np.asarray(ins_initial_cov(noise, jnp.float64))
+    np.testing.assert_allclose(P_tune, P0_old, atol=1e-12)

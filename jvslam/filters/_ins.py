@@ -245,13 +245,24 @@ def prepare_ins_measurements(steps, ref_lla: tuple[float, float, float]) -> InsM
 
 
 def initial_ins_belief(
-    meas: InsMeasurements, noise: InsNoise | None = None, gravity: float = 9.80665
+    meas: InsMeasurements,
+    noise: InsNoise | None = None,
+    gravity: float = 9.80665,
+    baro_bias_from_fix: bool = False,
 ) -> Gaussian:
     """Initial state from the first valid GPS position/velocity, FC attitude and baro altitude.
 
     IMU biases start at zero with 0.2 m/s^2 and 0.5 deg/s standard deviations; the GPS error
     state at zero with its steady-state std, and the position error is correlated with it
-    (``p0 = z = p + b + w``: ``cov(p0, b0) = -sigma_b^2``).
+    (``p0 = z = p + b + w``: ``cov(p0, b0) = -sigma_b^2``). The barometer bias starts as the
+    first baro altitude plus ``p0``'s down component, so its error is that of ``p0_down`` plus
+    the baro noise. ``baro_bias_from_fix=True`` says so in P0 (``var = var(p0_down) +
+    sigma_baro^2``, ``cov(bias, p_down) = var(p0_down)``, ``cov(bias, b_down) =
+    -sigma_b,v^2``). The default (False) gives the bias an independent 5 m std instead, with
+    which the first baro update counts the first fix's altitude a second time (the down
+    variance halves) and the absolute altitude stays over-confident; it is kept as the
+    default because the consistent form cost aligned position error and attitude on 4 of 5
+    simulated flights (docs/slam.md, "Pose NEES on 5-minute flights (session 11)").
     """
     noise = InsNoise() if noise is None else noise
 
@@ -284,6 +295,11 @@ def initial_ins_belief(
     )
     P0 = np.diag(sd**2)
     P0[INS_P, INS_GPS_ERROR] = P0[INS_GPS_ERROR, INS_P] = -np.diag(sb**2)
+    if baro_bias_from_fix:
+        ib, ipd, ibd = INS_BARO_BIAS.start, INS_P.start + 2, INS_GPS_ERROR.start + 2
+        P0[ib, ib] = P0[ipd, ipd] + e(noise.log_sigma_baro) ** 2
+        P0[ib, ipd] = P0[ipd, ib] = P0[ipd, ipd]
+        P0[ib, ibd] = P0[ibd, ib] = P0[ipd, ibd]
     return Gaussian(jnp.asarray(x0), jnp.asarray(P0))
 
 

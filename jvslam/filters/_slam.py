@@ -459,7 +459,7 @@ def visual_block_products(
 
 
 def reentry_rows(
-    P: Array, re_idx: Array, p_idx: Array, blk: Array, relative: bool
+    P: Array, re_idx: Array, p_idx: Array, blk: Array, relative: bool, J: Array | None = None
 ) -> Array:
     """The rows (6 K, n) of the covariance at landmarks re-entering from the persistent map
     (see :func:`reentry_covariance`; the columns are their transpose). ``P``'s entries at the
@@ -468,12 +468,19 @@ def reentry_rows(
     n = P.shape[0]
     flat = re_idx.reshape(-1)
     rows = jnp.zeros((K, 6, n), P.dtype)
-    if relative:
+    if relative and J is None:  # l = p + n
         rp = P[p_idx, :].at[:, flat].set(0.0, mode="drop")  # (3, n): Cov(p, x) outside
         rows = rows.at[:, 0:3, :].set(jnp.broadcast_to(rp, (K, 3, n)))
         P_pp = P[p_idx[:, None], p_idx[None, :]]
         re3 = re_idx[:, 0:3].reshape(-1)  # Cov(l_i, l_k) = P_pp
         rows = rows.at[:, 0:3, re3].set(jnp.tile(P_pp, (1, K))[None], mode="drop")
+    elif relative:  # l = f(x_robot) + n, J = df/dx_robot on p_idx
+        rp = P[p_idx, :].at[:, flat].set(0.0, mode="drop")  # (m, n): Cov(robot, x) outside
+        rows = rows.at[:, 0:3, :].set(jnp.einsum("kam,mn->kan", J, rp))
+        P_rr = P[p_idx[:, None], p_idx[None, :]]
+        cross = jnp.einsum("iam,mq,kbq->iakb", J, P_rr, J)  # Cov(l_i, l_k) = J_i P_rr J_k^T
+        re3 = re_idx[:, 0:3].reshape(-1)
+        rows = rows.at[:, 0:3, re3].set(cross.reshape(K, 3, 3 * K), mode="drop")
     # each slot's own block
     own = jnp.where(re_idx < n, re_idx, n)
     add = jnp.zeros((K, 6, n), P.dtype)
@@ -482,7 +489,7 @@ def reentry_rows(
 
 
 def reentry_covariance(
-    P: Array, re_idx: Array, p_idx: Array, blk: Array, relative: bool
+    P: Array, re_idx: Array, p_idx: Array, blk: Array, relative: bool, J: Array | None = None
 ) -> Array:
     """Covariance with landmarks re-entering from the persistent map.
 
@@ -492,10 +499,13 @@ def reentry_covariance(
     ``relative=False``: ``blk`` with no cross-covariance. ``relative=True``: ``l = p + n``,
     ``n ~ N(0, blk)`` independent of the state, so ``Cov(l) = P_pp + blk``, ``Cov(l, x) =
     P_px`` and ``Cov(l_i, l_k) = P_pp``: a linear map of the old covariance plus an independent
-    block, positive semi-definite by construction. (The step writes :func:`reentry_rows`
-    and syncs the columns once per frame.)"""
+    block, positive semi-definite by construction. With ``J`` (K, 3, m), ``p_idx`` (m,) are
+    robot states and the landmark's error is ``J_k dx_robot + n_k`` (``reentry =
+    "relative_pose"``: ``l = p + R(q) u_k``, ``u_k`` fixed in the body frame): ``Cov(l_k, x)
+    = J_k P_rx``, ``Cov(l_i, l_k) = J_i P_rr J_k^T``, again a linear map plus an independent
+    block. (The step writes :func:`reentry_rows` and syncs the columns once per frame.)"""
     flat = re_idx.reshape(-1)
-    rows = reentry_rows(P, re_idx, p_idx, blk, relative)
+    rows = reentry_rows(P, re_idx, p_idx, blk, relative, J)
     P = P.at[flat, :].set(rows, mode="drop")
     return P.at[:, flat].set(rows.T, mode="drop")
 
@@ -1158,9 +1168,25 @@ def slam_step(
     blk = jnp.zeros((Kr, 6, 6), x.dtype).at[:, 0:3, 0:3].set(
         config.reentry_inflation * _pm_written(1, cov_all)
     )
-    rows_re = reentry_rows(
-        P, re_idx, jnp.asarray(layout.indices("p")), blk, config.reentry == "relative"
-    )
+    if config.reentry == "relative_pose":
+        # l = p + R(q) u with u = R(q_hat)^T (l_hat - p_hat) fixed in the body frame: the
+        # landmark's absolute error is the robot's current pose error through its lever
+        # (plus the independent part): no absolute attitude comes back from the stored map
+        ir = jnp.asarray(layout.indices("p", "q"))
+        xr = x[ir]
+        R_hat = quat_to_rotmat(xr[3:7] / jnp.linalg.norm(xr[3:7]))
+        u_b = (pm_pts - xr[0:3]) @ R_hat  # (Kr, 3): R_hat^T (l - p) per row
+
+        def lever(xr_, u):
+            q = xr_[3:7] / jnp.linalg.norm(xr_[3:7])
+            return xr_[0:3] + quat_to_rotmat(q) @ u
+
+        J_re = jax.vmap(lambda u: jax.jacfwd(lever)(xr, u))(u_b)  # (Kr, 3, 7)
+        rows_re = reentry_rows(P, re_idx, ir, blk, True, J_re)
+    else:
+        rows_re = reentry_rows(
+            P, re_idx, jnp.asarray(layout.indices("p")), blk, config.reentry == "relative"
+        )
     pieces_ok = pieces_ok & jnp.all(jnp.isfinite(rows_re))
     P, order = _write_rows(P, order, re_idx.reshape(-1), rows_re, 2, pidx)
     re_w = jnp.where(re_ok, re_slot, L)
@@ -1427,7 +1453,7 @@ def slam_initial_belief(steps, meas_used: InsMeasurements, noise: InsNoise, conf
     attitude sensor is used), plus the FC attitude error block at its stationary variance when
     ``fc_attitude_error_state`` and the zero mount correction at ``mount_error_sigma_deg`` when
     ``mount_error_state``."""
-    b0 = initial_ins_belief(meas_used, noise)
+    b0 = initial_ins_belief(meas_used, noise, baro_bias_from_fix=config.baro_bias_from_fix)
     if not config.use_attitude or not np.any(meas_used.attitude_valid):
         b0 = _initial_without_attitude(b0, steps, meas_used, config)
     extra = []  # zero-mean blocks after the INS's, in slam_layout's order

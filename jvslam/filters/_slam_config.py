@@ -96,8 +96,12 @@ class SlamConfig:
             shares the robot's current absolute position error: ``l = p + n``, ``n`` of the
             inflated stored marginal, so it informs the pose relative to the map only).
             Default ``"relative"``: on a 5-minute flight (seed 101) the position NEES mean
-            fell from 2336 to 9.3 and the aligned position error from 1.68 to 1.32 m. See
-            docs/slam.md, "Map beyond the covariance".
+            fell from 2336 to 9.3 and the aligned position error from 1.68 to 1.32 m.
+            ``"relative_pose"``: the landmark shares the robot's current pose error
+            (``l = p + R(q) u``, ``u`` fixed in the body frame, plus the same ``n``), so it
+            informs neither the absolute position nor the absolute attitude; measured worse
+            than ``"relative"`` (seed 101: attitude 0.39 -> 0.67 deg). See docs/slam.md, "Map
+            beyond the covariance" and "Pose NEES on 5-minute flights (session 11)".
     Image checks:
         min_image_std: frames whose RGB std (0..1) is below this are unusable (black, flat).
         frozen_threshold: frames whose mean absolute change from the previous frame is below
@@ -112,6 +116,14 @@ class SlamConfig:
             a slowly wandering attitude as white noise at the telemetry rate made the
             attitude std 0.2 deg for a 1.5 deg error (telemetry only, 5-minute flight;
             with the state 0.45 deg error at a consistent std), see docs/slam.md.
+        baro_bias_from_fix: the initial barometer bias (first baro altitude + the first GPS
+            fix's down position) shares that fix's altitude error in the initial covariance
+            (:func:`jvslam.filters.initial_ins_belief`; the INS-only comparison of
+            ``jvslam run`` uses the same). False (default): an independent 5 m std, with
+            which the first baro update counts the fix's altitude twice and the absolute
+            altitude stays over-confident; True makes the position NEES consistent but cost
+            aligned position error and attitude on 4 of 5 simulated flights (docs/slam.md,
+            "Pose NEES on 5-minute flights (session 11)").
         ins_*: noise levels of :class:`jvslam.filters.InsNoise` (same names and units).
     Camera mount:
         mount_error_state: estimate a small correction ``d`` (3, rad, body side) of the
@@ -171,6 +183,7 @@ class SlamConfig:
     use_gps_vel: bool = True
     use_attitude: bool = True
     use_baro: bool = True
+    baro_bias_from_fix: bool = False
     fc_attitude_error_state: bool = True
     fc_att_error_sigma_deg: tuple[float, ...] = (0.8, 0.8, 1.8)
     fc_att_error_tau_s: float = 20.0
@@ -200,9 +213,10 @@ class SlamConfig:
     def __post_init__(self) -> None:
         if self.depth_prior not in DEPTH_PRIORS:
             raise ValueError(f"depth_prior must be one of {DEPTH_PRIORS}, got {self.depth_prior!r}")
-        if self.reentry not in ("independent", "relative"):
+        if self.reentry not in ("independent", "relative", "relative_pose"):
             raise ValueError(
-                f"reentry must be 'independent' or 'relative', got {self.reentry!r}"
+                "reentry must be 'independent', 'relative' or 'relative_pose', got "
+                f"{self.reentry!r}"
             )
         if self.matcher not in MATCHERS:
             raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")

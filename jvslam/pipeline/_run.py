@@ -297,7 +297,12 @@ def run_flight(
         compare: also run the INS-only filter and score GPS alone / the flight controller.
         settle_s: seconds at the start left out of the scores (initial convergence).
     """
-    from jvslam.filters import describe_ins_status, prepare_ins_measurements, run_ins
+    from jvslam.filters import (
+        describe_ins_status,
+        initial_ins_belief,
+        prepare_ins_measurements,
+        run_ins,
+    )
 
     try:
         from jvslam.filters import SlamConfig, run_slam
@@ -380,7 +385,8 @@ def run_flight(
     ins = None
     if compare:
         t = time.perf_counter()
-        ins = _LOAD["ins"] if _LOAD else run_ins(steps, meas)
+        b_ins = initial_ins_belief(meas, baro_bias_from_fix=cfg.baro_bias_from_fix)
+        ins = _LOAD["ins"] if _LOAD else run_ins(steps, meas, belief0=b_ins)
         timings["ins_s"] = time.perf_counter() - t
         tracks["ins"] = {
             "t_ns": t_ns[valid],
