@@ -261,7 +261,7 @@ def initial_ins_belief(
     -sigma_b,v^2``). The default (False) gives the bias an independent 5 m std instead, with
     which the first baro update counts the first fix's altitude a second time (the down
     variance halves) and the absolute altitude stays over-confident; it is kept as the
-    default because the consistent form cost aligned position error and attitude on 4 of 5
+    default because the consistent form cost aligned position error and attitude on 5 of 6
     simulated flights (docs/slam.md, "Pose NEES on 5-minute flights (session 11)").
     """
     noise = InsNoise() if noise is None else noise

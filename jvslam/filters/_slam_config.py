@@ -122,7 +122,7 @@ class SlamConfig:
             ``jvslam run`` uses the same). False (default): an independent 5 m std, with
             which the first baro update counts the fix's altitude twice and the absolute
             altitude stays over-confident; True makes the position NEES consistent but cost
-            aligned position error and attitude on 4 of 5 simulated flights (docs/slam.md,
+            aligned position error and attitude on 5 of 6 simulated flights (docs/slam.md,
             "Pose NEES on 5-minute flights (session 11)").
         ins_*: noise levels of :class:`jvslam.filters.InsNoise` (same names and units).
     Camera mount:
