@@ -290,6 +290,31 @@ def test_ground_plane_depth_prior_brackets_the_ground():
     assert float(sig) == pytest.approx(0.25 / cfg.d_min_m)
 
 
+def test_ground_prior_centred_on_the_plane():
+    """``ground_prior_centre = "plane"``: the prior's point lies on the plane up to the
+    second-order mean shift ``(s / h)^2`` at every height; the interval's midpoint (before
+    session 12) puts it at less than half the plane distance 20 m above the plane."""
+    from jvslam.models import camera_pose_in_ned
+
+    geo = _geo(_calib())
+    s = SlamConfig().ground_sigma_m
+    cfgs = {c: SlamConfig(ground_prior_centre=c) for c in ("interval", "plane")}
+    for h in (20.0, 60.0, 150.0):
+        pose = _pose().at[2].set(-h)
+        q = jnp.asarray([320.0, 470.0])
+        ray, _ = geo.camera.unproject(q, check_image=False)
+        p_cam, R_cn = camera_pose_in_ned(pose[0:3], pose[3:7], geo.R_cam_from_body, geo.p_cam_in_body)
+        m = np.asarray(R_cn.T @ ray)
+        d_plane = -float(p_cam[2]) / m[2]
+        hc = -float(p_cam[2])
+        rho_i, sig_i = _depth_prior(pose, q, jnp.asarray(0.0), geo, cfgs["interval"])
+        rho_p, sig_p = _depth_prior(pose, q, jnp.asarray(0.0), geo, cfgs["plane"])
+        assert float(sig_p) == pytest.approx(float(sig_i))
+        assert abs(1.0 / float(rho_p) / d_plane - 1.0 / (1.0 + (s / hc) ** 2)) < 1e-9
+        if h == 20.0:
+            assert 1.0 / float(rho_i) < 0.5 * d_plane
+
+
 def test_config_toml_round_trip_and_errors(tmp_path):
     cfg = SlamConfig(map_capacity=40, pixel_sigma=0.7, depth_prior="single", use_gps=False)
     p = cfg.to_toml(tmp_path / "slam.toml")
@@ -585,3 +610,70 @@ def test_initial_baro_bias_shares_the_first_fix_altitude_error():
 
     P_tune = np.asarray(ins_initial_cov(noise, jnp.float64))
     np.testing.assert_allclose(P_tune, P0_old, atol=1e-12)
+
+
+def test_ground_plane_state_shares_the_altitude_error_and_enters_new_landmarks():
+    """``ground_plane_state``: the plane starts ``initial_agl_m`` below the body with the
+    initial altitude's error, so a GPS fix that moves the altitude moves the plane by the
+    same amount; a new landmark's initialisation Jacobian with respect to (camera pose,
+    plane) equals central differences of the initialisation through the depth prior: a
+    ground ray depends on the plane (a lower plane puts the point farther along its ray),
+    a ray above the horizon does not."""
+    from jvslam.filters import initial_ins_belief
+    from jvslam.filters._ins import InsMeasurements
+    from jvslam.filters._slam import _landmark_init, slam_initial_belief
+
+    cfg = SlamConfig(ground_plane_state=True, map_capacity=1)
+    noise = cfg.ins_noise()
+    one = np.ones(1, bool)
+    m = InsMeasurements(
+        np.array([[3.0, -2.0, -1.0]]), one, np.zeros(1), np.zeros((1, 3)), one,
+        np.array([[1.0, 0.0, 0.0, 0.0]]), one, np.zeros(1), np.array([1.2]), one,
+    )  # fmt: skip
+    with jax.enable_x64(True):
+        b0 = slam_initial_belief(None, m, noise, cfg)
+        layout = slam_layout(cfg)
+        ig = layout["ground"].start
+        assert b0.mean.shape[0] == layout.robot_dim == ig + 1
+        x0, P0 = np.asarray(b0.mean), np.asarray(b0.cov)
+        ref = np.asarray(initial_ins_belief(m, noise).cov)
+        np.testing.assert_allclose(P0[:23, :23], ref, atol=1e-12)
+        assert x0[ig] == pytest.approx(x0[2] + cfg.initial_agl_m)
+        np.testing.assert_allclose(P0[ig, :ig], P0[2, :ig], atol=1e-12)
+        assert P0[ig, ig] == pytest.approx(P0[2, 2] + cfg.initial_agl_sigma_m**2)
+        # a GPS fix 4 m lower: the plane moves with the altitude, its offset keeps its std
+        n = layout.dim
+        bel = Gaussian(
+            jnp.zeros(n).at[: ig + 1].set(b0.mean),
+            jnp.zeros((n, n)).at[: ig + 1, : ig + 1].set(b0.cov),
+        )
+        z = x0[0:3] + x0[20:23] + np.array([0.0, 0.0, 4.0])
+        inp = _step_inputs(z, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), (True, False, False))
+        post = apply_robot_updates(noise, bel, layout, (GpsPositionUpdater(),), inp)[0]
+        xp, Pp = np.asarray(post.mean), np.asarray(post.cov)
+        assert xp[2] - x0[2] > 0.5
+        assert xp[ig] - x0[ig] == pytest.approx(xp[2] - x0[2], rel=1e-9)
+        assert Pp[ig, ig] - 2 * Pp[ig, 2] + Pp[2, 2] == pytest.approx(cfg.initial_agl_sigma_m**2)
+
+        # the initialisation Jacobian through the prior, against central differences
+        geo = _geo(_calib())
+        pose = _pose().at[2].set(-80.0)
+        g = jnp.asarray(-2.0)
+        pose_g = jnp.concatenate([pose, g[None]])
+
+        def init(pg, uv):
+            rho = _depth_prior(pg[:-1], uv, pg[-1], geo, cfg)[0]
+            return _init_landmark(pg[:-1], uv, rho, geo)
+
+        for v, below in ((420.0, True), (20.0, False)):
+            uv = jnp.asarray([300.0, v])
+            rho = _depth_prior(pose, uv, g, geo, cfg)[0]
+            lm, G, Gz = _landmark_init(pose_g, uv, rho, g, geo, cfg)
+            np.testing.assert_allclose(lm, init(pose_g, uv), rtol=1e-12, atol=1e-12)
+            G_fd = _fd_jacobian(lambda pg, uv=uv: init(pg, uv), pose_g)
+            np.testing.assert_allclose(G, G_fd, rtol=1e-5, atol=1e-7)
+            # d rho / d plane, and d rho / d attitude (the prior's dn): only a ground ray
+            assert (abs(float(G[5, -1])) > 1e-6) == below
+            assert (float(jnp.max(jnp.abs(G[5, 3:7]))) > 1e-6) == below
+            if below:
+                assert float(G[5, -1]) < 0.0  # plane lower (down larger): point farther

@@ -236,6 +236,8 @@ def slam_layout(config: SlamConfig) -> StateLayout:
         blocks = blocks + (("focal_error", 1),)
         if config.k1_error_state:
             blocks = blocks + (("k1_error", 1),)
+    if config.ground_plane_state:
+        blocks = blocks + (("ground", 1),)
     return StateLayout(blocks, config.map_capacity, LANDMARK_DIM, INS_LAYOUT.quaternions)
 
 
@@ -306,6 +308,14 @@ def _pixel_var(config: SlamConfig, geo: _Static, dtype) -> Array:
 
 # ---------------------------------------------------------------------------------------------
 # Geometry per slot
+
+
+def _ground_down(x: Array, state: SlamState, layout: StateLayout) -> Array:
+    """NED down of the ground plane (m): the ``ground`` state when the layout has one, else
+    the carried running estimate."""
+    if "ground" in dict(layout.blocks):
+        return x[layout["ground"].start]
+    return state.ground_down
 
 
 def _split_pose(pose: Array) -> tuple[Array, Array, Array | None, Array | None, Array | None]:
@@ -393,6 +403,42 @@ def _init_landmark(pose, uv, rho, geo: _Static):
     return inverse_depth_from_ray(ray, p_cam, R_cn, rho)
 
 
+def _prior_rho_of(pose_g: Array, uv: Array, rho: Array, ground_down: Array, geo: _Static,
+                  config: SlamConfig) -> Array:
+    """The depth prior's inverse depth as a function of ``pose_g`` (the camera pose vector,
+    plus the plane height last with ``ground_plane_state``), for the initialisation's
+    Jacobian; its value is ``rho`` (the prior's, computed at the estimate) in every mode."""
+    if config.depth_prior != "ground":
+        return rho
+    if config.ground_plane_state:
+        return _depth_prior(pose_g[:-1], uv, pose_g[-1], geo, config)[0]
+    if config.ground_prior_jacobian == "none":
+        return rho
+    if config.ground_prior_jacobian == "attitude":
+        pose_g = pose_g.at[0:3].set(jax.lax.stop_gradient(pose_g[0:3]))
+    return _depth_prior(pose_g, uv, ground_down, geo, config)[0]
+
+
+def _landmark_init(pose_g: Array, uv: Array, rho: Array, ground_down: Array, geo: _Static,
+                   config: SlamConfig) -> tuple[Array, Array, Array]:
+    """A new inverse-depth landmark (6,) at pixel ``uv`` with prior inverse depth ``rho``, its
+    Jacobian ``G`` (6, len(pose_g)) with respect to ``pose_g`` (the camera pose vector of
+    :func:`pose_indices`, plus the plane height with ``ground_plane_state``; the prior's
+    dependence on them as :func:`_prior_rho_of`) and ``G_z`` (6, 3) with respect to (u, v,
+    rho)."""
+    npose = pose_g.shape[0] - (1 if config.ground_plane_state else 0)
+    pose = pose_g[:npose]
+    lm = _init_landmark(pose, uv, rho, geo)
+    G = jax.jacfwd(
+        lambda pg: _init_landmark(pg[:npose], uv, _prior_rho_of(pg, uv, rho, ground_down, geo,
+                                                                config), geo)  # fmt: skip
+    )(pose_g)
+    Gz = jax.jacfwd(lambda zz: _init_landmark(pose, zz[0:2], zz[2], geo))(
+        jnp.concatenate([uv, rho[None]])
+    )
+    return lm, G, Gz
+
+
 def _depth_prior(pose, uv, ground_down, geo: _Static, config: SlamConfig):
     """(rho0, sigma_rho) for a new ray: ground plane below the horizon, else the single guess."""
     ray, _ = _camera(pose, geo).unproject(uv, check_image=False)
@@ -408,7 +454,14 @@ def _depth_prior(pose, uv, ground_down, geo: _Static, config: SlamConfig):
     lo = dn / jnp.maximum(h + 2.0 * sg, 1.0)
     hi = jnp.minimum(dn / jnp.maximum(h - 2.0 * sg, 1.0), rho_hi_max)
     use = (dn > 0.02) & (h > 0.0) & (hi > lo)
-    rho0 = jnp.where(use, 0.5 * (lo + hi), rho_single)
+    if config.ground_prior_centre == "plane":
+        # the mean of dn / (h + e), e ~ N(0, sg^2), to second order: on the plane, not at
+        # the interval's midpoint (which is dn h / (h^2 - 4 sg^2): far too near when low)
+        hc = jnp.maximum(h, 1.0)
+        mid = jnp.clip(dn / hc * (1.0 + jnp.square(sg / hc)), lo, hi)
+    else:
+        mid = 0.5 * (lo + hi)
+    rho0 = jnp.where(use, mid, rho_single)
     sig = jnp.where(use, jnp.maximum(0.25 * (hi - lo), 1e-3), sig_single)
     return rho0, sig
 
@@ -751,6 +804,13 @@ def slam_step(
         x_r = x_r.at[ia].set(phi_a * x_r[ia])
         F = F.at[ia, ia].set(phi_a)
         Q = Q.at[ia, ia].set(var_a * (1.0 - phi_a**2))
+    if config.ground_plane_state:
+        # the terrain under the camera's view changes as the UAV flies: a random walk of the
+        # plane height in the horizontal distance flown
+        ig = layout["ground"].start
+        dt_g = jnp.sum(jnp.where(ins.mask & ins.step_valid, ins.dt, 0.0))
+        dist_km = jnp.linalg.norm(x_r[7:9]) * dt_g * 1e-3
+        Q = Q.at[ig, ig].add(jnp.square(config.ground_walk_m_per_sqrt_km) * dist_km)
     x_r, F, Q = _normalised_transition(x_r, F, Q, layout)
     belief = propagate_robot_block(belief, layout, x_r, F, Q)
 
@@ -786,7 +846,7 @@ def slam_step(
         p_c, _ = camera_pose_in_ned(
             belief.mean[0:3], belief.mean[3:7], geo.R_cam_from_body, geo.p_cam_in_body
         )
-        low = (state.ground_down - p_c[2]) < config.min_vision_agl_m
+        low = (_ground_down(belief.mean, state, layout) - p_c[2]) < config.min_vision_agl_m
         st_step = st_step | jnp.where(valid_step & low, int(Status.LOW_ALTITUDE), 0)
         use_img = use_img & ~low
     st_step = st_step | jnp.where(valid_step & unusable, int(Status.IMAGE_UNUSABLE), 0)
@@ -1203,25 +1263,25 @@ def slam_step(
     # new landmarks: inverse depth with the depth prior; covariance from the Jacobian blocks
     pose = x[pidx]
     uv_new = cxy[c_sel]
-    rho0, sig_rho0 = jax.vmap(lambda q: _depth_prior(pose, q, state.ground_down, geo, config))(
-        uv_new
+    g_state = config.ground_plane_state
+    g_down = _ground_down(x, state, layout)
+    rho0, sig_rho0 = jax.vmap(lambda q: _depth_prior(pose, q, g_down, geo, config))(uv_new)
+    # with a ground-plane state the initialisation is a function of (camera pose, plane
+    # height): its Jacobian (and the new rows of P) take both
+    gidx = (
+        np.concatenate([pidx, [layout["ground"].start]]).astype(np.int32) if g_state else pidx
     )
+    pose_g = x[gidx]
 
-    def init_one(q, rho):
-        lm = _init_landmark(pose, q, rho, geo)
-        Gr = jax.jacfwd(lambda pp: _init_landmark(pp, q, rho, geo))(pose)
-        Gz = jax.jacfwd(lambda zz: _init_landmark(pose, zz[0:2], zz[2], geo))(
-            jnp.concatenate([q, rho[None]])
-        )
-        return lm, Gr, Gz
-
-    lm_new, Gr, Gz = jax.vmap(init_one)(uv_new, rho0)
+    lm_new, Gr, Gz = jax.vmap(
+        lambda q, r: _landmark_init(pose_g, q, r, g_down, geo, config)
+    )(uv_new, rho0)
     Sz = jax.vmap(
         lambda s: jnp.diag(jnp.stack([px_var, px_var, s * s]))
     )(sig_rho0)
     nw_idx = jnp.where(nw_ok[:, None], layout.landmark_indices(jnp.clip(nw_slot, 0, L - 1)), n)
-    A = jnp.einsum("kia,an->kin", Gr, P[pidx, :])  # (Kn, 6, n)
-    Ppp = P[pidx][:, pidx]
+    A = jnp.einsum("kia,an->kin", Gr, P[gidx, :])  # (Kn, 6, n)
+    Ppp = P[gidx][:, gidx]
     B = jnp.einsum("kia,ab,ljb->kilj", Gr, Ppp, Gr)  # (Kn, 6, Kn, 6)
     B = B + jnp.einsum("kia,kab,kjb->kij", Gz, Sz, Gz)[:, :, None, :] * jnp.eye(
         Kn, dtype=x.dtype
@@ -1251,6 +1311,8 @@ def slam_step(
     nb = jnp.sum(below)
     mean_d = jnp.sum(jnp.where(below, lms[:, 2], 0.0)) / jnp.maximum(nb, 1)
     ground = jnp.where(nb >= 3, 0.95 * state.ground_down + 0.05 * mean_d, state.ground_down)
+    if g_state:  # the EKF's own plane (updated through the landmarks' correlations)
+        ground = x[layout["ground"].start]
 
     # guards: a non-finite result keeps the previous state; divergence is flagged. Every
     # write into P this step was tested finite (propagation, the updates' factors, the
@@ -1470,6 +1532,16 @@ def slam_initial_belief(steps, meas_used: InsMeasurements, noise: InsNoise, conf
         x_e = jnp.concatenate([b0.mean, jnp.zeros(k)])
         P_e = jnp.zeros((ra + k, ra + k)).at[:ra, :ra].set(b0.cov)
         b0 = Gaussian(x_e, P_e.at[ra:, ra:].set(jnp.diag(jnp.asarray(var))))
+    if config.ground_plane_state:
+        # the plane initial_agl_m below the body at the first step: it shares the initial
+        # altitude's error (whatever later fixes say of the altitude moves the plane too)
+        ra = b0.mean.shape[0]
+        g0 = b0.mean[2] + config.initial_agl_m
+        x_e = jnp.concatenate([b0.mean, g0[None]])
+        P_e = jnp.zeros((ra + 1, ra + 1)).at[:ra, :ra].set(b0.cov)
+        P_e = P_e.at[ra, :ra].set(b0.cov[2]).at[:ra, ra].set(b0.cov[2])
+        P_e = P_e.at[ra, ra].set(b0.cov[2, 2] + config.initial_agl_sigma_m**2)
+        b0 = Gaussian(x_e, P_e)
     return b0
 
 

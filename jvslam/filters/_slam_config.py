@@ -73,6 +73,29 @@ class SlamConfig:
             ``"single"`` (Civera's one guess for every ray: rho in [0, 1/d_min] at 2 sigma).
         d_min_m: nearest landmark distance considered at initialisation (m).
         ground_sigma_m: std of the ground height around the plane (hills, trees) (m).
+        ground_prior_centre: where the ground prior's inverse depth is centred:
+            ``"interval"`` the midpoint of ``[dn / (h + 2 s), dn / (h - 2 s)]`` (before session
+            12; ``dn h / (h^2 - 4 s^2)``, i.e. the ground far too near while the UAV is low:
+            a third of the true distance at 20 m above the runway); ``"plane"`` the mean of
+            ``dn / (h + e)``, ``e ~ N(0, s^2)``, to second order, ``dn / h (1 + s^2 / h^2)``,
+            clipped to the interval. The width (``sigma_rho``, a quarter of the interval) is
+            the same in both.
+        ground_prior_jacobian: what a new landmark's covariance knows of the ground-plane
+            prior's dependence on the camera pose (the prior's inverse depth is ``dn / h``,
+            ``dn`` the downward component of the ray as the estimated attitude sees it, ``h``
+            the camera height above the plane): ``"none"`` the inverse depth is independent
+            of the pose error (before session 12); ``"attitude"`` its dependence on the
+            attitude, mount and focal states enters the initialisation Jacobian (the height
+            above the plane stays independent of the absolute altitude error: the plane
+            follows the landmarks); ``"pose"`` the position too (the plane fixed in NED).
+        ground_plane_state: the plane's height is a filter state (NED down, m) instead of a
+            running mean of converged landmarks: it starts ``initial_agl_m`` below the body
+            sharing the initial altitude's error (std ``initial_agl_sigma_m`` besides),
+            follows a random walk of ``ground_walk_m_per_sqrt_km`` (m per sqrt(km) flown
+            horizontally: the terrain changes under the view), and each new landmark's
+            initialisation Jacobian takes the plane and the whole pose (ground_prior_jacobian
+            is then ignored), so the landmarks' observations correct the plane and a plane
+            error is one error shared by every landmark it placed, not a fresh one each.
         initial_agl_m: height of the body above the ground plane at the first step (m;
             0.5 for a take-off from the ground; set it for a log that starts in the air);
             the plane follows the converged landmarks.
@@ -168,6 +191,11 @@ class SlamConfig:
     depth_prior: str = "ground"
     d_min_m: float = 5.0
     ground_sigma_m: float = 8.0
+    ground_prior_jacobian: str = "none"
+    ground_prior_centre: str = "interval"
+    ground_plane_state: bool = False
+    ground_walk_m_per_sqrt_km: float = 5.0
+    initial_agl_sigma_m: float = 0.5
     initial_agl_m: float = 0.5
     min_vision_agl_m: float = 5.0
     reparam_threshold: float = 0.1
@@ -213,6 +241,16 @@ class SlamConfig:
     def __post_init__(self) -> None:
         if self.depth_prior not in DEPTH_PRIORS:
             raise ValueError(f"depth_prior must be one of {DEPTH_PRIORS}, got {self.depth_prior!r}")
+        if self.ground_prior_centre not in ("interval", "plane"):
+            raise ValueError(
+                "ground_prior_centre must be 'interval' or 'plane', got "
+                f"{self.ground_prior_centre!r}"
+            )
+        if self.ground_prior_jacobian not in ("none", "attitude", "pose"):
+            raise ValueError(
+                "ground_prior_jacobian must be 'none', 'attitude' or 'pose', got "
+                f"{self.ground_prior_jacobian!r}"
+            )
         if self.reentry not in ("independent", "relative", "relative_pose"):
             raise ValueError(
                 "reentry must be 'independent', 'relative' or 'relative_pose', got "
