@@ -10,8 +10,9 @@ camera pose of the same frame into the simulator's TRUE terrain (``jvslam.sim`` 
 later frame where the landmark was matched: ``error = matched pixel - true pixel``. Rays that
 miss the terrain (sky, clouds) are points at infinity (their direction is projected).
 
-Printed: error mean / std / robust std per axis (px) for the matches the update used
-(RANSAC inliers), the fraction of the error variance that is a per-track constant, the
+Printed: the share of gross errors (> 10 px from the true point) among the matches the update
+used (RANSAC inliers) and how many follow a long absence (a re-entry), then for the others
+the error mean / std / robust std per axis (px), the fraction of the error variance that is a per-track constant, the
 autocorrelation along tracks at lags of 1-40 frames, the effective number of independent
 measurements of a track against the filter's white ``pixel_sigma`` assumption, and the errors
 by track age and by range.
@@ -207,8 +208,18 @@ def _autocorr(e: np.ndarray, ids: np.ndarray, steps: np.ndarray, lags) -> dict[i
     return out
 
 
-def summarise(r: dict, pixel_sigma: float, t_from: float = 5.0) -> dict:
-    sel = r["inlier"] & (r["t"] >= r["t"][0] + t_from) & np.all(np.isfinite(r["err"]), 1)
+def summarise(r: dict, pixel_sigma: float, t_from: float = 5.0, gross_px: float = 10.0) -> dict:
+    """Statistics of the inlier errors after ``t_from`` s: gross errors (> ``gross_px``: a
+    landmark matched far from its true point, mostly at a re-entry after a long absence)
+    counted apart, the rest ("core") summarised."""
+    ok = r["inlier"] & (r["t"] >= r["t"][0] + t_from) & np.all(np.isfinite(r["err"]), 1)
+    norm = np.linalg.norm(np.where(np.isfinite(r["err"]), r["err"], 0.0), axis=1)
+    gross = ok & (norm > gross_px)
+    order = np.lexsort((r["step"], r["id"]))
+    gap = np.full(len(order), 10**6)
+    same = r["id"][order][1:] == r["id"][order][:-1]
+    gap[order[1:][same]] = np.diff(r["step"][order])[same]
+    sel = ok & ~gross
     e, ids, st, age, rng = r["err"][sel], r["id"][sel], r["step"][sel], r["age"][sel], r["range"][sel]
     mad = 1.4826 * np.median(np.abs(e - np.median(e, 0)), 0)
     # between-track share of the variance: per-track means
@@ -239,7 +250,10 @@ def summarise(r: dict, pixel_sigma: float, t_from: float = 5.0) -> dict:
             by_range[name] = {"n": int(m.sum()), "rms": np.sqrt(np.mean(e[m] ** 2, 0)).round(3).tolist()}
     big = np.mean(np.linalg.norm(e, axis=1) > 3 * pixel_sigma)
     return {
-        "matches_used": int(sel.sum()),
+        "matches_used": int(ok.sum()),
+        "gross_fraction": float(gross.sum() / max(ok.sum(), 1)),
+        "gross_after_absence_fraction": float(np.sum(gross & (gap > 30)) / max(gross.sum(), 1)),
+        "core_matches": int(sel.sum()),
         "tracks": int(len(u)),
         "track_length_median": n_med,
         "mean_px": e.mean(0).round(3).tolist(),

@@ -1533,16 +1533,21 @@ def slam_initial_belief(steps, meas_used: InsMeasurements, noise: InsNoise, conf
         P_e = jnp.zeros((ra + k, ra + k)).at[:ra, :ra].set(b0.cov)
         b0 = Gaussian(x_e, P_e.at[ra:, ra:].set(jnp.diag(jnp.asarray(var))))
     if config.ground_plane_state:
-        # the plane initial_agl_m below the body at the first step: it shares the initial
-        # altitude's error (whatever later fixes say of the altitude moves the plane too)
+        # the plane initial_agl_m below the body at the first step
         ra = b0.mean.shape[0]
         g0 = b0.mean[2] + config.initial_agl_m
         x_e = jnp.concatenate([b0.mean, g0[None]])
         P_e = jnp.zeros((ra + 1, ra + 1)).at[:ra, :ra].set(b0.cov)
-        P_e = P_e.at[ra, :ra].set(b0.cov[2]).at[:ra, ra].set(b0.cov[2])
-        P_e = P_e.at[ra, ra].set(b0.cov[2, 2] + config.initial_agl_sigma_m**2)
-        b0 = Gaussian(x_e, P_e)
+        b0 = Gaussian(x_e, ground_block_from_altitude(P_e, ra, config))
     return b0
+
+
+def ground_block_from_altitude(P: Array, ig: int, config: SlamConfig) -> Array:
+    """The initial covariance ``P`` (robot part) with the ground-plane row ``ig`` set as the
+    plane ``initial_agl_m`` below the body: it shares the initial altitude's error (every
+    later fix that moves the altitude moves the plane too), plus ``initial_agl_sigma_m``."""
+    row = P[2].at[ig].set(P[2, 2] + config.initial_agl_sigma_m**2)
+    return P.at[ig, :].set(row).at[:, ig].set(row)
 
 
 def _compiled_chunk(config: SlamConfig, state, xs, noise, geo):

@@ -152,6 +152,10 @@ class SlamModel(eqx.Module):
             inputs = _inputs_at_offset(flight.ins, values["t_offset_cam_to_imu"])
         r = flight.x0.shape[0]
         P0 = flight.P0_rest + _embed(ins_initial_cov(noise, dtype), r)
+        if cfg.ground_plane_state:  # the plane's row follows the (traced) altitude's
+            from jvslam.filters._slam import ground_block_from_altitude, slam_layout
+
+            P0 = ground_block_from_altitude(P0, slam_layout(cfg)["ground"].start, cfg)
         H, W = flight.frames.shape[1:3]
         state0 = initial_slam_state(Gaussian(flight.x0, P0), cfg, (H, W))
         R_cb = values.get("R_cam_from_body", flight.R_cam_from_body).astype(dtype)
