@@ -326,6 +326,12 @@ def test_config_toml_round_trip_and_errors(tmp_path):
         SlamConfig.from_toml(tmp_path / "bad.toml")
     with pytest.raises(ValueError, match="depth_prior"):
         SlamConfig(depth_prior="guess")
+    with pytest.raises(ValueError, match="ground_prior_centre"):
+        SlamConfig(ground_prior_centre="middle")
+    with pytest.raises(ValueError, match="ground_prior_jacobian"):
+        SlamConfig(ground_prior_jacobian="all")
+    with pytest.raises(ValueError, match="ground_walk_m_per_sqrt_km"):
+        SlamConfig(ground_walk_m_per_sqrt_km=float("nan"))
 
 
 def test_calibration_from_simulator_truth():

@@ -246,6 +246,10 @@ class SlamConfig:
                 "ground_prior_centre must be 'interval' or 'plane', got "
                 f"{self.ground_prior_centre!r}"
             )
+        for name in ("ground_walk_m_per_sqrt_km", "initial_agl_sigma_m"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite value >= 0 (m), got {v}")
         if self.ground_prior_jacobian not in ("none", "attitude", "pose"):
             raise ValueError(
                 "ground_prior_jacobian must be 'none', 'attitude' or 'pose', got "
