@@ -108,12 +108,10 @@ def match_errors(ds, steps, out, calib) -> dict:
         1,
     )
 
-    @jax.jit
     def project_est(pz, X):
         h = S._cam_vector(pz, jnp.concatenate([X, jnp.zeros(3)]), True, geo)
         return S._camera(pz, geo).project(h, check_image=False)[0]
 
-    @jax.jit
     def project_true(p, q, X, at_inf):
         R_nb = quat_to_rotmat(q)
         pc = p + R_nb @ pcb
@@ -121,7 +119,6 @@ def match_errors(ds, steps, out, calib) -> dict:
         h = jnp.where(at_inf, R_cn @ X, R_cn @ (X - pc))
         return cam.project(h, check_image=False)[0]
 
-    @jax.jit
     def ray_true(p, q, uv):
         R_nb = quat_to_rotmat(q)
         ray, _ = cam.unproject(uv, check_image=False)
@@ -135,16 +132,14 @@ def match_errors(ds, steps, out, calib) -> dict:
         first.setdefault(int(ids[k, sl]), (int(k), int(sl)))
     lm_xyz = np.asarray(out.lm_xyz)
     uid = np.array(sorted(first))
-    uv0 = np.array([np.asarray(project_est(pose[first[i][0]], lm_xyz[first[i]])) for i in uid])
-    pc, d = zip(*[ray_true(p_gt[first[i][0]], q_gt[first[i][0]], uv0[j])
-                  for j, i in enumerate(uid)], strict=True)  # fmt: skip
-    pc, d = np.asarray(pc), np.asarray(d)
+    k0 = np.array([first[i][0] for i in uid])
+    xyz0 = np.array([lm_xyz[first[i]] for i in uid])
+    uv0 = np.asarray(jax.vmap(project_est)(jnp.asarray(pose[k0]), jnp.asarray(xyz0)))
+    pc, d = (np.asarray(a) for a in jax.vmap(ray_true)(p_gt[k0], q_gt[k0], jnp.asarray(uv0)))
     X, hit = _cast(scene, pc, d)
     # the initial inverse depth (the depth prior's value: the point lies at 1 / rho on the
     # ray) against the true one, per landmark
-    k0 = np.array([first[i][0] for i in uid])
     pc_est = np.asarray(jax.vmap(lambda pz: S._cam_pose(pz, geo)[0])(jnp.asarray(pose[k0])))
-    xyz0 = np.array([lm_xyz[first[i]] for i in uid])
     rho0 = 1.0 / np.maximum(np.linalg.norm(xyz0 - pc_est, axis=1), 1e-9)
     rho_true = np.where(hit, 1.0 / np.maximum(np.linalg.norm(X - pc, axis=1), 1e-9), 0.0)
     X = np.where(hit[:, None], X, d)  # misses: points at infinity (direction)

@@ -795,10 +795,10 @@ def slam_step(
     F = jnp.where(prop_ok, F, jnp.eye(r_dim, dtype=F.dtype))
     Q = jnp.where(prop_ok, Q, 0.0)
     st_step = st_step | jnp.where(prop_ok, 0, int(Status.NONFINITE_INPUT))
+    dt_tot = jnp.sum(jnp.where(ins.mask & ins.step_valid, ins.dt, 0.0))  # step length (s)
     if config.fc_attitude_error_state:
         # Gauss-Markov FC attitude error: exact first-order discretisation over the step
         ia = jnp.asarray(layout.indices("att_error"))
-        dt_tot = jnp.sum(jnp.where(ins.mask & ins.step_valid, ins.dt, 0.0))
         phi_a = jnp.exp(-dt_tot / config.fc_att_error_tau_s)
         var_a = jnp.square(jnp.radians(jnp.asarray(config.fc_att_error_sigma_deg, F.dtype)))
         x_r = x_r.at[ia].set(phi_a * x_r[ia])
@@ -808,8 +808,7 @@ def slam_step(
         # the terrain under the camera's view changes as the UAV flies: a random walk of the
         # plane height in the horizontal distance flown
         ig = layout["ground"].start
-        dt_g = jnp.sum(jnp.where(ins.mask & ins.step_valid, ins.dt, 0.0))
-        dist_km = jnp.linalg.norm(x_r[7:9]) * dt_g * 1e-3
+        dist_km = jnp.linalg.norm(x_r[7:9]) * dt_tot * 1e-3
         Q = Q.at[ig, ig].add(jnp.square(config.ground_walk_m_per_sqrt_km) * dist_km)
     x_r, F, Q = _normalised_transition(x_r, F, Q, layout)
     belief = propagate_robot_block(belief, layout, x_r, F, Q)
@@ -1304,15 +1303,15 @@ def slam_step(
     n_unseen = n_unseen.at[nw_w].set(0, mode="drop")
     next_id = (state.next_id + jnp.sum(nw_ok)).astype(jnp.int32)
 
-    # ground plane from converged landmarks below the camera
-    lms = layout.landmarks(x)
-    var_d = P[lm_idx[:, 2], lm_idx[:, 2]]
-    below = active & euclid & (lms[:, 2] > x[2] + 2.0) & (var_d < 4.0)
-    nb = jnp.sum(below)
-    mean_d = jnp.sum(jnp.where(below, lms[:, 2], 0.0)) / jnp.maximum(nb, 1)
-    ground = jnp.where(nb >= 3, 0.95 * state.ground_down + 0.05 * mean_d, state.ground_down)
     if g_state:  # the EKF's own plane (updated through the landmarks' correlations)
         ground = x[layout["ground"].start]
+    else:  # ground plane from converged landmarks below the camera
+        lms = layout.landmarks(x)
+        var_d = P[lm_idx[:, 2], lm_idx[:, 2]]
+        below = active & euclid & (lms[:, 2] > x[2] + 2.0) & (var_d < 4.0)
+        nb = jnp.sum(below)
+        mean_d = jnp.sum(jnp.where(below, lms[:, 2], 0.0)) / jnp.maximum(nb, 1)
+        ground = jnp.where(nb >= 3, 0.95 * state.ground_down + 0.05 * mean_d, state.ground_down)
 
     # guards: a non-finite result keeps the previous state; divergence is flagged. Every
     # write into P this step was tested finite (propagation, the updates' factors, the
