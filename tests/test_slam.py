@@ -28,6 +28,7 @@ from jvslam.filters._ins import apply_robot_updates_stacked
 from jvslam.filters._slam import (
     _POSE,
     _depth_prior,
+    _fej_points,
     _init_landmark,
     _predict_all,
     _project_slot,
@@ -313,6 +314,67 @@ def test_ground_prior_centred_on_the_plane():
         assert abs(1.0 / float(rho_p) / d_plane - 1.0 / (1.0 + (s / hc) ** 2)) < 1e-9
         if h == 20.0:
             assert 1.0 / float(rho_i) < 0.5 * d_plane
+
+
+def test_first_estimate_jacobians_and_relinearisation():
+    """``landmark_jacobian``: the prediction is the current estimate's, the Jacobians are
+    central differences at the frozen point; ``"converged"`` freezes Euclidean slots only;
+    a frozen point predicting more than ``fej_relinearise_px`` off the current prediction
+    (or behind the camera) is replaced by the current estimate."""
+    from jvslam.filters._slam import LandmarkSlots
+
+    geo = _geo(_calib())
+    pose = _pose()
+    uv = jnp.asarray([[150.0, 300.0], [320.0, 240.0], [480.0, 350.0]])
+    cur = jnp.stack([_init_landmark(pose, q, r, geo) for q, r in zip(uv, [0.02, 0.005, 0.05], strict=True)])
+    p_e = cur[1, 0:3] + 40.0 * jnp.asarray([np.cos(0.7), np.sin(0.7), 0.3])
+    cur = jnp.concatenate([cur, jnp.concatenate([p_e, jnp.zeros(3)])[None]], 0)
+    euclid = jnp.asarray([False, False, False, True])
+    # frozen points: slot 0 a depth 2x off on the same ray (same pixel from this pose),
+    # slot 1 a small shift (< 5 px), slot 2 a large angular shift (> 5 px), slot 3 a point
+    # 0.1 m off (~1-2 px at 40 m)
+    lin = cur.at[0, 5].mul(2.0).at[1, 3].add(0.004).at[2, 3].add(0.05).at[3, 0:3].add(0.1)
+    x = jnp.zeros(INS_LAYOUT.robot_dim).at[_POSE].set(pose)
+    L = cur.shape[0]
+    slots = LandmarkSlots(
+        jnp.ones((L,), bool), euclid, jnp.arange(L), jnp.full((L,), -1), None, None,
+        jnp.zeros((L,), jnp.int32), jnp.zeros((L,), jnp.int32), jnp.zeros((L,), jnp.int32), lin,
+    )
+    cfg = SlamConfig(landmark_jacobian="first")
+    lms_lin, relin = _fej_points(cfg, x, cur, slots, geo, 6.0, _POSE)
+    np.testing.assert_array_equal(np.asarray(relin), [False, False, True, False])
+    np.testing.assert_array_equal(np.asarray(lms_lin[2]), np.asarray(cur[2]))
+    np.testing.assert_array_equal(np.asarray(lms_lin)[[0, 1, 3]], np.asarray(lin)[[0, 1, 3]])
+    uv_p, valid, _, J_r, J_l = _predict_all(x, cur, euclid, geo, 6.0, _POSE, lms_lin)
+    uv_c, _, _, J_rc, _ = _predict_all(x, cur, euclid, geo, 6.0, _POSE)
+    np.testing.assert_allclose(uv_p, uv_c, atol=1e-9)  # prediction: the current estimate
+    assert bool(jnp.all(valid))
+    for k in range(L):
+        f_r = lambda pp, k=k: _project_slot(pp, lms_lin[k], euclid[k], geo, 6.0)[0]  # noqa: E731
+        f_l = lambda ll, k=k: _project_slot(pose, ll, euclid[k], geo, 6.0)[0]  # noqa: E731
+        np.testing.assert_allclose(J_r[k], _fd_jacobian(f_r, pose), rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(J_l[k], _fd_jacobian(f_l, lms_lin[k]), rtol=1e-5, atol=1e-4)
+    # the doubled inverse depth changes the position columns (parallax), not the pixel
+    assert float(jnp.max(jnp.abs(J_r[0, :, 0:3] - J_rc[0, :, 0:3]))) > 1e-3
+    # "converged": inverse-depth slots at the current estimate, Euclidean ones frozen
+    lms_c, relin_c = _fej_points(
+        SlamConfig(landmark_jacobian="converged"), x, cur, slots, geo, 6.0, _POSE
+    )
+    np.testing.assert_array_equal(np.asarray(lms_c[:3]), np.asarray(cur[:3]))
+    np.testing.assert_array_equal(np.asarray(lms_c[3]), np.asarray(lin[3]))
+    assert not bool(jnp.any(relin_c))
+    # no guard: every frozen point is kept; the classic EKF has none
+    lms_n, relin_n = _fej_points(
+        SlamConfig(landmark_jacobian="first", fej_relinearise_px=0.0), x, cur, slots, geo, 6.0,
+        _POSE,
+    )
+    np.testing.assert_array_equal(np.asarray(lms_n), np.asarray(lin))
+    assert not bool(jnp.any(relin_n))
+    assert _fej_points(SlamConfig(), x, cur, slots, geo, 6.0, _POSE)[0] is None
+    with pytest.raises(ValueError, match="landmark_jacobian"):
+        SlamConfig(landmark_jacobian="fej")
+    with pytest.raises(ValueError, match="fej_relinearise_px"):
+        SlamConfig(fej_relinearise_px=-1.0)
 
 
 def test_config_toml_round_trip_and_errors(tmp_path):

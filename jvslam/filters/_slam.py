@@ -113,6 +113,7 @@ class LandmarkSlots(NamedTuple):
     n_search: Array  # (L,) int32 times searched
     n_match: Array  # (L,) int32 times matched and used (RANSAC inlier)
     n_unseen: Array  # (L,) int32 consecutive frames not predicted visible
+    lin: Array | None = None  # (L, 6) linearisation point (``landmark_jacobian``), else None
 
 
 class PersistentMap(NamedTuple):
@@ -376,9 +377,12 @@ def _project_slot(pose, lm, euclid, geo: _Static, margin):
     return uv, (valid, h)
 
 
-def _predict_all(x, lms, euclid, geo: _Static, margin, pose_idx: np.ndarray = _POSE):
+def _predict_all(x, lms, euclid, geo: _Static, margin, pose_idx: np.ndarray = _POSE,
+                 lms_lin: Array | None = None):
     """Pixels, validity, camera vectors and per-block Jacobians of all L slots (vmapped);
-    ``J_r`` is with respect to ``x[pose_idx]`` (:func:`pose_indices`)."""
+    ``J_r`` is with respect to ``x[pose_idx]`` (:func:`pose_indices`). With ``lms_lin``
+    (L, 6) the Jacobians are taken with the landmarks there (first-estimate Jacobians), the
+    prediction at ``lms``."""
     pose = x[pose_idx]
 
     def one(lm, e):
@@ -389,7 +393,43 @@ def _predict_all(x, lms, euclid, geo: _Static, margin, pose_idx: np.ndarray = _P
         (J_r, J_l), (uv, (valid, h)) = jax.jacfwd(f, argnums=(0, 1), has_aux=True)(pose, lm)
         return uv, valid, h, J_r, J_l
 
-    return jax.vmap(one)(lms, euclid)
+    def one_lin(lm, e, ll):
+        uv, (valid, h) = _project_slot(pose, lm, e, geo, margin)
+        J_r, J_l = jax.jacfwd(lambda pp, l_: _project_slot(pp, l_, e, geo, margin)[0],
+                              argnums=(0, 1))(pose, ll)
+        return uv, valid, h, J_r, J_l
+
+    if lms_lin is None:
+        return jax.vmap(one)(lms, euclid)
+    return jax.vmap(one_lin)(lms, euclid, lms_lin)
+
+
+def _fej_points(config: SlamConfig, x: Array, lms: Array, slots: LandmarkSlots, geo: _Static,
+                margin: float, pose_idx: np.ndarray) -> tuple[Array | None, Array]:
+    """The landmark linearisation points of this step (``landmark_jacobian``) and the slots
+    re-linearised at the current estimate because the frozen point predicts more than
+    ``fej_relinearise_px`` away from it (or not in front of the camera). ``(None, none)`` for
+    the classic EKF."""
+    L = lms.shape[0]
+    if config.landmark_jacobian == "current":
+        return None, jnp.zeros((L,), bool)
+    lin = slots.lin
+    if config.landmark_jacobian == "converged":
+        lin = jnp.where(slots.euclidean[:, None], lin, lms)
+    relin = jnp.zeros((L,), bool)
+    if config.fej_relinearise_px > 0:
+        pose = x[pose_idx]
+
+        def px(ll, e):
+            uv, (ok, _) = _project_slot(pose, ll, e, geo, margin)
+            return uv, ok
+
+        uv_c, ok_c = jax.vmap(px)(lms, slots.euclidean)
+        uv_l, ok_l = jax.vmap(px)(lin, slots.euclidean)
+        far = jnp.sum(jnp.square(uv_l - uv_c), -1) > config.fej_relinearise_px**2
+        relin = slots.active & ok_c & (far | ~ok_l | ~jnp.all(jnp.isfinite(uv_l), -1))
+        lin = jnp.where(relin[:, None], lms, lin)
+    return lin, relin
 
 
 def _lm_euclidean_point(lm: Array, euclid: Array) -> Array:
@@ -584,6 +624,7 @@ def initial_slam_state(
         zi(L),
         zi(L),
         zi(L),
+        jnp.zeros((L, 6), dt) if config.landmark_jacobian != "current" else None,
     )
     pmap = PersistentMap(
         jnp.zeros((M, 3), dt),
@@ -857,7 +898,10 @@ def slam_step(
     margin = float(half + 1)
     pidx = pose_indices(layout)
     npose = int(pidx.shape[0])
-    uv, proj_ok, hcam, J_r, J_l = _predict_all(x, lms, slots.euclidean, geo, margin, pidx)
+    lms_lin, relin = _fej_points(config, x, lms, slots, geo, margin, pidx)
+    uv, proj_ok, hcam, J_r, J_l = _predict_all(
+        x, lms, slots.euclidean, geo, margin, pidx, lms_lin
+    )
     lm_idx = layout.landmark_indices(jnp.arange(L))  # (L, 6)
     idx13 = jnp.concatenate([jnp.broadcast_to(jnp.asarray(pidx), (L, npose)), lm_idx], axis=1)
     Pb = P[idx13[:, :, None], idx13[:, None, :]]  # (L, 13, 13)
@@ -1329,8 +1373,22 @@ def slam_step(
     st_step = st_step | jnp.where(diverged, int(Status.DIVERGED), 0)
     st_step = st_step | jnp.where(v_status != 0, int(Status.GATED) & v_status, 0)
 
+    lin_next = None
+    if config.landmark_jacobian != "current":
+        # linearisation points for the next frames: a new or re-entered landmark's first
+        # estimate; a converted one's Euclidean point (of its first estimate with "first",
+        # of the current estimate with "converted"); a re-linearised one's current estimate
+        lms_now = layout.landmarks(x)
+        lin_next = slots.lin
+        if config.landmark_jacobian == "first":
+            pt = jax.vmap(_lm_euclidean_point)(slots.lin, jnp.zeros((L,), bool))
+            conv_lin = jnp.concatenate([pt, jnp.zeros_like(pt)], 1)
+        else:
+            conv_lin = lms_now
+        lin_next = jnp.where(convert[:, None], conv_lin, lin_next)
+        lin_next = jnp.where((relin | gone | refilled)[:, None], lms_now, lin_next)
     new_slots = LandmarkSlots(
-        active, euclid, ids, pm_index, patch0, patch1, n_search, n_match, n_unseen
+        active, euclid, ids, pm_index, patch0, patch1, n_search, n_match, n_unseen, lin_next
     )
     new_pm = PersistentMap(None, None, None, None, pm_id, pm_valid, pm_in, pm_nm, ptr)
     new_state = SlamState(

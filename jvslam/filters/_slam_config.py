@@ -19,6 +19,7 @@ __all__ = ["SlamConfig", "CameraCalibration", "DEPTH_PRIORS"]
 
 DEPTH_PRIORS = ("ground", "single")
 MATCHERS = ("host", "xla")
+LANDMARK_JACOBIANS = ("current", "first", "converged")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +106,20 @@ class SlamConfig:
             landmark model (``d_min_m``, the depth prior): on the 30 s flight, vision from
             the first frame turned a +4.5 deg initial yaw error into -3.0 deg at 0.7 deg
             std during the roll. 0 = always (indoor flights, EuRoC).
+        landmark_jacobian: where the visual measurement Jacobians take a landmark's
+            coordinates (the prediction always uses the current estimate): ``"current"`` the
+            current estimate (the classic EKF, before session 13); ``"first"`` its first
+            estimate (first-estimate Jacobians, Huang, Mourikis & Roumeliotis 2008: every
+            observation of a landmark is linearised at the same point, so the stacked
+            Jacobians do not gain information along directions no single observation sees,
+            e.g. the global yaw); ``"converged"`` the current estimate while the landmark is
+            an inverse-depth point (its first depth is the prior's), frozen at the Euclidean
+            point it is converted to (and at its stored point on re-entry). The robot part
+            is the propagated estimate in all modes.
+        fej_relinearise_px: with ``landmark_jacobian != "current"``, a landmark whose
+            prediction at the frozen point is more than this far (px) from its prediction at
+            the current estimate is linearised at the current estimate from then on (the
+            frozen point has become a bad linearisation); 0 never re-linearises.
         reparam_threshold: inverse depth -> Euclidean when the linearity index is below this
             (Civera et al. 2008: 0.1).
         kill_ratio: delete after ``kill_min_searches`` searches when matched/searched < this.
@@ -199,6 +214,8 @@ class SlamConfig:
     initial_agl_m: float = 0.5
     min_vision_agl_m: float = 5.0
     reparam_threshold: float = 0.1
+    landmark_jacobian: str = "current"
+    fej_relinearise_px: float = 5.0
     kill_ratio: float = 0.5
     kill_min_searches: int = 10
     out_of_view_steps: int = 10
@@ -255,6 +272,14 @@ class SlamConfig:
                 "ground_prior_jacobian must be 'none', 'attitude' or 'pose', got "
                 f"{self.ground_prior_jacobian!r}"
             )
+        if self.landmark_jacobian not in LANDMARK_JACOBIANS:
+            raise ValueError(
+                f"landmark_jacobian must be one of {LANDMARK_JACOBIANS}, got "
+                f"{self.landmark_jacobian!r}"
+            )
+        v = float(self.fej_relinearise_px)
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"fej_relinearise_px must be a finite value >= 0 (px), got {v}")
         if self.reentry not in ("independent", "relative", "relative_pose"):
             raise ValueError(
                 "reentry must be 'independent', 'relative' or 'relative_pose', got "
