@@ -466,6 +466,86 @@ def test_relative_reentry_covariance_is_the_linear_map_and_carries_no_absolute_p
     assert np.all(ind[idx[0][:3]][:, :r] == 0.0)
 
 
+def test_map_frame_reentry_keeps_the_common_attitude_error_and_is_a_schmidt_update():
+    """``reentry = "map_frame"``: K landmarks re-entering with tiny stored marginals share the
+    map's attitude error m, so the yaw they imply together about the robot is no better known
+    than m (independent marginals, ``"relative"``, average it away as 1/K); the re-entry rows
+    are the linear map ``l = p + m x (l_s - p) + n`` (PSD). After an update that does not
+    observe m, ``_consider_reset`` equals the Schmidt-Kalman (Joseph, zero gain on m) update."""
+    from jvslam.filters._slam import _consider_reset, _skew, reentry_covariance
+
+    cfg = SlamConfig(reentry="map_frame", map_capacity=24)
+    layout = slam_layout(cfg)
+    n = layout.dim
+    ip = np.asarray(layout.indices("p"))
+    im = np.asarray(layout.indices("map_att"))
+    rng = np.random.default_rng(7)
+    A0 = rng.standard_normal((layout.robot_dim, layout.robot_dim))
+    Pr = A0 @ A0.T / layout.robot_dim + 0.1 * np.eye(layout.robot_dim)
+    sig_m = np.radians(np.asarray(cfg.map_att_sigma_deg))
+    Pr[im, :] = 0.0
+    Pr[:, im] = 0.0
+    Pr[np.ix_(im, im)] = np.diag(sig_m**2)
+    P = np.zeros((n, n))
+    P[: layout.robot_dim, : layout.robot_dim] = Pr
+    K = 20
+    idx = np.asarray(layout.landmark_indices(jnp.arange(K)))
+    ang = np.linspace(-0.5, 0.5, K)
+    lev = np.stack([200 * np.cos(ang), 200 * np.sin(ang), np.full(K, 80.0)], 1)  # l_s - p
+    blk = np.zeros((K, 6, 6))
+    blk[:, :3, :3] = 0.01**2 * np.eye(3)  # 1 cm stored marginals
+    ir = np.concatenate([ip, im])
+    J = np.concatenate([np.broadcast_to(np.eye(3), (K, 3, 3)),
+                        -np.stack([np.asarray(_skew(jnp.asarray(v))) for v in lev])], 2)
+    with jax.enable_x64(True):
+        got = np.asarray(reentry_covariance(jnp.asarray(P), jnp.asarray(idx), jnp.asarray(ir),
+                                            jnp.asarray(blk), True, jnp.asarray(J)))
+        rel = np.asarray(reentry_covariance(jnp.asarray(P), jnp.asarray(idx), jnp.asarray(ip),
+                                            jnp.asarray(blk), True))
+    assert np.min(np.linalg.eigvalsh(0.5 * (got + got.T))) > -1e-9
+    # explicit linear map
+    A = np.eye(n)
+    B = np.zeros((n, 3 * K))
+    for k, li in enumerate(idx):
+        A[li[:3], :] = 0.0
+        A[np.ix_(li[:3], ir)] = J[k]
+        B[np.ix_(li[:3], np.arange(3 * k, 3 * k + 3))] = np.eye(3)
+    want = A @ P @ A.T + B @ np.kron(np.eye(K), blk[0, :3, :3]) @ B.T
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    # the yaw of the re-entered set about the robot: mean over k of (e_z x lev_k).(l_k - p)
+    # / |lev_k,xy|^2; its std against m's yaw std
+    g = np.zeros(n)
+    for k, li in enumerate(idx):
+        t = np.cross([0.0, 0.0, 1.0], lev[k]) / (lev[k, 0] ** 2 + lev[k, 1] ** 2)
+        g[li[:3]] += t / K
+        g[ip] -= t / K
+    sd_map, sd_rel = np.sqrt(g @ got @ g), np.sqrt(g @ rel @ g)
+    assert sd_map >= 0.99 * sig_m[2]
+    assert sd_rel < 0.01 * sig_m[2]
+    # Schmidt: an update observing robot states and one landmark, not m
+    Pg = got
+    x = rng.standard_normal(n)
+    x[im] = 0.0
+    H = np.zeros((2, n))
+    H[:, ir[:3]] = rng.standard_normal((2, 3))
+    H[:, idx[0, :3]] = rng.standard_normal((2, 3))
+    R = 0.5 * np.eye(2)
+    r = rng.standard_normal(2)
+    S = H @ Pg @ H.T + R
+    Kg = Pg @ H.T @ np.linalg.inv(S)
+    opt = Gaussian(jnp.asarray(x + Kg @ r), jnp.asarray(Pg - Kg @ S @ Kg.T))
+    Ks = Kg.copy()
+    Ks[im] = 0.0
+    I_KH = np.eye(n) - Ks @ H
+    joseph = I_KH @ Pg @ I_KH.T + Ks @ R @ Ks.T
+    with jax.enable_x64(True):
+        res = _consider_reset(opt, layout, Gaussian(jnp.asarray(x), jnp.asarray(Pg)))
+    np.testing.assert_allclose(np.asarray(res.cov), joseph, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(res.mean), x + Ks @ r, atol=1e-12)
+    with pytest.raises(ValueError, match="map_att_sigma_deg"):
+        SlamConfig(map_att_sigma_deg=(0.3, 0.3))
+
+
 def test_pose_relative_reentry_carries_no_absolute_pose():
     """Re-entry ``l = p + R(q) u`` (``reentry = "relative_pose"``, u fixed in the body frame):
     the covariance equals A P A^T + B C B^T with A's landmark rows the Jacobian of that map

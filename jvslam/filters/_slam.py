@@ -239,6 +239,8 @@ def slam_layout(config: SlamConfig) -> StateLayout:
             blocks = blocks + (("k1_error", 1),)
     if config.ground_plane_state:
         blocks = blocks + (("ground", 1),)
+    if config.reentry == "map_frame":
+        blocks = blocks + (("map_att", 3),)
     return StateLayout(blocks, config.map_capacity, LANDMARK_DIM, INS_LAYOUT.quaternions)
 
 
@@ -514,6 +516,23 @@ def _inv2(S: Array) -> Array:
     inv_det = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
     adj = jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-c, a], -1)], -2)
     return adj * inv_det[..., None, None]
+
+
+def _skew(v: Array) -> Array:
+    """``[v]_x`` (3, 3): ``_skew(a) @ b = a x b``."""
+    z = jnp.zeros((), v.dtype)
+    return jnp.stack([
+        jnp.stack([z, -v[2], v[1]]), jnp.stack([v[2], z, -v[0]]), jnp.stack([-v[1], v[0], z]),
+    ])
+
+
+def _consider_reset(b: Gaussian, layout: StateLayout, prior: Gaussian) -> Gaussian:
+    """The ``map_att`` consider state back at its prior mean and covariance block (the rest,
+    cross-covariances included, as updated)."""
+    im = jnp.asarray(layout.indices("map_att"))
+    x = b.mean.at[im].set(prior.mean[im])
+    P = b.cov.at[im[:, None], im[None, :]].set(prior.cov[im[:, None], im[None, :]])
+    return Gaussian(x, P)
 
 
 def _pose_cov(x: Array, P: Array) -> Array:
@@ -1056,6 +1075,11 @@ def slam_step(
     # without a usable image no row is searched, so both updates are masked out entirely
     # and return the prior exactly (no select over P needed)
     belief = normalise_quaternion_block(post, layout)
+    if config.reentry == "map_frame":
+        # consider (Schmidt) state: the updates keep its zero mean and its own covariance
+        # block (no measurement depends on it directly, so this is exactly the Schmidt-
+        # Kalman update of the step; PSD: the optimal update plus K_m S K_m^T >= 0)
+        belief = _consider_reset(belief, layout, state.belief)
     if stop_after == "update":
         return state._replace(belief=belief), {"inlier": inlier}
     n_visible = jnp.sum(visible)
@@ -1271,7 +1295,15 @@ def slam_step(
     blk = jnp.zeros((Kr, 6, 6), x.dtype).at[:, 0:3, 0:3].set(
         config.reentry_inflation * _pm_written(1, cov_all)
     )
-    if config.reentry == "relative_pose":
+    if config.reentry == "map_frame":
+        # l = p + Exp(m) (l_s - p_hat) + n: the robot's current position (as "relative") and
+        # the stored map's common attitude error m, shared by every re-entered landmark
+        ir = jnp.asarray(layout.indices("p", "map_att"))
+        lev = pm_pts - x[jnp.asarray(layout.indices("p"))]  # (Kr, 3)
+        eye = jnp.broadcast_to(jnp.eye(3, dtype=x.dtype), (Kr, 3, 3))
+        J_re = jnp.concatenate([eye, -jax.vmap(_skew)(lev)], axis=2)  # (Kr, 3, 6)
+        rows_re = reentry_rows(P, re_idx, ir, blk, True, J_re)
+    elif config.reentry == "relative_pose":
         # l = p + R(q) u with u = R(q_hat)^T (l_hat - p_hat) fixed in the body frame: the
         # landmark's absolute error is the robot's current pose error through its lever
         # (plus the independent part): no absolute attitude comes back from the stored map
@@ -1596,6 +1628,12 @@ def slam_initial_belief(steps, meas_used: InsMeasurements, noise: InsNoise, conf
         x_e = jnp.concatenate([b0.mean, g0[None]])
         P_e = jnp.zeros((ra + 1, ra + 1)).at[:ra, :ra].set(b0.cov)
         b0 = Gaussian(x_e, ground_block_from_altitude(P_e, ra, config))
+    if config.reentry == "map_frame":  # the stored map's common attitude error (consider)
+        ra = b0.mean.shape[0]
+        var = jnp.square(jnp.radians(jnp.asarray(config.map_att_sigma_deg, b0.mean.dtype)))
+        P_e = jnp.zeros((ra + 3, ra + 3), b0.cov.dtype).at[:ra, :ra].set(b0.cov)
+        b0 = Gaussian(jnp.concatenate([b0.mean, jnp.zeros(3, b0.mean.dtype)]),
+                      P_e.at[ra:, ra:].set(jnp.diag(var)))
     return b0
 
 

@@ -140,6 +140,16 @@ class SlamConfig:
             informs neither the absolute position nor the absolute attitude; measured worse
             than ``"relative"`` (seed 101: attitude 0.39 -> 0.67 deg). See docs/slam.md, "Map
             beyond the covariance" and "Pose NEES on 5-minute flights (session 11)".
+            ``"map_frame"``: as ``"relative"``, plus one attitude error ``m`` (3, body-free
+            NED rotation vector) shared by every landmark that re-enters (``l = p + Exp(m)
+            (l_s - p_hat) + n``): the stored map's common attitude error, which independent
+            marginals average away (20 re-entered landmarks then claim the stored yaw 4.5x
+            better than any one of them knew it). ``m`` is a consider (Schmidt) state: zero
+            mean, covariance ``map_att_sigma_deg`` never reduced by the updates (its
+            cross-covariances are), so re-entries inform the attitude relative to the stored
+            map, and the absolute attitude no better than ``map_att_sigma_deg``.
+        map_att_sigma_deg: std (deg; roll, pitch, yaw about NED) of the stored map's common
+            attitude error with ``reentry = "map_frame"``.
     Image checks:
         min_image_std: frames whose RGB std (0..1) is below this are unusable (black, flat).
         frozen_threshold: frames whose mean absolute change from the previous frame is below
@@ -222,6 +232,7 @@ class SlamConfig:
     persist_min_matches: int = 5
     reentry_inflation: float = 2.0
     reentry: str = "relative"
+    map_att_sigma_deg: tuple[float, ...] = (0.3, 0.3, 0.5)
     min_image_std: float = 0.01
     frozen_threshold: float = 1e-4
     use_gps: bool = True
@@ -280,10 +291,16 @@ class SlamConfig:
         v = float(self.fej_relinearise_px)
         if not (np.isfinite(v) and v >= 0):
             raise ValueError(f"fej_relinearise_px must be a finite value >= 0 (px), got {v}")
-        if self.reentry not in ("independent", "relative", "relative_pose"):
+        if self.reentry not in ("independent", "relative", "relative_pose", "map_frame"):
             raise ValueError(
-                "reentry must be 'independent', 'relative' or 'relative_pose', got "
+                "reentry must be 'independent', 'relative', 'relative_pose' or 'map_frame', got "
                 f"{self.reentry!r}"
+            )
+        m = np.asarray(self.map_att_sigma_deg, float)
+        if m.shape != (3,) or not np.all(np.isfinite(m) & (m > 0)):
+            raise ValueError(
+                "map_att_sigma_deg must be three finite values > 0 (deg; roll, pitch, yaw), got "
+                f"{self.map_att_sigma_deg!r}"
             )
         if self.matcher not in MATCHERS:
             raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
