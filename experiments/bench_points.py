@@ -30,6 +30,9 @@ Methods, every one timed with its pyramid (the frames arrive as uint8 RGB):
 - ``... unaligned host frames``: the standalone call on frames that are not 64-byte aligned
   (the default frames are: JAX's CPU client then uses the host buffer without a copy;
   otherwise entering the call copies each frame, ~0.25 ms for 640x480 RGB);
+- ``flow_at_points search_cov project standalone`` / ``in step``: the same two calls with
+  ``FlowConfig(point_colour="project")`` (each point's template and samples projected on its
+  own colour direction, one channel matched; session 13);
 - ``--slices-all``: also the block-slice path at all 3 levels (``point_slices=True``).
 
 Timing: all methods of one N interleaved round-robin (``--repeats`` rounds after warm-up),
@@ -135,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = dataclasses.replace(cfg, point_rectify_deg=args.rectify_deg)
     if args.capture_px is not None:
         cfg = dataclasses.replace(cfg, point_capture_px=args.capture_px)
+    cfg_p = dataclasses.replace(cfg, point_colour="project")
     build = jax.jit(lambda x: F.build_pyramid(x, cfg.point_levels))
     pyr0 = build(img0)
     rows = []
@@ -157,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         c_pyr = jax.jit(lambda p0, b, x, i, c: F.flow_at_points(
             p0, build(b), x, i, cfg, search_cov=c))  # fmt: skip
         dev0 = jax.device_put(img0)  # the step's state: the previous frame, on the device
+        p_alone = jax.jit(lambda a, b, x, i, c: F.flow_at_points(
+            (a,), (b,), x, i, cfg_p, search_cov=c))  # fmt: skip
 
         def lk(pts=pts, pred=pred):  # noqa: ANN001, ANN202
             g0 = cv2.cvtColor(img0, cv2.COLOR_RGB2GRAY)
@@ -178,6 +184,10 @@ def main(argv: list[str] | None = None) -> int:
                 c_pyr, pyr0, img1, pts, init, cov),
             "flow_at_points search_cov standalone, unaligned host frames": partial(
                 c_alone, un0, un1, pts, init, cov),
+            "flow_at_points search_cov project standalone": partial(
+                p_alone, img0, img1, pts, init, cov),
+            "flow_at_points search_cov project in step": partial(
+                p_alone, dev0, img1, pts, init, cov),
         }  # fmt: skip
         if args.slices_all:  # the block-slice path at all point_levels (no search_cov)
             w_step = jax.jit(lambda p0, b, x, i, w=dataclasses.replace(cfg, point_slices=True):
@@ -211,6 +221,10 @@ def main(argv: list[str] | None = None) -> int:
             pts + np.asarray(fc.flow) - gt, axis=1)  # fmt: skip
         for k in ("in step", "in step, float pyramids", "standalone, unaligned host frames"):
             epe[f"flow_at_points search_cov {k}"] = epe["flow_at_points search_cov standalone"]
+        fpj = p_alone(img0, img1, pts, init, cov)
+        for k in ("standalone", "in step"):
+            epe[f"flow_at_points search_cov project {k}"] = np.linalg.norm(
+                pts + np.asarray(fpj.flow) - gt, axis=1)  # fmt: skip
         fp = c_pyr(pyr0, img1, pts, init, cov)  # float frames: the same flow to float rounding
         assert np.allclose(np.asarray(fp.flow), np.asarray(fc.flow), atol=1e-3)
         if args.slices_all:

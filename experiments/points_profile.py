@@ -19,6 +19,10 @@ row) per N, and the thunks (fusions, dots, conditionals) by self time per call, 
 XLA's threads (the tracing itself slows small thunks; read the shares, not the sums):
 
     nice -n 10 .venv/bin/python experiments/points_profile.py --trace --points 64 [--sigma 0.58]
+        [--set point_colour=project] [--hlo FILE]
+
+(``--set KEY=VALUE``: FlowConfig replacements, values as Python literals or strings;
+``--hlo``: also write the compiled HLO of the traced call.)
 """
 
 from __future__ import annotations
@@ -44,11 +48,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trace", action="store_true", help="XLA profile of the search_cov call")
     ap.add_argument("--sigma", type=float, default=0.58, help="--trace: search std, px")
     ap.add_argument("--top", type=int, default=25, help="--trace: thunks listed")
+    ap.add_argument("--set", nargs="*", default=[], help="--trace: FlowConfig KEY=VALUE")
+    ap.add_argument("--hlo", type=Path, default=None, help="--trace: write the compiled HLO")
     args = ap.parse_args(argv)
     if args.floor:
         return floor(args.points, args.repeats)
     if args.trace:
-        return trace(args.points, args.repeats, args.sigma, args.top)
+        return trace(args.points, args.repeats, args.sigma, args.top, args.set, args.hlo)
 
     import cv2
     import jax
@@ -172,9 +178,12 @@ def floor(points: list[int], repeats: int) -> int:
     return 0
 
 
-def trace(points: list[int], repeats: int, sigma: float, top: int) -> int:
+def trace(points: list[int], repeats: int, sigma: float, top: int, sets: list[str] = (),
+          hlo: Path | None = None) -> int:  # fmt: skip
     """Per-thunk self times of the search_cov call from an XLA profiler trace (module doc)."""
+    import ast
     import collections
+    import dataclasses
     import tempfile
 
     import jax
@@ -186,13 +195,22 @@ def trace(points: list[int], repeats: int, sigma: float, top: int) -> int:
 
     pair = load_pair()
     img0, img1 = aligned_frame(pair.img0), aligned_frame(pair.img1)
-    cfg = F.FlowConfig()
+    repl = {}
+    for kv in sets:
+        k, v = kv.split("=", 1)
+        try:
+            repl[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            repl[k] = v
+    cfg = dataclasses.replace(F.FlowConfig(), **repl)
     f = jax.jit(lambda a, b, x, i, c: F.flow_at_points((a,), (b,), x, i, cfg, search_cov=c))
     for n in points:
         pts, _, pred = sample_points(pair, n, 1.0)
         cov = np.tile(np.eye(2, dtype=np.float32) * sigma**2, (n, 1, 1))
         init = np.concatenate([pred - pts, np.zeros((n, 1), np.float32)], 1)
         args = (img0, img1, pts, init, cov)
+        if hlo is not None:
+            hlo.write_text(f.lower(*args).compile().as_text())
         for _ in range(3):
             jax.block_until_ready(f(*args))
         with tempfile.TemporaryDirectory() as d:

@@ -288,3 +288,112 @@ def test_point_samplers_uint8_frame_match_float():
     for a, b in zip(P._grid_gather(u8, xy), P._grid_gather(f32, xy), strict=True):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_allclose(P._level_image((u8,), 2), F.build_pyramid(u8, 3)[2], atol=1e-6)
+
+
+# ---------------------------------------------- projected colour, border slices (session 13)
+@pytest.mark.parametrize("colour", ["project", "grey"])
+def test_flow_at_points_projected_colour_known_shift_and_rotation(synthetic, colour):
+    """``point_colour="project"`` / ``"grey"`` (one channel per point) on the analytic pair:
+    the known sub-pixel shift as with RGB (< 0.05 px), the 2-deg rotation (mean within 0.05
+    deg, every point within 0.2 deg; RGB: 0.1), within 0.05 px of the RGB path's flow, and
+    finite quality measures."""
+    pyr0, pyr1, pts, gt, _ = synthetic
+    pred = gt + np.random.default_rng(6).uniform(-1.0, 1.0, gt.shape)
+    init = np.concatenate([pred - pts, np.zeros((64, 1))], 1).astype(np.float32)
+    cov = iso_cov(64, 0.5)
+    ref = F.flow_at_points(pyr0[:1], pyr1[:1], pts, init, search_cov=cov)
+    for r in (
+        F.flow_at_points(pyr0[:1], pyr1[:1], pts, init, F.FlowConfig(point_colour=colour),
+                         search_cov=cov),  # fmt: skip
+        F.flow_at_points(pyr0, pyr1, pts, init,
+                         F.FlowConfig(point_colour=colour, point_slices=True)),  # fmt: skip
+    ):
+        err = np.linalg.norm(pts + np.asarray(r.flow) - gt, axis=1)
+        assert np.max(err) < 0.05 and np.median(err) < 0.02, err
+        a_deg = np.degrees(np.asarray(r.alpha))  # one channel: a little less on the rotation
+        assert abs(np.mean(a_deg) - 2.0) < 0.05 and np.max(np.abs(a_deg - 2.0)) < 0.2, a_deg
+        np.testing.assert_allclose(np.asarray(r.flow), np.asarray(ref.flow), atol=0.05)
+        assert not np.any(np.asarray(r.failed)) and np.all(np.isfinite(np.asarray(r.cov)))
+        assert np.all(np.asarray(r.quality) > 0.5)
+
+
+def test_colour_projection_isoluminant_texture():
+    """A texture whose channels sum to a constant (red against green, isoluminant for the grey
+    direction): ``"grey"`` sees a uniform patch (not determinable), the per-point direction
+    (``"project"``) recovers the shift as RGB does (< 0.05 px), its direction ~ (1, -1, 0)."""
+    from jvslam.flow import _points as P
+
+    h, w, shift = 120, 160, np.array([0.31, -0.47])
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+
+    def frame(dx: float, dy: float) -> np.ndarray:
+        a = texture(xs - dx, ys - dy, seed=4)[..., 0] - 0.5  # one smooth channel, zero mean
+        return np.stack([0.5 + a, 0.5 - a, np.full_like(a, 0.5)], -1).astype(np.float32)
+
+    img0, img1 = jnp.asarray(frame(0.0, 0.0)), jnp.asarray(frame(*shift))
+    pts = grid_points((h, w), 4, 35.0)
+    gt = pts + shift
+    init = np.concatenate([gt - pts + 0.4, np.zeros((16, 1))], 1).astype(np.float32)
+    cov = iso_cov(16, 0.5)
+    res = {c: F.flow_at_points((img0,), (img1,), pts, init, F.FlowConfig(point_colour=c),
+                               search_cov=cov) for c in ("rgb", "project", "grey")}  # fmt: skip
+    for c in ("rgb", "project"):
+        err = np.linalg.norm(pts + np.asarray(res[c].flow) - gt, axis=1)
+        assert np.max(err) < 0.05, (c, err)
+        assert np.all(np.asarray(res[c].quality) > 0.5), c
+    assert np.all(np.asarray(res["grey"].quality) == 0.0)
+    v = jnp.asarray(np.asarray(img0)[20:37, 30:52].reshape(1, 17, 66))
+    u = np.asarray(P._colour_direction(v))[0]
+    assert abs(u @ np.array([1.0, -1.0, 0.0]) / np.sqrt(2.0)) > 0.999, u
+    flat = P._colour_direction(jnp.full((1, 17, 66), 0.3, jnp.float32))  # uniform: grey
+    np.testing.assert_allclose(np.asarray(flat)[0], np.full(3, 1.0 / np.sqrt(3.0)), atol=1e-6)
+
+
+def test_projected_samplers_match_projection_of_rgb():
+    """The samplers' projection of each block before the interpolation equals the projection
+    of their RGB samples (linearity), for plain and sheared blocks, uint8 and float frames."""
+    from jvslam.flow import _points as P
+
+    rng = np.random.default_rng(5)
+    u8 = rng.integers(0, 256, (80, 100, 3), dtype=np.uint8)
+    tl = jnp.asarray(rng.uniform(8.0, 40.0, (5, 2)), jnp.float32)
+    col = rng.normal(size=(5, 3))
+    col = jnp.asarray(col / np.linalg.norm(col, axis=1, keepdims=True), jnp.float32)
+    np.testing.assert_allclose(P._slice_blocks(u8, tl, 20, 15, col),
+                               P._project(P._slice_blocks(u8, tl, 20, 15), col), atol=1e-5)  # fmt: skip
+    alpha = jnp.asarray(rng.uniform(-0.04, 0.04, 5), jnp.float32)
+    d = jnp.asarray(rng.uniform(-1.0, 1.0, (5, 2)), jnp.float32)
+    for img in (u8, F.to_float_image(u8)):
+        np.testing.assert_allclose(
+            P._shear_sampler(img, tl + 12.0, (20, 15), 3, alpha, colour=col)(d),
+            P._project(P._shear_sampler(img, tl + 12.0, (20, 15), 3, alpha)(d), col),
+            atol=1e-5,
+        )
+
+
+@pytest.mark.parametrize("colour", ["rgb", "project"])
+def test_flow_at_points_near_border_and_few_large_rotations(synthetic, colour):
+    """Points whose blocks leave the frame (4-9 px from the border: slices of a zero-bordered
+    copy, validity from the positions) are tracked as accurately as interior points, and a
+    few points with an implausible rotation prediction (8 deg on the 2-deg pair; their grids
+    are clipped to the shears' range) converge like the rest."""
+    pyr0, pyr1, pts, gt, _ = synthetic
+    img0, img1 = pyr0[0], pyr1[0]
+    h, w = img0.shape[:2]
+    _, _, truth = moved_pair()
+    edge = np.array([[4.0, 60.0], [w - 6.0, 90.0], [120.0, 5.0], [150.5, h - 9.0],
+                     [9.0, 9.0], [w - 9.0, h - 9.0]], np.float32)  # fmt: skip
+    p_all = np.concatenate([pts, edge]).astype(np.float32)
+    g_all = np.concatenate([gt, truth(edge.astype(np.float64))])
+    rng = np.random.default_rng(8)
+    init = np.concatenate([g_all - p_all + rng.uniform(-0.5, 0.5, g_all.shape),
+                           np.zeros((len(p_all), 1))], 1).astype(np.float32)  # fmt: skip
+    init[:4, 2] = math.radians(8.0)
+    cfg = F.FlowConfig(point_colour=colour)
+    r = jax.jit(lambda a, b, x, i: F.flow_at_points((a,), (b,), x, i, cfg,
+                                                    search_cov=iso_cov(len(x), 0.5)))(
+        img0, img1, p_all, init)  # fmt: skip
+    err = np.linalg.norm(p_all + np.asarray(r.flow) - g_all, axis=1)
+    assert np.max(err[:64]) < 0.05, err[:64]
+    assert np.max(err[64:]) < 0.1, err[64:]
+    np.testing.assert_allclose(np.degrees(np.asarray(r.alpha)[:64]), 2.0, atol=0.15)

@@ -110,6 +110,14 @@ class FlowConfig(eqx.Module):
         point_rot_iters: :func:`flow_at_points` (block-slice path): Gauss-Newton steps of the
             rotated round at the finest level (1 step: EPE mean 0.058 instead of 0.051 px on
             the ``bench_points`` pair, ~20 % less time).
+        point_colour: :func:`flow_at_points` (block-slice path): ``"rgb"`` matches the three
+            channels; ``"project"`` projects each point's frame-0 template and its frame-1
+            samples on one unit colour direction per point (the principal direction of the
+            template's colour gradients, the top eigenvector of ``sum_pixels gx gx^T + gy gy^T``
+            over RGB: the projection keeping the most gradient energy, so low-contrast green /
+            brown texture keeps its colour contrast) and matches that single channel (a third
+            of the per-pixel work; docs/flow.md, session 13); ``"grey"`` the same on the fixed
+            direction ``(1, 1, 1) / sqrt(3)`` (no colour analysis; blind to isoluminant edges).
         point_min_quality: :func:`track_point_templates`: a match with a lower ``quality``
             is ``LOST`` (0.2: a standard deviation of ~1 px along the weakest direction).
         neighbour_levels: on the finest ``neighbour_levels`` window levels each window
@@ -189,6 +197,7 @@ class FlowConfig(eqx.Module):
     point_rectify_deg: float = 1.0
     point_rounds: int = 2
     point_rot_iters: int = 2
+    point_colour: str = "rgb"
     neighbour_levels: int = 2
     neighbour_stride: int = 3
     neighbour_margin: float = 0.75
@@ -218,6 +227,9 @@ class FlowConfig(eqx.Module):
                 raise ValueError(f"fine_window must be (w, h) >= 2, got {self.fine_window}")
             if self.neighbour_stride > min(self.fine_window):
                 raise ValueError("neighbour_stride must be <= min(fine_window)")
+        if self.point_colour not in ("rgb", "project", "grey"):
+            raise ValueError(
+                f"point_colour must be 'rgb', 'project' or 'grey', got {self.point_colour!r}")
         if not 0.0 < self.neighbour_margin <= 1.0:
             raise ValueError(f"neighbour_margin must be in (0, 1], got {self.neighbour_margin}")
 

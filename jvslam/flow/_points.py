@@ -322,7 +322,7 @@ def _shear_max_rad(window: tuple[int, int], e: int = SHEAR_PAD) -> float:
 
 
 def _shear_sampler(img: Array, origin: Array, window: tuple[int, int], m: int, alpha: Array,
-                   e: int = SHEAR_PAD):  # fmt: skip  # noqa: ANN202
+                   e: int = SHEAR_PAD, colour: Array | None = None):  # fmt: skip  # noqa: ANN202
     """Like :func:`_slice_sampler` for a grid rotated by small ``alpha`` (N,) rad (at most
     :func:`_shear_max_rad` for ``e``): the rotation is applied as a vertical shear per block
     column followed by a horizontal shear per row (two passes of linear interpolation with one
@@ -333,8 +333,10 @@ def _shear_sampler(img: Array, origin: Array, window: tuple[int, int], m: int, a
     2 deg over a 20 px template), no shift bias. Only for points whose block stays inside the
     frame (``_near_border`` with margin ``m + SHEAR_PAD + 1``). ``img`` float or uint8 (only
     the blocks are converted). Batched over the points in the (N, rows, 3 cols) layout of the
-    frame's rows (no (.., 3) reshapes inside the pixel loops)."""
+    frame's rows (no (.., 3) reshapes inside the pixel loops). With ``colour`` (N, 3) each block
+    is projected on it first (:func:`_project`): (N, th, tw) samples."""
     tw, th = window
+    ch = 3 if colour is None else 1
     hb, wb = th + 1 + e, tw + 1 + e
     h, w, _ = img.shape
     rows = img.reshape(h, w * 3)
@@ -355,22 +357,22 @@ def _shear_sampler(img: Array, origin: Array, window: tuple[int, int], m: int, a
         yt = origin[:, 1:2] - half[1] + dd[:, 1:2] + t * (c0 + xcol - origin[:, 0:1])  # (N, wb)
         ib = jnp.floor(yt)
         r0 = jnp.min(ib, axis=1, keepdims=True)
-        e1 = jnp.repeat(jnp.clip(ib - r0, 0, e).astype(jnp.int32), 3, axis=1)[:, None, :]
-        fb = jnp.repeat(yt - ib, 3, axis=1)[:, None, :]
+        e1 = jnp.repeat(jnp.clip(ib - r0, 0, e).astype(jnp.int32), ch, axis=1)[:, None, :]
+        fb = jnp.repeat(yt - ib, ch, axis=1)[:, None, :]
         st = jnp.concatenate([r0, 3.0 * c0], axis=1).astype(jnp.int32)
         # materialised: fused into the pixel loops, XLA:CPU recomputes sin, tan and the
         # offsets per pixel and tap
         e1, fb, e2, fc, st = _materialise((e1, fb, e2, fc, st))
         b = jax.vmap(lambda s_: jax.lax.dynamic_slice(rows, (s_[0], s_[1]), (hb, 3 * wb)))(st)
-        b = _unit(b)  # (N, hb, 3 wb)
+        b = _project(_unit(b), colour)  # (N, hb, ch wb)
         k = b[:, 0 : th + 1]
         for i in range(1, e + 1):
             k = jnp.where(e1 == i, b[:, i : i + th + 1], k)
-        k = k[:, :-1] + fb * (k[:, 1:] - k[:, :-1])  # (N, th, 3 wb)
-        ll = k[:, :, 0 : 3 * (tw + 1)]
+        k = k[:, :-1] + fb * (k[:, 1:] - k[:, :-1])  # (N, th, ch wb)
+        ll = k[:, :, 0 : ch * (tw + 1)]
         for i in range(1, e + 1):
-            ll = jnp.where(e2 == i, k[:, :, 3 * i : 3 * (i + tw + 1)], ll)
-        return ll[:, :, :-3] + fc * (ll[:, :, 3:] - ll[:, :, :-3])  # (N, th, 3 tw)
+            ll = jnp.where(e2 == i, k[:, :, ch * i : ch * (i + tw + 1)], ll)
+        return ll[:, :, :-ch] + fc * (ll[:, :, ch:] - ll[:, :, :-ch])  # (N, th, ch tw)
 
     return sample
 
@@ -734,20 +736,79 @@ def _empty_eval(n: int) -> Evaluation:
 # ~1/3 of a 64-point call).
 
 
-def _slice_blocks(img: Array, top_left: Array, gw: int, gh: int) -> Array:
+def _project(v: Array, colour: Array | None) -> Array:
+    """(N, a, b) rows of (N, a, 3 b) RGB rows ``v`` projected on ``colour`` (N, 3) (one value
+    per pixel, ``sum_c v_c colour_c``); ``colour=None``: ``v`` unchanged."""
+    if colour is None:
+        return v
+    c = colour[:, :, None, None]
+    return v[..., 0::3] * c[:, 0] + v[..., 1::3] * c[:, 1] + v[..., 2::3] * c[:, 2]
+
+
+def _sym3_sums(prods: tuple[Array, ...]) -> Array:
+    """(N, 3, 3) symmetric matrices from the six products ``(00, 11, 22, 01, 02, 12)``, each
+    (N, ...), summed over their trailing axes by one variadic reduction (the products are fused
+    into it and their operands read once; six separate sums on XLA:CPU cost six passes)."""
+    axes = tuple(range(1, prods[0].ndim))
+    s00, s11, s22, s01, s02, s12 = jax.lax.reduce(
+        prods, (np.float32(0.0),) * 6,
+        lambda a, b: tuple(x + y for x, y in zip(a, b, strict=True)), axes)  # fmt: skip
+    return jnp.stack([jnp.stack([s00, s01, s02], -1), jnp.stack([s01, s11, s12], -1),
+                      jnp.stack([s02, s12, s22], -1)], -2)  # fmt: skip
+
+
+def _colour_direction(v: Array, m: Array | None = None, n_square: int = 4) -> Array:
+    """(N, 3) unit colour direction of bordered RGB samples ``v`` (N, th + 2, 3 (tw + 2)) (and
+    validity ``m``, same shape, or None): the top eigenvector of the template's colour gradient
+    matrix ``G = sum_pixels gx gx^T + gy gy^T`` (3x3, central differences of the inner pixels),
+    i.e. the projection keeping the most gradient energy. ``n_square`` squarings of ``G``
+    (normalised by the trace), then its column of largest diagonal: power iteration with
+    exponent ``2**n_square``; a uniform patch (``G = 0``) gets the grey direction
+    ``(1, 1, 1)/sqrt(3)``. The sign is arbitrary (template and samples share it). NaN-free."""
+    gx = 0.5 * (v[:, 1:-1, 6:] - v[:, 1:-1, :-6])
+    gy = 0.5 * (v[:, 2:, 3:-3] - v[:, :-2, 3:-3])
+    if m is not None:
+        w0 = m[:, 1:-1, 3:-3]
+        gx = gx * (w0 * m[:, 1:-1, 6:] * m[:, 1:-1, :-6])
+        gy = gy * (w0 * m[:, 2:, 3:-3] * m[:, :-2, 3:-3])
+    ch = [(gx[..., k::3], gy[..., k::3]) for k in range(3)]
+    pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+    prods = tuple(ch[i][0] * ch[j][0] + ch[i][1] * ch[j][1] for i, j in pairs)
+    mat = _sym3_sums(prods)  # (N, 3, 3)
+    for _ in range(n_square):
+        tr = jnp.trace(mat, axis1=1, axis2=2)[:, None, None]
+        mat = mat / jnp.where(tr > 0.0, tr, 1.0)
+        mat = jnp.einsum("nij,njk->nik", mat, mat)
+    grey = jnp.full((3,), 1.0 / np.sqrt(3.0), jnp.float32)
+    # the column of largest diagonal: never orthogonal to the top eigenvector (a fixed start
+    # vector is, e.g. grey for an isoluminant red-green texture)
+    i = jnp.argmax(jnp.diagonal(mat, axis1=1, axis2=2), axis=1)
+    c = jnp.take_along_axis(mat, i[:, None, None], axis=2)[..., 0]
+    nrm = jnp.sqrt(jnp.sum(c * c, axis=1, keepdims=True))
+    return jnp.where(nrm > 1e-20, c / jnp.where(nrm > 1e-20, nrm, 1.0), grey[None])
+
+
+def _slice_blocks(img: Array, top_left: Array, gw: int, gh: int,
+                  colour: Array | None = None) -> Array:  # fmt: skip
     """(N, gh, gw * 3) bilinear samples of ``img`` (H, W, 3) on unrotated ``gw x gh`` grids whose
     first sample is at ``top_left`` (N, 2) (x, y; level px): one (gh + 1, gw + 1)-pixel block slice
     per point, the same weights for all its pixels. Only for blocks inside the frame. ``img``
-    float in [0, 1] or uint8 (only the blocks are converted, :func:`_unit`)."""
+    float in [0, 1] or uint8 (only the blocks are converted, :func:`_unit`). With ``colour``
+    (N, 3): each block is projected on it before the interpolation (:func:`_project`), giving
+    (N, gh, gw)."""
     h, w, _ = img.shape
     rows = img.reshape(h, w * 3)
     k = jnp.floor(top_left)
     f = top_left - k
     k = k.astype(jnp.int32)
     b = jax.vmap(lambda t: jax.lax.dynamic_slice(rows, (t[1], 3 * t[0]), (gh + 1, 3 * (gw + 1))))(k)
-    b = _unit(b)  # a uint8 frame: only the blocks are converted
+    # a uint8 frame: only the blocks are converted; materialised (fused into the interpolation,
+    # XLA:CPU re-gathers, re-converts and re-projects the 4 taps of every sample: ~10 % of an RGB
+    # call, half of a projected one)
+    b, f = _materialise((_project(_unit(b), colour), f))
+    ch = 3 if colour is None else 1
     fx, fy = f[:, 0, None, None], f[:, 1, None, None]
-    bx = b[:, :, :-3] + fx * (b[:, :, 3:] - b[:, :, :-3])
+    bx = b[:, :, :-ch] + fx * (b[:, :, ch:] - b[:, :, :-ch])
     return bx[:, :-1] + fy * (bx[:, 1:] - bx[:, :-1])
 
 
@@ -770,12 +831,18 @@ def _grid_gather(img: Array, xy: Array) -> tuple[Array, Array]:
 
 
 class _PointTemplate(NamedTuple):
-    values: Array  # (N, Q) with Q = th * tw * 3 (row-major RGB), zero where invalid
+    values: Array  # (N, Q) with Q = th * tw * ch (row-major RGB, or ch = 1), zero where invalid
     jac: Array  # (N, 3, Q) IC Jacobian rows (x, y, rotation)
     w0: Array  # (N, Q) float, pixel inside frame 0
     hess: Array  # (N, 3, 3)
     n0: Array  # (N,) valid template pixels
     penalty: Array  # (N,)
+    colour: Array | None = None  # (N, 3) unit projection direction (ch = 1), None: RGB
+
+    @property
+    def channels(self) -> int:
+        """Values per template pixel: 3 (RGB) or 1 (projected on ``colour``)."""
+        return 3 if self.colour is None else 1
 
 
 def _grid_mask(xy: Array, hw: tuple[int, int]) -> Array:
@@ -787,42 +854,58 @@ def _grid_mask(xy: Array, hw: tuple[int, int]) -> Array:
 
 
 def _point_template(img: Array, center: Array, window: tuple[int, int], config: FlowConfig,
-                    pad: int = 0):  # fmt: skip  # noqa: ANN202
+                    pad: int = 0, colour_mode: str = "rgb"):  # fmt: skip  # noqa: ANN202
     """Templates of frame 0 at ``center`` (N, 2) level px: a bordered sample by block slices
     (by gathers when a point is near the border), central-difference gradients, ``J^T J``.
     ``pad > 0``: ``img`` carries a zero margin of ``pad`` px (``center`` is in the unpadded
-    frame), always sliced, validity from the positions."""
+    frame), always sliced, validity from the positions. ``colour_mode`` (``FlowConfig.
+    point_colour``): ``"rgb"``, or the bordered sample projected on each point's colour
+    direction (``"project"``: :func:`_colour_direction`; ``"grey"``: ``(1, 1, 1) / sqrt(3)``)
+    and the template that one channel (``colour`` set)."""
     tw, th = window
     n = center.shape[0]
     hw = (int(img.shape[0]) - 2 * pad, int(img.shape[1]) - 2 * pad)
     half = np.array([(tw - 1) / 2.0, (th - 1) / 2.0], np.float32)
     o = center - half - 1.0  # first sample of the bordered (tw + 2) x (th + 2) grid
     grid = np.stack(np.meshgrid(np.arange(tw + 2.0), np.arange(th + 2.0)), -1).astype(np.float32)
-    dx = np.repeat(np.arange(tw, dtype=np.float32) - half[0], 3)[None, None, :]
+    project = colour_mode != "rgb"
+    ch = 1 if project else 3
+    dx = np.repeat(np.arange(tw, dtype=np.float32) - half[0], ch)[None, None, :]
     dy = (np.arange(th, dtype=np.float32) - half[1])[None, :, None]
 
     def build(v: Array, m: Array | None):  # noqa: ANN202
-        t = v[:, 1:-1, 3:-3]
-        gx = 0.5 * (v[:, 1:-1, 6:] - v[:, 1:-1, :-6])
-        gy = 0.5 * (v[:, 2:, 3:-3] - v[:, :-2, 3:-3])
+        colour = None
+        v = _materialise(v)  # converted once (else fused into, and recomputed by, every
+        # gradient and product below)
+        if project:
+            if colour_mode == "project":
+                colour = _colour_direction(v, m)
+            else:
+                colour = jnp.full((n, 3), 1.0 / np.sqrt(3.0), jnp.float32)
+            v = _materialise(_project(v, colour))
+            m = None if m is None else m[..., ::3]
+        t = v[:, 1:-1, ch:-ch]
+        gx = 0.5 * (v[:, 1:-1, 2 * ch :] - v[:, 1:-1, : -2 * ch])
+        gy = 0.5 * (v[:, 2:, ch:-ch] - v[:, :-2, ch:-ch])
         if m is None:
-            w0 = jnp.ones((n, th, tw * 3), jnp.float32)
+            w0 = jnp.ones((n, th, tw * ch), jnp.float32)
         else:
-            w0 = m[:, 1:-1, 3:-3]
+            w0 = m[:, 1:-1, ch:-ch]
             t = t * w0
-            gx = gx * (w0 * m[:, 1:-1, 6:] * m[:, 1:-1, :-6])
-            gy = gy * (w0 * m[:, 2:, 3:-3] * m[:, :-2, 3:-3])
-        jac = jnp.stack([gx, gy, gy * dx - gx * dy], 1).reshape(n, 3, -1)
+            gx = gx * (w0 * m[:, 1:-1, 2 * ch :] * m[:, 1:-1, : -2 * ch])
+            gy = gy * (w0 * m[:, 2:, ch:-ch] * m[:, :-2, ch:-ch])
+        gr = gy * dx - gx * dy
+        jac = jnp.stack([gx, gy, gr], 1).reshape(n, 3, -1)
         hess = jnp.einsum("niq,njq->nij", jac, jac)  # a batched matmul: ~2x the 6 sums' speed
-        n0 = jnp.full(n, float(tw * th), jnp.float32) if m is None else jnp.sum(w0, (1, 2)) / 3.0
+        n0 = jnp.full(n, float(tw * th), jnp.float32) if m is None else jnp.sum(w0, (1, 2)) / ch
         nn = jnp.maximum(n0, 1.0)[:, None]
-        tp = t.reshape(n, -1, 3)
+        tp = t.reshape(n, -1, ch)
         mean = jnp.sum(tp, axis=1) / nn
         var = jnp.maximum(jnp.sum(tp * tp, axis=1) / nn - mean * mean, 0.0)
         pen = jnp.maximum(config.out_penalty_factor * 2.0 * jnp.sum(var, axis=1),
                           config.out_penalty_floor)  # fmt: skip
         return _PointTemplate(t.reshape(n, -1), jac, w0.reshape(n, -1), hess, n0,
-                              pen.astype(jnp.float32))  # fmt: skip
+                              pen.astype(jnp.float32), colour)  # fmt: skip
 
     def gathered():  # noqa: ANN202
         return build(*_grid_gather(img, o[:, None, None, :] + grid[None]))
@@ -830,12 +913,18 @@ def _point_template(img: Array, center: Array, window: tuple[int, int], config: 
     if pad:
         mask = _grid_mask(o[:, None, None, :] + grid[None], hw)
         return build(_slice_blocks(img, o + float(pad), tw + 2, th + 2), mask)
+    def padded():  # noqa: ANN202 - a block would leave the frame: slices of a zero-bordered copy
+        mp = max(tw, th) + 3
+        ip, _ = _materialise((jnp.pad(img, ((mp, mp), (mp, mp), (0, 0))), o))
+        return build(_slice_blocks(ip, o + float(mp), tw + 2, th + 2),
+                     _grid_mask(o[:, None, None, :] + grid[None], hw))  # fmt: skip
+
     if th + 3 > hw[0] or tw + 3 > hw[1]:  # the frame is smaller than one block
         return gathered()
     return jax.lax.cond(
         _blocks_inside(o, hw, tw + 2, th + 2),
         lambda: build(_slice_blocks(img, o, tw + 2, th + 2), None),
-        gathered,
+        padded,
     )
 
 
@@ -859,7 +948,7 @@ def _gn_round(sample, tp: _PointTemplate, delta0: Array, n_iters: int, m: float)
         else:
             w = tp.w0 * mask.reshape(tp.w0.shape)
             r = (vals - tp.values) * w
-            n_w = jnp.sum(w, axis=1) / 3.0
+            n_w = jnp.sum(w, axis=1) / tp.channels
             frac = n_w / jnp.maximum(tp.n0, 1.0)
             hess = tp.hess * frac[:, None, None]
             a = hess + jax.vmap(jnp.diag)(1e-6 * d * frac[:, None] + eps[:, None])
@@ -885,8 +974,30 @@ def _gn_round(sample, tp: _PointTemplate, delta0: Array, n_iters: int, m: float)
     return jnp.clip(d, -m - 0.5, m + 0.5), jnp.where(step < 0.5, a_b, 0.0), step, ev
 
 
+#: :func:`_flow_round`: when at most this fraction of the points has a rotation beyond the
+#: shears' range (:func:`_shear_max_rad`), their grids are rotated by the range's limit (the
+#: first-order estimate on top) instead of resampling every point by per-pixel gathers.
+SHEAR_CLIP_FRACTION = 0.25
+
+
 def _flow_round(img: Array, tp: _PointTemplate, window: tuple[int, int], pos: Array,
                 alpha_r: Array, n_iters: int, rotated: bool, pad: int = 0):  # fmt: skip  # noqa: ANN202
+    """:func:`_flow_round_grid` with the grid rotations ``alpha_r`` (N,) rad of a rotated round
+    clipped to the shears' range when at most ``SHEAR_CLIP_FRACTION`` of the points exceed it
+    (a few ill-determined rotation estimates, e.g. of edge-like patches, would otherwise send
+    every point to the gathered path: 2-3x the call at 256 points). The returned rotation is
+    relative to the given ``alpha_r``."""
+    if not rotated:
+        return _flow_round_grid(img, tp, window, pos, alpha_r, n_iters, rotated, pad)
+    amax = _shear_max_rad(window)
+    few = jnp.mean((jnp.abs(alpha_r) > amax).astype(jnp.float32)) <= SHEAR_CLIP_FRACTION
+    alpha_g = jnp.where(few, jnp.clip(alpha_r, -amax, amax), alpha_r)
+    p, a_x, step, ev = _flow_round_grid(img, tp, window, pos, alpha_g, n_iters, rotated, pad)
+    return p, a_x + (alpha_g - alpha_r), step, ev
+
+
+def _flow_round_grid(img: Array, tp: _PointTemplate, window: tuple[int, int], pos: Array,
+                     alpha_r: Array, n_iters: int, rotated: bool, pad: int = 0):  # fmt: skip  # noqa: ANN202
     """One round at one level from the grid centres ``pos`` (N, 2), level px: slices (rotated by
     ``alpha_r`` with shears when ``rotated``) when every block stays inside the frame, bilinear
     gathers otherwise (``pad > 0``: ``img`` has a zero margin of ``pad`` px, always sliced,
@@ -910,26 +1021,37 @@ def _flow_round(img: Array, tp: _PointTemplate, window: tuple[int, int], pos: Ar
                        -1)  # fmt: skip
         return xy.reshape(-1, th, tw, 2)
 
+    col = tp.colour
+
+    def pm(mask: Array) -> Array:  # per-value validity of the (projected) samples
+        return mask if col is None else mask[..., ::3]
+
+    def gather(xy: Array) -> tuple[Array, Array]:
+        v, ok = _grid_gather(img, xy)
+        return _project(v, col), pm(ok)
+
     def gathered():  # noqa: ANN202
-        return _gn_round(lambda d: _grid_gather(img, grid(d)), tp, d0, n_iters, m)
+        return _gn_round(lambda d: gather(grid(d)), tp, d0, n_iters, m)
 
     if pad:
         if rotated:
-            sl = _shear_sampler(img, origin + float(pad), window, PATCH_MARGIN, alpha_r)
+            sl = _shear_sampler(img, origin + float(pad), window, PATCH_MARGIN, alpha_r,
+                                colour=col)  # fmt: skip
 
             def g_pad(d: Array) -> tuple[Array, Array]:  # rotations beyond the shears' range
-                return _grid_gather(img, grid(d) + float(pad))[0], _grid_mask(grid(d), hw)
+                return gather(grid(d) + float(pad))[0], pm(_grid_mask(grid(d), hw))
 
             d, a_x, step, ev = jax.lax.cond(
                 jnp.all(jnp.abs(alpha_r) <= _shear_max_rad(window)),
-                lambda: _gn_round(lambda d: (sl(d), _grid_mask(grid(d), hw)), tp, d0, n_iters, m),
+                lambda: _gn_round(lambda d: (sl(d), pm(_grid_mask(grid(d), hw))), tp, d0,
+                                  n_iters, m),  # fmt: skip
                 lambda: _gn_round(g_pad, tp, d0, n_iters, m),
             )
         else:
 
             def sample(d: Array) -> tuple[Array, Array]:
-                v = _slice_blocks(img, origin - half + d + float(pad), tw, th)
-                return v, _grid_mask(grid(d), hw)
+                v = _slice_blocks(img, origin - half + d + float(pad), tw, th, col)
+                return v, pm(_grid_mask(grid(d), hw))
 
             d, a_x, step, ev = _gn_round(sample, tp, d0, n_iters, m)
         new_pos = origin + jnp.stack([c * d[:, 0] - s_ * d[:, 1], s_ * d[:, 0] + c * d[:, 1]], 1)
@@ -937,21 +1059,34 @@ def _flow_round(img: Array, tp: _PointTemplate, window: tuple[int, int], pos: Ar
 
     def sliced():  # noqa: ANN202
         if rotated:
-            sl = _shear_sampler(img, origin, window, PATCH_MARGIN, alpha_r)
+            sl = _shear_sampler(img, origin, window, PATCH_MARGIN, alpha_r, colour=col)
             return _gn_round(lambda d: (sl(d), None), tp, d0, n_iters, m)
-        return _gn_round(lambda d: (_slice_blocks(img, origin - half + d, tw, th), None),
+        return _gn_round(lambda d: (_slice_blocks(img, origin - half + d, tw, th, col), None),
                          tp, d0, n_iters, m)  # fmt: skip
+
+    def finish(r):  # noqa: ANN001, ANN202
+        d, a_x, step, ev = r
+        new_pos = origin + jnp.stack([c * d[:, 0] - s_ * d[:, 1], s_ * d[:, 0] + c * d[:, 1]], 1)
+        return new_pos, a_x, step, ev
+
+    def padded():  # noqa: ANN202 - a block would leave the frame: slices of a zero-bordered
+        # copy (validity from the positions) instead of per-pixel gathers for every point
+        mp = max(window) + PATCH_MARGIN + SHEAR_PAD + 3
+        ip, _ = _materialise((jnp.pad(img, ((mp, mp), (mp, mp), (0, 0))), pos))
+        return _flow_round_grid(ip, tp, window, pos, alpha_r, n_iters, rotated, mp)
 
     pad = float(SHEAR_PAD + 1) if rotated else 1.0
     inside = _blocks_inside(origin - half, hw, tw, th, m + pad)
-    if rotated:
-        inside = inside & jnp.all(jnp.abs(alpha_r) <= _shear_max_rad(window))
     if th + 2 + 2 * (m + pad) > hw[0] or tw + 2 + 2 * (m + pad) > hw[1]:
-        d, a_x, step, ev = gathered()  # the frame is smaller than one block
-    else:
-        d, a_x, step, ev = jax.lax.cond(inside, sliced, gathered)
-    new_pos = origin + jnp.stack([c * d[:, 0] - s_ * d[:, 1], s_ * d[:, 0] + c * d[:, 1]], 1)
-    return new_pos, a_x, step, ev
+        return finish(gathered())  # the frame is smaller than one block
+    if rotated:
+        rot_ok = jnp.all(jnp.abs(alpha_r) <= _shear_max_rad(window))
+        return jax.lax.cond(
+            inside & rot_ok,
+            lambda: finish(sliced()),
+            lambda: jax.lax.cond(rot_ok, padded, lambda: finish(gathered())),
+        )
+    return jax.lax.cond(inside, lambda: finish(sliced()), padded)
 
 
 def point_flow(
@@ -991,6 +1126,7 @@ def point_flow(
     init = jnp.where(finite[:, None], init, 0.0)
     windows = _level_windows(config)
     thr = float(np.radians(config.point_rectify_deg))
+    proj = config.point_colour
     n_levels = config.point_levels if n_lv is not None else min(config.point_levels, len(pyr1))
     pos, alpha = pts + init[:, :2], init[:, 2]
     for lv in range(n_levels - 1, 0, -1):
@@ -1006,7 +1142,7 @@ def point_flow(
             i0, i1 = _materialise(
                 tuple(jnp.pad(_level_image(p_, lv), ((mp, mp), (mp, mp), (0, 0)))
                       for p_ in (pyr0, pyr1)))  # fmt: skip
-            tp = _point_template(i0, pts / s, wl, config, mp)
+            tp = _point_template(i0, pts / s, wl, config, mp, proj)
             a_r = jnp.where(jnp.abs(alpha) > thr, alpha, 0.0)
             p, a_x, _, _ = jax.lax.cond(
                 jnp.any(a_r != 0.0),
@@ -1023,7 +1159,7 @@ def point_flow(
         alpha = jnp.where(use, a_l, alpha)
     # level 0 as given (uint8 or float): the samplers convert only the blocks they read
     i0, i1 = jnp.asarray(pyr0[0]), jnp.asarray(pyr1[0])
-    tp = _point_template(i0, pts, windows[0], config)
+    tp = _point_template(i0, pts, windows[0], config, 0, proj)
     n_it = config.point_track_iters_at(0)
 
     def fine(pos: Array, a_r: Array, n_it: int = n_it):  # noqa: ANN202
@@ -1049,8 +1185,8 @@ def point_flow(
     params = jnp.where(finite[:, None], jnp.nan_to_num(params), 0.0)
     res = SearchResult(params, ev.ssd, jnp.full(n, n_it, jnp.int32), step > config.gn_fail_step,
                        jnp.zeros(n, f32), ev)  # fmt: skip
-    p = windows[0][0] * windows[0][1]
-    w0 = tp.w0[:, ::3] > 0
-    tmpl = Template(pts, tp.values.reshape(n, p, 3), w0, tp.penalty,
+    p, ch = windows[0][0] * windows[0][1], tp.channels
+    w0 = tp.w0[:, ::ch] > 0
+    tmpl = Template(pts, tp.values.reshape(n, p, ch), w0, tp.penalty,
                     jnp.zeros((n, p, 2), f32))  # fmt: skip
     return res, tmpl
