@@ -41,6 +41,9 @@ VARIANTS: dict[str, dict] = {
     "project": {"point_colour": "project"},
     "grey": {"point_colour": "grey"},
     "project p3r1": {"point_colour": "project", "point_rot_iters": 1},
+    "project p2r2": {"point_colour": "project", "point_track_iters": (2, 2, 2)},
+    "project p2r1": {"point_colour": "project", "point_track_iters": (2, 2, 2),
+                     "point_rot_iters": 1},
     "project 1 round": {"point_colour": "project", "point_rounds": 1},
 }
 

@@ -481,7 +481,8 @@ def flow_at_points(
     levels see a larger neighbourhood and have a proportionally larger capture range). With
     ``search_cov`` or ``config.point_slices`` by :func:`jvslam.flow._points.point_flow`
     (block slices, ``point_track_iters`` Gauss-Newton steps per level, a rotated round at
-    level 0); otherwise,
+    level 0; RGB, or one projected channel per point with ``point_colour="project"``, ~2x
+    faster); otherwise,
     and for other strategies / ``zncc`` / ``lock_correction``, by the hierarchy's per-window
     matcher (``point_gn_iters`` iterations per level).
 

@@ -1107,8 +1107,13 @@ def point_flow(
     rotation (shears) where that exceeds ``point_rectify_deg``; at level 0 one more round
     (``point_rot_iters`` steps) on the grid rotated by the estimate when any point's rotation
     estimate moved by more than ``point_rectify_deg`` (``point_rounds >= 2``). Levels >= 1
-    get a zero margin so that every point is sliced; level 0 is sliced unless a point is near
-    the border (then gathers for all, ``lax.cond``); steps are clipped to ``PATCH_MARGIN`` px
+    get a zero margin so that every point is sliced; level 0 is sliced, from a zero-bordered
+    copy of the frame (validity from the positions) when a point's block would leave it
+    (``lax.cond``); per-pixel gathers only for rotations beyond the shears' range (when more
+    than ``SHEAR_CLIP_FRACTION`` of the points exceed it; otherwise their grids are clipped to
+    it). ``config.point_colour``: RGB, or each point's template and samples projected on one
+    colour direction (``"project"``: its own, :func:`_colour_direction`; ``"grey"``) and
+    matched as one channel. Steps are clipped to ``PATCH_MARGIN`` px
     per round. With ``n_lv`` (N,) int32, a
     point uses only its finest ``n_lv`` levels and a coarse level runs only when some point needs
     it (``lax.cond``; missing pyramid levels are built from the finest given one inside).
