@@ -42,8 +42,11 @@ VARIANTS: dict[str, dict] = {
     "grey": {"point_colour": "grey"},
     "project p3r1": {"point_colour": "project", "point_rot_iters": 1},
     "project p2r2": {"point_colour": "project", "point_track_iters": (2, 2, 2)},
-    "project p2r1": {"point_colour": "project", "point_track_iters": (2, 2, 2),
-                     "point_rot_iters": 1},
+    "project p2r1": {
+        "point_colour": "project",
+        "point_track_iters": (2, 2, 2),
+        "point_rot_iters": 1,
+    },
     "project 1 round": {"point_colour": "project", "point_rounds": 1},
 }
 
@@ -101,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     pair = load_pair()
     img0, img1 = aligned_frame(pair.img0), aligned_frame(pair.img1)
     dev0 = jax.device_put(img0)
+
     def make(v: str):  # noqa: ANN202
         cfg = dataclasses.replace(F.FlowConfig(), **VARIANTS[v])
 
@@ -157,7 +161,9 @@ def main(argv: list[str] | None = None) -> int:
                 epe[v][p.name] = run(fn, a, b, q_pts, q_pred, q_cov) - q_gt
         ref = float(np.median(times["cv2 PyrLK (21x21, 3 levels)"]))
         for name in methods:
-            key = name if name.startswith("cv2") else name.rsplit(" ", 2 if "step" in name else 1)[0]
+            key = (
+                name if name.startswith("cv2") else name.rsplit(" ", 2 if "step" in name else 1)[0]
+            )
             e = {k: np.linalg.norm(d, axis=1) for k, d in epe[key].items()}
             rows.append(dict(
                 n=n, method=name, ms_median=float(np.median(times[name])),

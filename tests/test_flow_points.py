@@ -303,10 +303,12 @@ def test_flow_at_points_projected_colour_known_shift_and_rotation(synthetic, col
     cov = iso_cov(64, 0.5)
     ref = F.flow_at_points(pyr0[:1], pyr1[:1], pts, init, search_cov=cov)
     for r in (
-        F.flow_at_points(pyr0[:1], pyr1[:1], pts, init, F.FlowConfig(point_colour=colour),
-                         search_cov=cov),  # fmt: skip
-        F.flow_at_points(pyr0, pyr1, pts, init,
-                         F.FlowConfig(point_colour=colour, point_slices=True)),  # fmt: skip
+        F.flow_at_points(
+            pyr0[:1], pyr1[:1], pts, init, F.FlowConfig(point_colour=colour), search_cov=cov
+        ),  # fmt: skip
+        F.flow_at_points(
+            pyr0, pyr1, pts, init, F.FlowConfig(point_colour=colour, point_slices=True)
+        ),  # fmt: skip
     ):
         err = np.linalg.norm(pts + np.asarray(r.flow) - gt, axis=1)
         assert np.max(err) < 0.05 and np.median(err) < 0.02, err

@@ -229,7 +229,8 @@ class FlowConfig(eqx.Module):
                 raise ValueError("neighbour_stride must be <= min(fine_window)")
         if self.point_colour not in ("rgb", "project", "grey"):
             raise ValueError(
-                f"point_colour must be 'rgb', 'project' or 'grey', got {self.point_colour!r}")
+                f"point_colour must be 'rgb', 'project' or 'grey', got {self.point_colour!r}"
+            )
         if not 0.0 < self.neighbour_margin <= 1.0:
             raise ValueError(f"neighbour_margin must be in (0, 1], got {self.neighbour_margin}")
 

@@ -913,6 +913,7 @@ def _point_template(img: Array, center: Array, window: tuple[int, int], config: 
     if pad:
         mask = _grid_mask(o[:, None, None, :] + grid[None], hw)
         return build(_slice_blocks(img, o + float(pad), tw + 2, th + 2), mask)
+
     def padded():  # noqa: ANN202 - a block would leave the frame: slices of a zero-bordered copy
         mp = max(tw, th) + 3
         ip, _ = _materialise((jnp.pad(img, ((mp, mp), (mp, mp), (0, 0))), o))
@@ -1043,8 +1044,9 @@ def _flow_round_grid(img: Array, tp: _PointTemplate, window: tuple[int, int], po
 
             d, a_x, step, ev = jax.lax.cond(
                 jnp.all(jnp.abs(alpha_r) <= _shear_max_rad(window)),
-                lambda: _gn_round(lambda d: (sl(d), pm(_grid_mask(grid(d), hw))), tp, d0,
-                                  n_iters, m),  # fmt: skip
+                lambda: _gn_round(
+                    lambda d: (sl(d), pm(_grid_mask(grid(d), hw))), tp, d0, n_iters, m
+                ),  # fmt: skip
                 lambda: _gn_round(g_pad, tp, d0, n_iters, m),
             )
         else:
