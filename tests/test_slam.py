@@ -394,6 +394,11 @@ def test_config_toml_round_trip_and_errors(tmp_path):
         SlamConfig(ground_prior_jacobian="all")
     with pytest.raises(ValueError, match="ground_walk_m_per_sqrt_km"):
         SlamConfig(ground_walk_m_per_sqrt_km=float("nan"))
+    # sequences given as lists (JSON, numpy) become tuples: the config is a jit cache key
+    lst = SlamConfig(map_att_sigma_deg=[0.2, 0.2, 0.3], fc_att_error_sigma_deg=np.ones(3))
+    assert lst == SlamConfig(map_att_sigma_deg=(0.2, 0.2, 0.3), fc_att_error_sigma_deg=(1.0,) * 3)
+    assert hash(lst) == hash(SlamConfig(map_att_sigma_deg=(0.2, 0.2, 0.3),
+                                        fc_att_error_sigma_deg=(1.0, 1.0, 1.0)))
 
 
 def test_calibration_from_simulator_truth():

@@ -267,6 +267,10 @@ class SlamConfig:
     ins_gate_scale: float = 4.0
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # sequences as tuples: the config is a jit key
+            v = getattr(self, f.name)
+            if isinstance(f.default, tuple) and isinstance(v, (list, np.ndarray)):
+                object.__setattr__(self, f.name, tuple(float(e) for e in v))
         if self.depth_prior not in DEPTH_PRIORS:
             raise ValueError(f"depth_prior must be one of {DEPTH_PRIORS}, got {self.depth_prior!r}")
         if self.ground_prior_centre not in ("interval", "plane"):
