@@ -776,7 +776,8 @@ def test_ground_plane_state_shares_the_altitude_error_and_enters_new_landmarks()
     from jvslam.filters._ins import InsMeasurements
     from jvslam.filters._slam import _landmark_init, slam_initial_belief
 
-    cfg = SlamConfig(ground_plane_state=True, map_capacity=1)
+    # (the plane as the last robot block: without the map-frame consider state)
+    cfg = SlamConfig(ground_plane_state=True, map_capacity=1, reentry="relative")
     noise = cfg.ins_noise()
     one = np.ones(1, bool)
     m = InsMeasurements(

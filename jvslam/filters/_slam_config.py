@@ -133,23 +133,30 @@ class SlamConfig:
             re-enters as independent absolute information) or ``"relative"`` (the landmark
             shares the robot's current absolute position error: ``l = p + n``, ``n`` of the
             inflated stored marginal, so it informs the pose relative to the map only).
-            Default ``"relative"``: on a 5-minute flight (seed 101) the position NEES mean
-            fell from 2336 to 9.3 and the aligned position error from 1.68 to 1.32 m.
+            ``"relative"`` instead of ``"independent"``: on a 5-minute flight (seed 101) the
+            position NEES mean fell from 2336 to 9.3 and the aligned position error from 1.68
+            to 1.32 m.
             ``"relative_pose"``: the landmark shares the robot's current pose error
             (``l = p + R(q) u``, ``u`` fixed in the body frame, plus the same ``n``), so it
             informs neither the absolute position nor the absolute attitude; measured worse
             than ``"relative"`` (seed 101: attitude 0.39 -> 0.67 deg). See docs/slam.md, "Map
             beyond the covariance" and "Pose NEES on 5-minute flights (session 11)".
-            ``"map_frame"``: as ``"relative"``, plus one attitude error ``m`` (3, body-free
+            ``"map_frame"`` (default since session 13): as ``"relative"``, plus one attitude
+            error ``m`` (3, body-free
             NED rotation vector) shared by every landmark that re-enters (``l = p + Exp(m)
             (l_s - p_hat) + n``): the stored map's common attitude error, which independent
             marginals average away (20 re-entered landmarks then claim the stored yaw 4.5x
             better than any one of them knew it). ``m`` is a consider (Schmidt) state: zero
             mean, covariance ``map_att_sigma_deg`` never reduced by the updates (its
             cross-covariances are), so re-entries inform the attitude relative to the stored
-            map, and the absolute attitude no better than ``map_att_sigma_deg``.
+            map, and the absolute attitude no better than ``map_att_sigma_deg``. On eight
+            5-minute flights the pose NEES was inside its 95 % band 69-100 % of the time
+            (``"relative"``: 22-100 %; seeds 104 / 107 / 101: 22 -> 86, 64 -> 89, 43 -> 69 %).
         map_att_sigma_deg: std (deg; roll, pitch, yaw about NED) of the stored map's common
-            attitude error with ``reentry = "map_frame"``.
+            attitude error with ``reentry = "map_frame"``. 0.2 / 0.2 / 0.3: about the attitude
+            the filter holds when the landmarks are mapped (its own claimed std 0.1-0.2 deg,
+            a measured error of 0.2-0.5 deg); 0.5 deg of yaw let seed 106's yaw wander
+            (pose NEES in band 76 %, 91 % at 0.3 deg).
     Image checks:
         min_image_std: frames whose RGB std (0..1) is below this are unusable (black, flat).
         frozen_threshold: frames whose mean absolute change from the previous frame is below
@@ -231,8 +238,8 @@ class SlamConfig:
     out_of_view_steps: int = 10
     persist_min_matches: int = 5
     reentry_inflation: float = 2.0
-    reentry: str = "relative"
-    map_att_sigma_deg: tuple[float, ...] = (0.3, 0.3, 0.5)
+    reentry: str = "map_frame"
+    map_att_sigma_deg: tuple[float, ...] = (0.2, 0.2, 0.3)
     min_image_std: float = 0.01
     frozen_threshold: float = 1e-4
     use_gps: bool = True
