@@ -477,7 +477,8 @@ def test_map_frame_reentry_keeps_the_common_attitude_error_and_is_a_schmidt_upda
     than m (independent marginals, ``"relative"``, average it away as 1/K); the re-entry rows
     are the linear map ``l = p + m x (l_s - p) + n`` (PSD). After an update that does not
     observe m, ``_consider_reset`` equals the Schmidt-Kalman (Joseph, zero gain on m) update."""
-    from jvslam.filters._slam import _consider_reset, _skew, reentry_covariance
+    from jvslam._numerics import skew
+    from jvslam.filters._slam import _consider_reset, reentry_covariance
 
     cfg = SlamConfig(reentry="map_frame", map_capacity=24)
     layout = slam_layout(cfg)
@@ -501,7 +502,7 @@ def test_map_frame_reentry_keeps_the_common_attitude_error_and_is_a_schmidt_upda
     blk[:, :3, :3] = 0.01**2 * np.eye(3)  # 1 cm stored marginals
     ir = np.concatenate([ip, im])
     J = np.concatenate([np.broadcast_to(np.eye(3), (K, 3, 3)),
-                        -np.stack([np.asarray(_skew(jnp.asarray(v))) for v in lev])], 2)
+                        -np.asarray(skew(jnp.asarray(lev)))], 2)
     with jax.enable_x64(True):
         got = np.asarray(reentry_covariance(jnp.asarray(P), jnp.asarray(idx), jnp.asarray(ir),
                                             jnp.asarray(blk), True, jnp.asarray(J)))

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jvslam._numerics import symmetrize
+from jvslam._numerics import skew, symmetrize
 from jvslam._status import Status
 from jvslam.filters._blas import single_threaded_blas
 from jvslam.filters._ekf import Gaussian, UpdateInfo, ekf_update_factored
@@ -516,14 +516,6 @@ def _inv2(S: Array) -> Array:
     inv_det = jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), 0.0)
     adj = jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-c, a], -1)], -2)
     return adj * inv_det[..., None, None]
-
-
-def _skew(v: Array) -> Array:
-    """``[v]_x`` (3, 3): ``_skew(a) @ b = a x b``."""
-    z = jnp.zeros((), v.dtype)
-    return jnp.stack([
-        jnp.stack([z, -v[2], v[1]]), jnp.stack([v[2], z, -v[0]]), jnp.stack([-v[1], v[0], z]),
-    ])
 
 
 def _consider_reset(b: Gaussian, layout: StateLayout, prior: Gaussian) -> Gaussian:
@@ -1301,7 +1293,7 @@ def slam_step(
         ir = jnp.asarray(layout.indices("p", "map_att"))
         lev = pm_pts - x[jnp.asarray(layout.indices("p"))]  # (Kr, 3)
         eye = jnp.broadcast_to(jnp.eye(3, dtype=x.dtype), (Kr, 3, 3))
-        J_re = jnp.concatenate([eye, -jax.vmap(_skew)(lev)], axis=2)  # (Kr, 3, 6)
+        J_re = jnp.concatenate([eye, -skew(lev)], axis=2)  # (Kr, 3, 6)
         rows_re = reentry_rows(P, re_idx, ir, blk, True, J_re)
     elif config.reentry == "relative_pose":
         # l = p + R(q) u with u = R(q_hat)^T (l_hat - p_hat) fixed in the body frame: the

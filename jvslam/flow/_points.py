@@ -916,9 +916,8 @@ def _point_template(img: Array, center: Array, window: tuple[int, int], config: 
 
     def padded():  # noqa: ANN202 - a block would leave the frame: slices of a zero-bordered copy
         mp = max(tw, th) + 3
-        ip, _ = _materialise((jnp.pad(img, ((mp, mp), (mp, mp), (0, 0))), o))
-        return build(_slice_blocks(ip, o + float(mp), tw + 2, th + 2),
-                     _grid_mask(o[:, None, None, :] + grid[None], hw))  # fmt: skip
+        ip, c = _materialise((jnp.pad(img, ((mp, mp), (mp, mp), (0, 0))), center))
+        return _point_template(ip, c, window, config, mp, colour_mode)
 
     if th + 3 > hw[0] or tw + 3 > hw[1]:  # the frame is smaller than one block
         return gathered()
