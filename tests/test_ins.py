@@ -138,3 +138,99 @@ def test_vertical_gps_velocity_noise_is_its_own_parameter(flight):
         print(nll)
         one, true, more = nll.values()
         assert true < one and true < more
+
+
+def test_aiding_samples_are_predicted_at_their_own_time():
+    """A GPS velocity / baro sample ``age`` seconds old is compared with the state moved back
+    by ``age`` (first order): on a constant-acceleration motion the innovation of an exact
+    sample is zero to O(age^2), whatever the attitude, accelerometer bias and gravity, and
+    the Jacobian (which now has q, b_a, g columns) equals central differences."""
+    from jvslam.filters._ins import BaroUpdater, GpsVelocityUpdater, InsInputs
+    from jvslam.filters._state import INS_LAYOUT
+    from jvslam.models import quat_exp, quat_rotate
+
+    lay = INS_LAYOUT
+    with jax.enable_x64(True):
+        q = quat_exp(jnp.array([0.1, -0.2, 0.7]))
+        ba, g = jnp.array([0.05, -0.02, 0.03]), jnp.array([0.01, -0.02, 9.81])
+        a_ned = jnp.array([1.5, -3.0, 0.4])  # a turning climb, m/s^2
+        R = np.asarray(jax.jacfwd(lambda v: quat_rotate(q, v))(jnp.zeros(3)))
+        f = jnp.asarray(np.linalg.solve(R, np.asarray(a_ned - g))) + ba  # R (f - ba) + g = a
+        p, v = jnp.array([10.0, -5.0, -80.0]), jnp.array([14.0, 3.0, -2.0])
+        x = jnp.zeros(lay.robot_dim)
+        for name, val in (("p", p), ("q", q), ("v", v), ("ba", ba), ("g", g)):
+            x = x.at[lay[name]].set(val)
+        x = x.at[lay["baro_bias"]].set(3.0)
+        age, k = 0.07, 4
+        accel = jnp.zeros((k, 3)).at[:2].set(f)
+        mask = jnp.array([True, True, False, False])
+        z_v = v - a_ned * age
+        p_then = p - v * age + 0.5 * a_ned * age**2
+        z_b = -p_then[2] + 3.0
+        inp = InsInputs(
+            accel, jnp.zeros((k, 3)), jnp.zeros(k), mask, jnp.asarray(True),
+            jnp.zeros(3), jnp.asarray(False), jnp.asarray(0.0),
+            z_v, jnp.asarray(True), q, jnp.asarray(False), jnp.asarray(0.0),
+            z_b, jnp.asarray(True), jnp.asarray(age), jnp.asarray(age),
+        )  # fmt: skip
+        r_v = GpsVelocityUpdater().residual(x, inp, lay)
+        np.testing.assert_allclose(r_v, 0.0, atol=1e-12)
+        r_b = BaroUpdater().residual(x, inp, lay)
+        assert abs(float(r_b[0])) <= 0.5 * 0.4 * age**2 + 1e-12  # the neglected a age^2 / 2
+        # without the compensation the same sample is 0.23 m/s off (more than the noise)
+        r0 = GpsVelocityUpdater().residual(x, inp._replace(gps_vel_age=jnp.asarray(0.0)), lay)
+        assert float(jnp.linalg.norm(r0)) > 0.2
+        # the residual's Jacobian in every state entry against central differences
+        J = jax.jacfwd(lambda xx: GpsVelocityUpdater().residual(xx, inp, lay))(x)
+        eps, Jn = 1e-6, np.zeros_like(np.asarray(J))
+        for i in range(lay.robot_dim):
+            e = jnp.zeros(lay.robot_dim).at[i].set(eps)
+            Jn[:, i] = (GpsVelocityUpdater().residual(x + e, inp, lay)
+                        - GpsVelocityUpdater().residual(x - e, inp, lay)) / (2 * eps)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(J), Jn, atol=1e-7)
+        used = [c for c in range(lay.robot_dim) if np.any(np.abs(Jn[:, c]) > 1e-9)]
+        cols = np.concatenate([np.arange(lay.robot_dim)[lay[n]] for n in GpsVelocityUpdater.columns])
+        assert set(used) <= set(cols.tolist())
+
+
+def test_gps_velocity_innovations_are_consistent_at_the_true_noise(flight):
+    """At the simulator's true GPS velocity noise (and the FC attitude left out: the INS
+    takes its slow error as white) the GPS velocity NIS averages its 3 dof once each sample
+    is predicted at its own time; without the age compensation it is inflated by the
+    turns' acceleration times the sample's age (10 Hz GPS, ~18 fps frames)."""
+    from jvslam.sim import SimConfig
+
+    sim = SimConfig(duration_s=30.0, seed=3)
+    _, steps, meas, _, _ = flight
+    from jvslam.filters import SlamConfig
+
+    noise = SlamConfig(
+        ins_sigma_accel=sim.accel_noise_density, ins_sigma_gyro=sim.gyro_noise_density,
+        ins_sigma_accel_bias=sim.accel_bias_walk, ins_sigma_gyro_bias=sim.gyro_bias_walk,
+        ins_sigma_gps_h=sim.gps_white_m, ins_sigma_gps_v=sim.gps_white_m,
+        ins_sigma_gps_bias_h=sim.gps_sigma_h_m, ins_sigma_gps_bias_v=sim.gps_sigma_v_m,
+        ins_tau_gps_bias=sim.gps_tau_s, ins_sigma_gps_vel=sim.gps_vel_noise_mps,
+        ins_sigma_gps_vel_v=sim.gps_vel_noise_mps * sim.gps_vel_vertical_factor,
+        ins_sigma_attitude=1.0,
+    ).ins_noise()  # fmt: skip
+    assert np.mean(meas.gps_vel_age[meas.gps_vel_valid]) > 0.01
+    late = np.asarray(steps.t) - float(steps.t[0]) > 5.0
+    means = {}
+    for label, m in (("aged", meas), ("as if fresh", meas._replace(gps_vel_age=0 * meas.gps_vel_age))):
+        nis = np.asarray(run_ins(steps, m, noise).nis)[:, 1]
+        use = (nis > 0) & late
+        means[label] = float(nis[use].mean())
+        n = int(use.sum())
+    print(means, n)
+    # the mean of n chi2(3) values: std sqrt(6 / n)
+    assert abs(means["aged"] - 3.0) < 3.0 * np.sqrt(6.0 / n)
+    assert means["as if fresh"] > means["aged"]
+    # and the flight's likelihood prefers the aged model (the true one)
+    with jax.enable_x64(True):
+        b0 = initial_ins_belief(meas, noise)
+        nll = {
+            label: float(ins_negative_log_likelihood(noise, b0, _scan_inputs(steps, m, jnp.float64)))
+            for label, m in (("aged", meas), ("as if fresh", meas._replace(gps_vel_age=0 * meas.gps_vel_age)))
+        }  # fmt: skip
+    print(nll)
+    assert nll["aged"] < nll["as if fresh"]

@@ -191,7 +191,7 @@ def _step_inputs(gps, vel, q_att, valid=(True, True, True)):
         jnp.asarray(gps), jnp.asarray(valid[0]), jnp.asarray(0.0),
         jnp.asarray(vel), jnp.asarray(valid[1]),
         jnp.asarray(q_att), jnp.asarray(valid[2]), jnp.asarray(0.0),
-        jnp.asarray(0.0), jnp.asarray(False),
+        jnp.asarray(0.0), jnp.asarray(False), jnp.asarray(0.0), jnp.asarray(0.0),
     )  # fmt: skip
 
 
@@ -733,7 +733,7 @@ def test_initial_baro_bias_shares_the_first_fix_altitude_error():
         baro = -p[2] + beta + rng.normal(0, s_baro)
         m = InsMeasurements(
             (p + b + w)[None], one, np.zeros(1), np.zeros((1, 3)), one,
-            np.array([[1.0, 0.0, 0.0, 0.0]]), one, np.zeros(1), np.array([baro]), one,
+            np.array([[1.0, 0.0, 0.0, 0.0]]), one, np.zeros(1), np.array([baro]), one, np.zeros(1), np.zeros(1),
         )  # fmt: skip
         b0 = initial_ins_belief(m, noise, baro_bias_from_fix=True)
         x0 = np.asarray(b0.mean)
@@ -783,7 +783,7 @@ def test_ground_plane_state_shares_the_altitude_error_and_enters_new_landmarks()
     one = np.ones(1, bool)
     m = InsMeasurements(
         np.array([[3.0, -2.0, -1.0]]), one, np.zeros(1), np.zeros((1, 3)), one,
-        np.array([[1.0, 0.0, 0.0, 0.0]]), one, np.zeros(1), np.array([1.2]), one,
+        np.array([[1.0, 0.0, 0.0, 0.0]]), one, np.zeros(1), np.array([1.2]), one, np.zeros(1), np.zeros(1),
     )  # fmt: skip
     with jax.enable_x64(True):
         b0 = slam_initial_belief(None, m, noise, cfg)

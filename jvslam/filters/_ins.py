@@ -19,9 +19,11 @@ measures ``p + b`` plus a small white noise; covariance over the
 flat vector (4-dim quaternion block, kept consistent with the unit norm by the normalisation
 Jacobian after each update, as RT-SLAM does).
 
-Measurement models (``jvslam.models``): GPS position ``p - v * age + b_gps`` (first-order
-compensation of the sample's age), GPS velocity ``v``, attitude as the rotation-vector innovation
-``log(q_pred^-1 q_fc)`` (no wrap problem at +-180 deg), barometric altitude ``-p_down + bias``.
+Measurement models (``jvslam.models``), each at its sample's time ``age`` seconds before the
+frame (first-order compensation): GPS position ``p - v age + b_gps``, GPS velocity ``v - a age``
+(``a``: the last IMU sample's NED acceleration), attitude as the rotation-vector innovation
+``log(q_pred^-1 q_fc)`` (no wrap problem at +-180 deg), barometric altitude
+``-(p_down - v_down age) + bias``.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from jvslam.filters._state import (
 )
 from jvslam.models._measurement import attitude_quat_innovation, baro_altitude
 from jvslam.models._motion import INS_P, InertialModel
-from jvslam.models._rotation import quat_exp, quat_multiply
+from jvslam.models._rotation import quat_exp, quat_multiply, quat_to_rotmat
 
 Array = jax.Array
 
@@ -154,7 +156,8 @@ class InsMeasurements(NamedTuple):
     """Per-step aiding measurements (step axis first), prepared at the edge in float64.
 
     ``*_valid`` (S,) bool says a new sample arrived in the step; ``*_age`` (S,) s is how long
-    before the frame time it was taken. Invalid slots hold finite placeholders.
+    before the frame time it was taken (>= 0; 0 where invalid). Invalid slots hold finite
+    placeholders.
     """
 
     gps_ned: np.ndarray
@@ -167,6 +170,8 @@ class InsMeasurements(NamedTuple):
     attitude_age: np.ndarray
     baro_alt: np.ndarray
     baro_valid: np.ndarray
+    gps_vel_age: np.ndarray
+    baro_age: np.ndarray
 
 
 class InsOutput(NamedTuple):
@@ -214,14 +219,15 @@ def prepare_ins_measurements(steps, ref_lla: tuple[float, float, float]) -> InsM
         if "baro" in aux:
             b = aux["baro"]
             baro_alt = np.asarray(pressure_to_altitude(jnp.asarray(b.values["pressure"], float)))
-            baro_valid = np.asarray(b.valid)
+            baro_valid, baro_age = np.asarray(b.valid), np.asarray(b.age, np.float64)
         else:
-            baro_alt, baro_valid = np.zeros(n), invalid
+            baro_alt, baro_valid, baro_age = np.zeros(n), invalid, np.zeros(n)
     if "gps_vel" in aux:
         gv = aux["gps_vel"]
         gps_vel, gps_vel_valid = np.asarray(gv.values["v_ned"], np.float64), np.asarray(gv.valid)
+        gps_vel_age = np.asarray(gv.age, np.float64)
     else:
-        gps_vel, gps_vel_valid = zeros3, invalid
+        gps_vel, gps_vel_valid, gps_vel_age = zeros3, invalid, np.zeros(n)
     if "fc_attitude" in aux:
         a = aux["fc_attitude"]
         q_att, att_valid = np.asarray(a.values["q_ned_from_body"], np.float64), np.asarray(a.valid)
@@ -241,6 +247,8 @@ def prepare_ins_measurements(steps, ref_lla: tuple[float, float, float]) -> InsM
         att_age,
         baro_alt,
         baro_valid & np.isfinite(baro_alt),
+        np.where(gps_vel_valid, gps_vel_age, 0.0),
+        np.where(baro_valid, baro_age, 0.0),
     )
 
 
@@ -315,6 +323,7 @@ class InsInputs(NamedTuple):
         gps_vel, gps_vel_valid: (S, 3) NED velocity (m/s), bool.
         q_attitude, attitude_valid, attitude_age: (S, 4) FC ``q_ned_from_body``, bool, age (s).
         baro_alt, baro_valid: (S,) barometric altitude (m), bool.
+        gps_vel_age, baro_age: (S,) age (s) of the GPS velocity and baro samples.
     """
 
     accel: Array
@@ -332,6 +341,8 @@ class InsInputs(NamedTuple):
     attitude_age: Array
     baro_alt: Array
     baro_valid: Array
+    gps_vel_age: Array
+    baro_age: Array
 
 
 def ins_inputs(steps, meas: InsMeasurements, dtype=jnp.float64) -> InsInputs:
@@ -354,6 +365,8 @@ def ins_inputs(steps, meas: InsMeasurements, dtype=jnp.float64) -> InsInputs:
         f(meas.attitude_age),
         f(meas.baro_alt),
         b(meas.baro_valid),
+        f(meas.gps_vel_age),
+        f(meas.baro_age),
     )
 
 
@@ -403,12 +416,20 @@ class GpsPositionUpdater(RobotUpdater):
         return inp.gps - (p - v * inp.gps_age + b)
 
 
+def _last_imu(samples: Array, mask: Array) -> Array:
+    """The step's last real IMU sample (3,) (zeros if the step has none)."""
+    last = jnp.clip(jnp.sum(mask) - 1, 0, mask.shape[0] - 1)
+    return jnp.where(jnp.any(mask), samples[last], jnp.zeros(3, samples.dtype))
+
+
 class GpsVelocityUpdater(RobotUpdater):
-    """GPS velocity ``v`` (NED)."""
+    """GPS velocity (NED) ``gps_vel_age`` seconds before the step's end: ``v - a age`` with the
+    NED acceleration ``a = R(q) (f - b_a) + g`` of the last IMU sample (first order; in a
+    4 m/s^2 turn a 50 ms old sample is 0.2 m/s off, more than the receiver's noise)."""
 
     name: ClassVar[str] = "gps_vel"
     dof: ClassVar[int] = 3
-    columns: ClassVar[tuple[str, ...]] = ("v",)
+    columns: ClassVar[tuple[str, ...]] = ("q", "v", "ba", "g")
 
     def valid(self, inp):
         return inp.gps_vel_valid
@@ -418,7 +439,9 @@ class GpsVelocityUpdater(RobotUpdater):
         return jnp.diag(jnp.stack([h, h, v]))
 
     def residual(self, x, inp, layout):
-        return inp.gps_vel - x[layout["v"]]
+        f = _last_imu(inp.accel, inp.mask)
+        a = quat_to_rotmat(x[layout["q"]]) @ (f - x[layout["ba"]]) + x[layout["g"]]
+        return inp.gps_vel - (x[layout["v"]] - a * inp.gps_vel_age)
 
 
 class AttitudeUpdater(RobotUpdater):
@@ -440,9 +463,7 @@ class AttitudeUpdater(RobotUpdater):
     def attitude_then(x, inp, layout):
         """The body attitude ``attitude_age`` seconds before the step's end (the FC sample's
         time), rotated back by the last bias-corrected gyro sample."""
-        mask = inp.mask
-        last = jnp.clip(jnp.sum(mask) - 1, 0, mask.shape[0] - 1)
-        w_last = jnp.where(jnp.any(mask), inp.gyro[last], jnp.zeros(3, x.dtype))
+        w_last = _last_imu(inp.gyro, inp.mask)
         return quat_multiply(
             x[layout["q"]], quat_exp(-(w_last - x[layout["bg"]]) * inp.attitude_age)
         )
@@ -452,11 +473,12 @@ class AttitudeUpdater(RobotUpdater):
 
 
 class BaroUpdater(RobotUpdater):
-    """Barometric altitude ``-p_down + baro_bias``."""
+    """Barometric altitude ``-p_down + baro_bias`` at the sample's time, ``baro_age`` seconds
+    before the step's end (``p_down - v_down age``, first order)."""
 
     name: ClassVar[str] = "baro"
     dof: ClassVar[int] = 1
-    columns: ClassVar[tuple[str, ...]] = ("p", "baro_bias")
+    columns: ClassVar[tuple[str, ...]] = ("p", "v", "baro_bias")
 
     def valid(self, inp):
         return inp.baro_valid
@@ -466,7 +488,8 @@ class BaroUpdater(RobotUpdater):
 
     def residual(self, x, inp, layout):
         bias = x[layout["baro_bias"]][0]
-        return jnp.atleast_1d(inp.baro_alt - baro_altitude(x[layout["p"]], bias))
+        p_then = x[layout["p"]] - x[layout["v"]] * inp.baro_age
+        return jnp.atleast_1d(inp.baro_alt - baro_altitude(p_then, bias))
 
 
 #: The INS's sensors, in the order they are applied (and of the status / NIS columns).

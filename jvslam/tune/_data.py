@@ -79,6 +79,8 @@ def prepare_ins_flight(
         imu_t_end=np.asarray(steps.imu_t_end, np.float64),
         gps_t=aux_t("gps"),
         att_t=aux_t("fc_attitude"),
+        gps_vel_t=aux_t("gps_vel"),
+        baro_t=aux_t("baro"),
         offset0=np.asarray(steps.info.t_offset_cam_to_imu, np.float64),
         p_gt=p_gt,
         v_gt=v_gt,
@@ -142,7 +144,7 @@ def pad_flight(flight: Any, n_steps: int, n_imu: int | None = None) -> Any:
             if name in _STEP_FLAGS or name == "mask":
                 a = a.copy()
                 a[pad] = False
-            if name in ("dt", "gps_age", "attitude_age"):
+            if name in ("dt", "gps_age", "attitude_age", "gps_vel_age", "baro_age"):
                 a = a.copy()
                 a[pad] = 0.0
             new_inp[name] = a
@@ -161,6 +163,8 @@ def pad_flight(flight: Any, n_steps: int, n_imu: int | None = None) -> Any:
             imu_t_end=rows_k(flight.imu_t_end),
             gps_t=rows(flight.gps_t),
             att_t=rows(flight.att_t),
+            gps_vel_t=rows(flight.gps_vel_t),
+            baro_t=rows(flight.baro_t),
             p_gt=rows(flight.p_gt),
             v_gt=rows(flight.v_gt),
             q_gt=rows(flight.q_gt),

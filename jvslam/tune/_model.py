@@ -78,7 +78,8 @@ class InsFlight(NamedTuple):
         x0: (23,) initial INS state (:func:`jvslam.filters.initial_ins_belief`'s mean).
         t_cam: (S,) frame stamps, camera clock (s since t0); dt_frame: (S,) s.
         imu_t_start, imu_t_end: (S, K) IMU hold segments (s, telemetry clock).
-        gps_t, att_t: (S,) time of the step's GPS / attitude sample (s; frame time if none).
+        gps_t, att_t, gps_vel_t, baro_t: (S,) time of the step's GPS position / attitude /
+            GPS velocity / baro sample (s, telemetry clock; frame time if none).
         offset0: () the camera offset the replay was built with (s).
         p_gt, v_gt: (S, 3) ground-truth position (m) and velocity (m/s) at the frame times.
         q_gt: (S, 4) ground-truth ``q_ned_from_body``.
@@ -94,6 +95,8 @@ class InsFlight(NamedTuple):
     imu_t_end: Array
     gps_t: Array
     att_t: Array
+    gps_vel_t: Array
+    baro_t: Array
     offset0: Array
     p_gt: Array
     v_gt: Array
@@ -164,7 +167,11 @@ def _inputs_at_offset(flight: InsFlight, offset: Array) -> InsInputs:
     dt = jnp.where(inp.mask, jnp.clip(end - start, 0.0), 0.0)
     gps_age = jnp.where(inp.gps_valid, t_k - flight.gps_t, 0.0)
     att_age = jnp.where(inp.attitude_valid, t_k - flight.att_t, 0.0)
-    return inp._replace(dt=dt, gps_age=gps_age, attitude_age=att_age)
+    vel_age = jnp.where(inp.gps_vel_valid, t_k - flight.gps_vel_t, 0.0)
+    baro_age = jnp.where(inp.baro_valid, t_k - flight.baro_t, 0.0)
+    return inp._replace(
+        dt=dt, gps_age=gps_age, attitude_age=att_age, gps_vel_age=vel_age, baro_age=baro_age
+    )
 
 
 class InsModel(eqx.Module):
