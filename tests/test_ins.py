@@ -180,6 +180,9 @@ def test_aiding_samples_are_predicted_at_their_own_time():
         # without the compensation the same sample is 0.23 m/s off (more than the noise)
         r0 = GpsVelocityUpdater().residual(x, inp._replace(gps_vel_age=jnp.asarray(0.0)), lay)
         assert float(jnp.linalg.norm(r0)) > 0.2
+        # a step without IMU samples (a dropout): no compensation, not a 1 g fall
+        no_imu = inp._replace(mask=jnp.zeros(k, bool))
+        np.testing.assert_allclose(GpsVelocityUpdater().residual(x, no_imu, lay), z_v - v, atol=1e-12)
         # the residual's Jacobian in every state entry against central differences
         J = jax.jacfwd(lambda xx: GpsVelocityUpdater().residual(xx, inp, lay))(x)
         eps, Jn = 1e-6, np.zeros_like(np.asarray(J))

@@ -425,7 +425,8 @@ def _last_imu(samples: Array, mask: Array) -> Array:
 class GpsVelocityUpdater(RobotUpdater):
     """GPS velocity (NED) ``gps_vel_age`` seconds before the step's end: ``v - a age`` with the
     NED acceleration ``a = R(q) (f - b_a) + g`` of the last IMU sample (first order; in a
-    4 m/s^2 turn a 50 ms old sample is 0.2 m/s off, more than the receiver's noise)."""
+    4 m/s^2 turn a 50 ms old sample is 0.2 m/s off, more than the receiver's noise); a step
+    without IMU samples compares ``v`` as it is (``f = 0`` would read as a 1 g fall)."""
 
     name: ClassVar[str] = "gps_vel"
     dof: ClassVar[int] = 3
@@ -441,6 +442,7 @@ class GpsVelocityUpdater(RobotUpdater):
     def residual(self, x, inp, layout):
         f = _last_imu(inp.accel, inp.mask)
         a = quat_to_rotmat(x[layout["q"]]) @ (f - x[layout["ba"]]) + x[layout["g"]]
+        a = jnp.where(jnp.any(inp.mask), a, jnp.zeros_like(a))  # no IMU sample: no compensation
         return inp.gps_vel - (x[layout["v"]] - a * inp.gps_vel_age)
 
 
