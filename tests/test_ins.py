@@ -145,17 +145,18 @@ def test_aiding_samples_are_predicted_at_their_own_time():
     by ``age`` (first order): on a constant-acceleration motion the innovation of an exact
     sample is zero to O(age^2), whatever the attitude, accelerometer bias and gravity, and
     the Jacobian (which now has q, b_a, g columns) equals central differences."""
+    from helpers import fd_jacobian
+
     from jvslam.filters._ins import BaroUpdater, GpsVelocityUpdater, InsInputs
     from jvslam.filters._state import INS_LAYOUT
-    from jvslam.models import quat_exp, quat_rotate
+    from jvslam.models import quat_exp, quat_to_rotmat
 
     lay = INS_LAYOUT
     with jax.enable_x64(True):
         q = quat_exp(jnp.array([0.1, -0.2, 0.7]))
         ba, g = jnp.array([0.05, -0.02, 0.03]), jnp.array([0.01, -0.02, 9.81])
         a_ned = jnp.array([1.5, -3.0, 0.4])  # a turning climb, m/s^2
-        R = np.asarray(jax.jacfwd(lambda v: quat_rotate(q, v))(jnp.zeros(3)))
-        f = jnp.asarray(np.linalg.solve(R, np.asarray(a_ned - g))) + ba  # R (f - ba) + g = a
+        f = quat_to_rotmat(q).T @ (a_ned - g) + ba  # R (f - ba) + g = a
         p, v = jnp.array([10.0, -5.0, -80.0]), jnp.array([14.0, 3.0, -2.0])
         x = jnp.zeros(lay.robot_dim)
         for name, val in (("p", p), ("q", q), ("v", v), ("ba", ba), ("g", g)):
@@ -184,13 +185,9 @@ def test_aiding_samples_are_predicted_at_their_own_time():
         no_imu = inp._replace(mask=jnp.zeros(k, bool))
         np.testing.assert_allclose(GpsVelocityUpdater().residual(x, no_imu, lay), z_v - v, atol=1e-12)
         # the residual's Jacobian in every state entry against central differences
-        J = jax.jacfwd(lambda xx: GpsVelocityUpdater().residual(xx, inp, lay))(x)
-        eps, Jn = 1e-6, np.zeros_like(np.asarray(J))
-        for i in range(lay.robot_dim):
-            e = jnp.zeros(lay.robot_dim).at[i].set(eps)
-            Jn[:, i] = (GpsVelocityUpdater().residual(x + e, inp, lay)
-                        - GpsVelocityUpdater().residual(x - e, inp, lay)) / (2 * eps)  # fmt: skip
-        np.testing.assert_allclose(np.asarray(J), Jn, atol=1e-7)
+        res = lambda xx: GpsVelocityUpdater().residual(xx, inp, lay)  # noqa: E731
+        Jn = fd_jacobian(res, np.asarray(x))
+        np.testing.assert_allclose(np.asarray(jax.jacfwd(res)(x)), Jn, atol=1e-7)
         used = [c for c in range(lay.robot_dim) if np.any(np.abs(Jn[:, c]) > 1e-9)]
         cols = np.concatenate([np.arange(lay.robot_dim)[lay[n]] for n in GpsVelocityUpdater.columns])
         assert set(used) <= set(cols.tolist())

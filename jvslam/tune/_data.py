@@ -14,7 +14,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jvslam.tune._model import InsFlight
+from jvslam.tune._model import AIDING_AGES, InsFlight
 
 __all__ = ["prepare_ins_flight", "stack_flights", "pad_flight"]
 
@@ -91,6 +91,7 @@ def prepare_ins_flight(
 
 
 _STEP_FLAGS = ("step_valid", "gps_valid", "gps_vel_valid", "attitude_valid", "baro_valid")
+_AGE_NAMES = tuple(age for age, _, _ in AIDING_AGES)
 
 
 def _pad_rows(x: np.ndarray, n: int, axis: int = 0) -> np.ndarray:
@@ -144,7 +145,7 @@ def pad_flight(flight: Any, n_steps: int, n_imu: int | None = None) -> Any:
             if name in _STEP_FLAGS or name == "mask":
                 a = a.copy()
                 a[pad] = False
-            if name in ("dt", "gps_age", "attitude_age", "gps_vel_age", "baro_age"):
+            if name == "dt" or name in _AGE_NAMES:
                 a = a.copy()
                 a[pad] = 0.0
             new_inp[name] = a

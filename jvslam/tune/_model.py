@@ -154,6 +154,16 @@ def ins_initial_cov(noise, dtype) -> Array:
     return P
 
 
+AIDING_AGES = (
+    ("gps_age", "gps_valid", "gps_t"),
+    ("attitude_age", "attitude_valid", "att_t"),
+    ("gps_vel_age", "gps_vel_valid", "gps_vel_t"),
+    ("baro_age", "baro_valid", "baro_t"),
+)
+"""(``InsInputs`` age, its ``InsInputs`` valid flag, the ``InsFlight`` sample time) per aiding
+sensor: ages are re-cut from the sample times at another camera offset, zero where invalid."""
+
+
 def _inputs_at_offset(flight: InsFlight, offset: Array) -> InsInputs:
     """The INS inputs at another camera offset (see :func:`jvslam.io.steps_at_offset`): IMU
     slot dts re-cut at the moved frame times, aiding sample ages ``t_k - t_sample``; the
@@ -165,13 +175,11 @@ def _inputs_at_offset(flight: InsFlight, offset: Array) -> InsInputs:
     end = jnp.minimum(flight.imu_t_end, t_k[:, None])
     start = jnp.maximum(flight.imu_t_start, t_prev[:, None])
     dt = jnp.where(inp.mask, jnp.clip(end - start, 0.0), 0.0)
-    gps_age = jnp.where(inp.gps_valid, t_k - flight.gps_t, 0.0)
-    att_age = jnp.where(inp.attitude_valid, t_k - flight.att_t, 0.0)
-    vel_age = jnp.where(inp.gps_vel_valid, t_k - flight.gps_vel_t, 0.0)
-    baro_age = jnp.where(inp.baro_valid, t_k - flight.baro_t, 0.0)
-    return inp._replace(
-        dt=dt, gps_age=gps_age, attitude_age=att_age, gps_vel_age=vel_age, baro_age=baro_age
-    )
+    ages = {
+        age: jnp.where(getattr(inp, valid), t_k - getattr(flight, t), 0.0)
+        for age, valid, t in AIDING_AGES
+    }
+    return inp._replace(dt=dt, **ages)
 
 
 class InsModel(eqx.Module):
