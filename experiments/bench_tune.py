@@ -129,7 +129,8 @@ def compare_with_random_search(train, test, pset, model, truth, start, names, a,
         obj = make_objective(model, pset, loss)
     t0 = time.perf_counter()
     res = tune(train, pset, model=model, loss=loss, max_iterations=a.iterations,
-               learning_rate=a.lr, patience=a.patience, objective=obj, progress=True)
+               learning_rate=a.lr, patience=a.patience, max_decays=a.max_decays, objective=obj,
+               progress=True)
     t_grad = time.perf_counter() - t0
     print(f"gradient tuning: {len(res.history)} iterations in {t_grad:.0f} s "
           f"(first, compiling: {res.compile_s:.0f} s), stopped: {res.stopped}", flush=True)
@@ -285,6 +286,8 @@ def main() -> None:
     ap.add_argument("--params", default=",".join(DEFAULT_PARAMS), help="comma list or 'all'")
     ap.add_argument("--iterations", type=int, default=60)
     ap.add_argument("--lr", type=float, default=0.15)
+    ap.add_argument("--max-decays", type=int, default=3,
+                    help="step halvings on plateaus before stopping (0: the plain patience rule)")
     ap.add_argument("--patience", type=int, default=15)
     ap.add_argument("--chunk", type=int, default=128)
     ap.add_argument("--cost-steps", type=int, default=256)

@@ -60,6 +60,8 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument("--iterations", type=int, default=12)
     ap.add_argument("--lr", type=float, default=0.3)
+    ap.add_argument("--max-decays", type=int, default=3,
+                    help="step halvings on plateaus before stopping (0: the plain patience rule)")
     ap.add_argument("--patience", type=int, default=6)
     ap.add_argument("--calibration", action="store_true", help="also the mount-by-gradient part")
     ap.add_argument("--mount-error-deg", type=float, default=0.5)
@@ -114,7 +116,8 @@ def main() -> None:
     closs = Loss.named(a.calib_loss)
     t0 = time.perf_counter()
     cres = tune(train, cal_set, model=model, loss=closs, max_iterations=a.iterations,
-                learning_rate=0.002, max_step=0.005, patience=a.patience, progress=True)
+                learning_rate=0.002, max_step=0.005, patience=a.patience,
+                max_decays=a.max_decays, progress=True)
     R_est = np.asarray(cres.values["R_cam_from_body"])
     print(f"\nmount by gradient through the SLAM replay (loss {a.calib_loss}, "
           f"{len(cres.history)} iterations, {time.perf_counter() - t0:.0f} s): error vs truth "

@@ -130,6 +130,46 @@ def test_tuning_1d_filter_recovers_its_noise():
     assert res.train_metrics["nll_per_step"] < res.initial_train_metrics["nll_per_step"]
 
 
+def test_step_reduction_on_plateau_converges_where_a_constant_step_oscillates():
+    """With a step of 1.0 in log units Adam circles the 1-D filter's maximum-likelihood estimate;
+    the plain patience rule (max_decays=0) stops there, the reduce-on-plateau rule goes back to
+    the best iterate with half the step each time and ends within 1 % of scipy's MLE."""
+    from scipy.optimize import minimize
+
+    flights = [rw_flight(s) for s in range(4)]
+    ps = ParamSet(RW_PARAMS, {"sigma_process": 10 * Q_TRUE, "sigma_measurement": R_TRUE / 10})
+    mle = minimize(lambda x: rw_nll_numpy(x[0], x[1], flights), np.log([0.5, 0.5]),
+                   method="Nelder-Mead", options={"xatol": 1e-7, "fatol": 1e-12}).x
+    with jax.enable_x64(True):
+        obj = make_objective(RandomWalkModel(), ps, Loss.named("nll"))
+    kw = dict(model=RandomWalkModel(), loss="nll", max_iterations=300, learning_rate=1.0,
+              max_step=1.0, patience=6, progress=False, objective=obj)
+    plain = tune(flights, ps, max_decays=0, **kw)
+    decayed = tune(flights, ps, max_decays=6, lr_decay=0.5, **kw)
+    assert plain.stopped == "patience" and decayed.stopped == "converged"
+
+    def err(res):
+        return np.max(np.abs(np.log([res.values["sigma_process"],
+                                     res.values["sigma_measurement"]]) - mle))
+
+    assert err(decayed) < 0.01 and err(decayed) < err(plain) / 3
+    lrs = [h["learning_rate"] for h in decayed.history]
+    assert lrs[0] == 1.0 and min(lrs) == pytest.approx(1.0 / 64)
+    assert np.all(np.diff(lrs) <= 0)
+    # each reduction restarts Adam at the best iterate so far: its first step from there is
+    # sign(g) * step per coordinate
+    restarts = [i for i, h in enumerate(decayed.history) if h["restart"]]
+    assert len(restarts) == 6
+    for i in restarts:
+        best = min(decayed.history[:i], key=lambda r: r["loss"])
+        d = np.abs(np.log([decayed.history[i]["values"][k] / best["values"][k]
+                           for k in ("sigma_process", "sigma_measurement")]))
+        np.testing.assert_allclose(d, decayed.history[i]["learning_rate"], rtol=1e-4)
+    assert decayed.train_metrics["nll_per_step"] <= plain.train_metrics["nll_per_step"] + 1e-12
+    with pytest.raises(ValueError, match="lr_decay"):
+        tune(flights, ps, lr_decay=1.5, **kw)
+
+
 def test_no_nan_in_params_or_grads_with_adversarial_inputs():
     f = rw_flight(1, S=64)
     z = np.array(f.z)

@@ -64,7 +64,14 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=0.1,
                    help="Adam learning rate in log units (default 0.1)")
     p.add_argument("--patience", type=int, default=20,
-                   help="stop after this many iterations without improvement (default 20)")
+                   help="iterations without a new best before the step is reduced (default "
+                   "20); with no reductions left the run stops")
+    p.add_argument("--lr-decay", type=float, default=0.5,
+                   help="factor on the step at each plateau; the run restarts from the best "
+                   "iterate (default 0.5)")
+    p.add_argument("--max-decays", type=int, default=3,
+                   help="step reductions before a plateau ends the run (default 3; 0: stop at "
+                   "the first plateau)")
     p.add_argument("--time-budget", type=float, default=None, metavar="S",
                    help="stop after S seconds of wall clock (compilation included)")
     p.add_argument("--chunk", type=int, default=128,
@@ -113,6 +120,11 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--iterations must be >= 1, got {args.iterations}")
     if not args.lr > 0:
         raise CliError(f"--lr must be > 0, got {args.lr}")
+    if not 0 < args.lr_decay < 1:
+        raise CliError(f"--lr-decay must lie in (0, 1), got {args.lr_decay}")
+    if args.max_decays < 0 or args.patience < 1:
+        raise CliError("--max-decays must be >= 0 and --patience >= 1, got "
+                       f"{args.max_decays}, {args.patience}")
     slam = args.filter == "slam"
     if not slam and (args.calibration is not None or args.config is not None):
         raise CliError("--calibration and --config are for --filter slam")
@@ -219,6 +231,8 @@ def run(args: argparse.Namespace) -> int:
         max_iterations=args.iterations,
         learning_rate=args.lr,
         patience=args.patience,
+        lr_decay=args.lr_decay,
+        max_decays=args.max_decays,
         time_budget_s=args.time_budget,
         progress=not quiet,
         gradient_mode=args.gradient_mode,

@@ -1,11 +1,18 @@
-"""The tuning loop: optax Adam on the unconstrained parameters, early stopping on held-out
-flights, the tuned configuration as a SlamConfig TOML; and random search as the baseline.
+"""The tuning loop: optax Adam on the unconstrained parameters with a reduce-on-plateau step,
+early stopping on held-out flights, the tuned configuration as a SlamConfig TOML; and random
+search as the baseline.
 
 Each iteration is one jit-compiled value-and-gradient over the whole (padded, stacked,
 device-sharded) batch of flights. The step is guarded twice: ``optax.apply_if_finite`` skips
 updates whose gradient is not finite, and ``optax.clip`` bounds every unconstrained coordinate's
 move per step (``max_step``; 0.5 in log space = a factor 1.65); after the update the vector is
 projected onto the bounds (:meth:`ParamSet.project`).
+
+Step schedule: after ``patience`` iterations without a new best the loop goes back to the best
+iterate, multiplies the step by ``lr_decay`` and restarts Adam's moments; after ``max_decays``
+such reductions the next plateau ends the run (``"converged"``). A constant step oscillates
+around a minimum in a narrow valley (the INS's flat IMU-noise directions) and a plain patience
+stop would end there; ``max_decays=0`` is that plain rule (``"patience"``).
 """
 
 from __future__ import annotations
@@ -40,8 +47,11 @@ class TuneResult:
         u: the best unconstrained vector.
         best_iteration: iteration of the best (validation, else training) objective.
         history: per iteration: loss, validation loss, metrics, gradient norm, skipped, wall s.
-        stopped: why the loop ended (``"converged"``, ``"patience"``, ``"max_iterations"``,
-            ``"time_budget"``).
+        stopped: why the loop ended: ``"converged"`` (a plateau at the smallest step, after
+            ``max_decays`` reductions), ``"patience"`` (a plateau with ``max_decays=0``),
+            ``"max_iterations"``, ``"time_budget"``.
+        history rows also hold ``learning_rate`` (the step in force) and ``restart`` (True on
+        the first iteration after a reduction, which starts from the best iterate).
         train_metrics, validation_metrics: metrics at the best iterate (and at the start:
             ``initial_train_metrics`` / ``initial_validation_metrics``).
         wall_s: total time including compilation; compile_s: the first iteration's time.
@@ -137,6 +147,8 @@ def tune(
     learning_rate: float = 0.1,
     max_step: float = 0.5,
     patience: int = 15,
+    lr_decay: float = 0.5,
+    max_decays: int = 3,
     min_rel_improvement: float = 1e-5,
     time_budget_s: float | None = None,
     devices: Any = None,
@@ -153,9 +165,12 @@ def tune(
         model: the tunable filter (default :class:`InsModel`).
         loss: a :class:`Loss` or its name (``nll``, ``ate``, ``nees``, ``ate+nees``).
         validate: held-out flights: early stopping and the best iterate use their objective.
-        max_iterations, learning_rate (Adam, in unconstrained units), max_step (clip per
-            coordinate and step), patience (iterations without improvement),
-            min_rel_improvement, time_budget_s (wall clock, compilation included).
+        max_iterations, learning_rate (Adam's initial step, in unconstrained units), max_step
+            (clip per coordinate and step), patience (iterations without a new best before
+            the step is reduced or, with no reductions left, the run stops), lr_decay (factor
+            per reduction, in (0, 1)), max_decays (reductions before a plateau stops the run;
+            0: stop at the first plateau), min_rel_improvement (what counts as a new best),
+            time_budget_s (wall clock, compilation included).
         devices: devices to shard the flight axis over (default all: ``jax.devices()``).
         progress: True for a tqdm bar on stderr, or a callback receiving each history row.
         objective: ``make_objective(model, pset, loss)`` to reuse (its compiled code is
@@ -167,6 +182,10 @@ def tune(
     """
     import optax
 
+    if not 0.0 < lr_decay < 1.0:
+        raise ValueError(f"lr_decay must lie in (0, 1), got {lr_decay}")
+    if max_decays < 0 or patience < 1:
+        raise ValueError(f"need max_decays >= 0 and patience >= 1, got {max_decays}, {patience}")
     model = InsModel() if model is None else model
     loss = Loss.named(loss) if isinstance(loss, str) else loss
     t_start = time.perf_counter()
@@ -174,15 +193,16 @@ def tune(
         ev = _Evaluator(model, pset, loss, flights, validate, devices, jnp.float64, objective,
                         gradient_mode)
         u = jnp.asarray(pset.to_unconstrained(), jnp.float64)
-        opt = optax.apply_if_finite(
-            optax.chain(optax.adam(learning_rate), optax.clip(max_step)), max_consecutive_errors=5
-        )
+        # Adam's direction (apply_if_finite: zeros for a non-finite gradient), times the step
+        # in force (a traced argument: a reduction does not recompile), then the clip
+        opt = optax.apply_if_finite(optax.scale_by_adam(), max_consecutive_errors=5)
         state = opt.init(u)
 
         @jax.jit
-        def update(u, g, state):
-            upd, state = opt.update(g, state, u)
-            return pset.project(optax.apply_updates(u, upd)), state
+        def update(u, g, state, lr):
+            d, state = opt.update(g, state, u)
+            step = jnp.clip(-lr * d, -max_step, max_step)
+            return pset.project(u + step), state
 
         bar = None
         if progress is True:
@@ -191,13 +211,13 @@ def tune(
             bar = tqdm(total=max_iterations, desc="tune (compiling)", file=sys.stderr,
                        dynamic_ncols=True, leave=False)
         history: list[dict[str, Any]] = []
-        best = (np.inf, 0, np.asarray(u))
+        best = (np.inf, 0, np.asarray(u), None)
         first_metrics = first_val = None
         stopped = "max_iterations"
         compile_s = 0.0
         since_best = 0
+        lr, decays, restart = float(learning_rate), 0, False
         for it in range(max_iterations):
-            t_it = time.perf_counter()
             v, metrics, g, ok = ev.vg(u, ev.batch)
             v = float(v)
             vv, vm = ev.val(u)
@@ -213,8 +233,11 @@ def tune(
                 "grad_norm": float(jnp.linalg.norm(g)),
                 "skipped": not bool(ok),
                 "values": pset.natural(np.asarray(u)),
+                "learning_rate": lr,
+                "restart": restart,
                 "wall_s": time.perf_counter() - t_start,
             }
+            restart = False
             history.append(row)
             score = vv if vv is not None else v
             if bar is not None:
@@ -226,18 +249,23 @@ def tune(
                 score < best[0] - min_rel_improvement * max(abs(best[0]), 1e-12)
             )
             if improved:
-                best, since_best = (score, it, np.asarray(u)), 0
+                best, since_best = (score, it, np.asarray(u), g), 0
             else:
                 since_best += 1
             if since_best >= patience:
-                stopped = "patience"
-                break
+                if decays >= max_decays:
+                    stopped = "converged" if max_decays else "patience"
+                    break
+                # plateau: back to the best iterate with a smaller step and fresh moments
+                decays, since_best, restart = decays + 1, 0, True
+                lr *= lr_decay
+                u, g = jnp.asarray(best[2], jnp.float64), best[3]
+                state = opt.init(u)
             if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s:
                 stopped = "time_budget"
                 break
             if it + 1 < max_iterations:
-                u, state = update(u, g, state)
-            del t_it
+                u, state = update(u, g, state, lr)
         if bar is not None:
             bar.close()
         u_best = best[2]
