@@ -328,7 +328,7 @@ def test_sharded_over_two_cpu_devices_equals_one_device():
     np.testing.assert_allclose(out["two"], out["one"], rtol=1e-12)
 
 
-def test_cli_tune_help_and_bad_arguments(tmp_path):
+def test_cli_tune_help_and_bad_arguments(tmp_path, capsys):
     from jvslam.cli import main
 
     with pytest.raises(SystemExit) as e:
@@ -336,6 +336,11 @@ def test_cli_tune_help_and_bad_arguments(tmp_path):
     assert e.value.code == 0
     assert main(["tune", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "t.toml")]) == 2
     assert main(["tune", "x.mcap", "--out", str(tmp_path / "t.toml"), "--params", "nope"]) == 2
+    capsys.readouterr()  # the help text names the flags too
+    for flag, value, what in (("--lr-decay", "1.0", "--lr-decay"), ("--lr-decay", "0", "--lr-decay"),
+                              ("--max-decays", "-1", "--max-decays")):
+        assert main(["tune", "x.mcap", "--out", str(tmp_path / "t.toml"), flag, value]) == 2
+        assert what in capsys.readouterr().err
 
 
 def test_cli_tune_slam_arguments_are_checked_before_any_work(tmp_path, capsys):
