@@ -319,6 +319,24 @@ def test_flow_at_points_projected_colour_known_shift_and_rotation(synthetic, col
         assert np.all(np.asarray(r.quality) > 0.5)
 
 
+def test_fast_points_preset_tracks_the_analytic_pair(synthetic):
+    """``FlowConfig.fast_points()`` (projected channel, no rotated round) is those settings and
+    still tracks the analytic 2-deg pair: shift within 0.1 px (median 0.05), rotation to first
+    order within 0.5 deg of the truth, finite covariance, nothing failed."""
+    cfg = F.FlowConfig.fast_points()
+    assert cfg == F.FlowConfig(point_colour="project", point_rounds=1)
+    assert F.FlowConfig.fast_points(point_rounds=2).point_rounds == 2
+    pyr0, pyr1, pts, gt, _ = synthetic
+    pred = gt + np.random.default_rng(6).uniform(-1.0, 1.0, gt.shape)
+    init = np.concatenate([pred - pts, np.zeros((64, 1))], 1).astype(np.float32)
+    r = F.flow_at_points(pyr0[:1], pyr1[:1], pts, init, cfg, search_cov=iso_cov(64, 0.5))
+    err = np.linalg.norm(pts + np.asarray(r.flow) - gt, axis=1)
+    assert np.max(err) < 0.1 and np.median(err) < 0.05, err
+    a_deg = np.degrees(np.asarray(r.alpha))
+    assert np.max(np.abs(a_deg - 2.0)) < 0.5, a_deg
+    assert not np.any(np.asarray(r.failed)) and np.all(np.isfinite(np.asarray(r.cov)))
+
+
 def test_colour_projection_isoluminant_texture():
     """A texture whose channels sum to a constant (red against green, isoluminant for the grey
     direction): ``"grey"`` sees a uniform patch (not determinable), the per-point direction

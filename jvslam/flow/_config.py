@@ -234,6 +234,19 @@ class FlowConfig(eqx.Module):
         if not 0.0 < self.neighbour_margin <= 1.0:
             raise ValueError(f"neighbour_margin must be in (0, 1], got {self.neighbour_margin}")
 
+    @classmethod
+    def fast_points(cls, **overrides) -> FlowConfig:  # noqa: ANN003
+        """Settings for :func:`flow_at_points` with ``search_cov`` at PyrLK's speed or below:
+        one projected colour channel per point (``point_colour="project"``) and no rotated
+        round (``point_rounds=1``: the rotation estimated to first order only). Idle 2-core
+        machine, the ``bench_points`` pair (session 15, ``experiments/points_ab.py``): 64
+        points 0.79-0.97x PyrLK's time in two runs (the RGB default 1.6x), 16 / 128 / 256 points
+        0.62-0.69 / 0.93-1.03 / 1.02-1.04x; median EPE 0.049 px against PyrLK's 0.085 (RGB
+        0.044), mean 0.073 vs 0.113 (RGB 0.051), below PyrLK's on the low-contrast and the
+        Middlebury pairs too. The rotation is estimated to first order only (analytic 2-deg
+        pair: shifts within 0.1 px, the default's rotated round 0.05 px)."""
+        return cls(**({"point_colour": "project", "point_rounds": 1} | overrides))
+
     def finest(self) -> FlowConfig:
         """The settings of the finest window level (``window`` = ``fine_window`` if set)."""
         if self.fine_window is None or tuple(self.fine_window) == tuple(self.window):
