@@ -4,8 +4,8 @@ search as the baseline.
 
 Each iteration is one jit-compiled value-and-gradient over the whole (padded, stacked,
 device-sharded) batch of flights. The step is guarded twice: ``optax.apply_if_finite`` skips
-updates whose gradient is not finite, and ``optax.clip`` bounds every unconstrained coordinate's
-move per step (``max_step``; 0.5 in log space = a factor 1.65); after the update the vector is
+updates whose gradient is not finite, and a clip bounds every unconstrained coordinate's move
+per step (``max_step``; 0.5 in log space = a factor 1.65); after the update the vector is
 projected onto the bounds (:meth:`ParamSet.project`).
 
 Step schedule: after ``patience`` iterations without a new best the loop goes back to the best
