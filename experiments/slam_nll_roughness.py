@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-PARAMS = ("sigma_gps_h", "sigma_gps_v", "sigma_gps_vel", "sigma_gps_vel_v", "sigma_baro")
+from bench_tune_slam import PARAMS  # noqa: E402 - the levels that benchmark tunes
 
 
 def main() -> None:

@@ -120,11 +120,12 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--iterations must be >= 1, got {args.iterations}")
     if not args.lr > 0:
         raise CliError(f"--lr must be > 0, got {args.lr}")
-    if not 0 < args.lr_decay < 1:
-        raise CliError(f"--lr-decay must lie in (0, 1), got {args.lr_decay}")
-    if args.max_decays < 0 or args.patience < 1:
-        raise CliError("--max-decays must be >= 0 and --patience >= 1, got "
-                       f"{args.max_decays}, {args.patience}")
+    from jvslam.tune._optimise import check_schedule
+
+    try:
+        check_schedule(args.patience, args.lr_decay, args.max_decays)
+    except ValueError as e:  # the flag names: --lr-decay, --max-decays, --patience
+        raise CliError("--" + str(e).replace("_", "-")) from None
     slam = args.filter == "slam"
     if not slam and (args.calibration is not None or args.config is not None):
         raise CliError("--calibration and --config are for --filter slam")

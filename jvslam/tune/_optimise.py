@@ -137,6 +137,17 @@ class _Evaluator:
         return float(v), _floats(m)
 
 
+def check_schedule(patience: int, lr_decay: float, max_decays: int) -> None:
+    """ValueError unless the step schedule of :func:`tune` is valid (the CLI calls this before
+    loading any flight)."""
+    if not 0.0 < lr_decay < 1.0:
+        raise ValueError(f"lr_decay must lie in (0, 1), got {lr_decay}")
+    if max_decays < 0:
+        raise ValueError(f"max_decays must be >= 0, got {max_decays}")
+    if patience < 1:
+        raise ValueError(f"patience must be >= 1, got {patience}")
+
+
 def tune(
     flights: Sequence[Any],
     pset: ParamSet,
@@ -182,10 +193,7 @@ def tune(
     """
     import optax
 
-    if not 0.0 < lr_decay < 1.0:
-        raise ValueError(f"lr_decay must lie in (0, 1), got {lr_decay}")
-    if max_decays < 0 or patience < 1:
-        raise ValueError(f"need max_decays >= 0 and patience >= 1, got {max_decays}, {patience}")
+    check_schedule(patience, lr_decay, max_decays)
     model = InsModel() if model is None else model
     loss = Loss.named(loss) if isinstance(loss, str) else loss
     t_start = time.perf_counter()
