@@ -3,15 +3,18 @@
 Flights are simulated (``jvslam.sim.SimConfig``, frames never rendered: the INS does not use
 them) with the noise levels the INS models exactly where the simulator allows it: white FC
 attitude error (``fc_att_tau_s`` tiny, 1 deg per axis). Every tuned parameter starts 10x wrong
-(alternately too large / too small); ``jvslam.tune.tune`` (NLL, optax Adam) and random search
-(log-uniform within 30x of the start, same wall-clock budget, same compiled objective) run on
-the training seeds; the tuned values are scored on held-out seeds (position RMSE vs ground
-truth at the frame times after 5 s, NLL per step, NEES per dof). Then the cost part: time and
+(alternately too large / too small); ``jvslam.tune.tune`` (``--loss``, NLL by default; optax
+Adam) and random search (log-uniform within 30x of the start, same wall-clock budget, same
+loss, same compiled objective) run on the training seeds; the tuned values are scored on
+held-out seeds (position RMSE vs ground truth at the frame times after 5 s, NLL per step, NEES
+per dof; with several held-out seeds also the position RMSE per flight and the paired
+gradient - random search difference). Then the cost part: time and
 compiled peak memory (XLA buffer assignment, ``memory_analysis``) of one gradient vs one
 forward replay for 1, 4 and 16 flights batched, and of a 10-minute flight's gradient with and
 without the remat chunks.
 
     nice -n 10 python experiments/bench_tune.py --part recovery
+    nice -n 10 python experiments/bench_tune.py --part recovery --loss ate --test 10 11 12 13
     nice -n 10 python experiments/bench_tune.py --part cost
     nice -n 10 python experiments/bench_tune.py --part cost --devices 2   # sharded path
 """
@@ -111,20 +114,22 @@ def recovery(a) -> None:
     compare_with_random_search(
         train, test, pset, model, truth, start, names, a,
         f"{len(train)} training seeds {a.train}, {len(test)} held-out seeds {a.test}, "
-        f"{a.duration:g} s flights, loss NLL; position RMSE after {a.settle:g} s",
+        f"{a.duration:g} s flights, loss {a.loss}; position RMSE after {a.settle:g} s",
     )  # fmt: skip
 
 
 def compare_with_random_search(train, test, pset, model, truth, start, names, a, title):
-    """Gradient tuning (NLL) vs random search with the same post-compilation wall clock, on
-    ``train``; both scored on ``train`` and the held-out ``test`` flights next to the bad
-    start and the true values; prints the tables (``a``: iterations, lr, patience).
-    Returns ``(tune result, random-search result)``."""
+    """Gradient tuning vs random search with the same post-compilation wall clock and the same
+    loss (``a.loss``, default NLL), on ``train``; both scored on ``train`` and the held-out
+    ``test`` flights next to the bad start and the true values, and per held-out flight (the
+    position RMSE of each, and the gradient's paired difference to random search); prints the
+    tables (``a``: loss, iterations, lr, patience). Returns ``(tune result, random-search
+    result)``."""
     import jax
 
     from jvslam.tune import Loss, evaluate, make_objective, random_search, tune
 
-    loss = Loss.named("nll")
+    loss = Loss.named(getattr(a, "loss", "nll"))
     with jax.enable_x64(True):
         obj = make_objective(model, pset, loss)
     t0 = time.perf_counter()
@@ -146,20 +151,32 @@ def compare_with_random_search(train, test, pset, model, truth, start, names, a,
     def score(values, fl):
         return evaluate(fl, pset, values, model=model, loss=loss, objective=obj)
 
-    rows = {}
+    rows, per_flight = {}, {}
     for label, vals in (("bad defaults (10x)", start), ("true noise", truth),
                         ("gradient tuned", res.values), ("random search", rs.values)):
         tr, trm = score(vals, train)
         te, tem = score(vals, test)
         rows[label] = (tr, trm, te, tem)
+        per_flight[label] = [score(vals, [f])[1]["position_rmse_m"] for f in test]
 
+    lname = "NLL" if loss == Loss.named("nll") else "loss"
     print(f"\n{title}")
-    print("| values | train NLL/step | held-out NLL/step | held-out position RMSE m | "
+    print(f"| values | train {lname}/step | held-out {lname}/step | held-out position RMSE m | "
           "held-out NEES/dof | held-out attitude RMSE deg |")
     print("|---|---|---|---|---|---|")
     for label, (tr, _, te, tem) in rows.items():
         print(f"| {label} | {tr:.4f} | {te:.4f} | {tem['position_rmse_m']:.3f} | "
               f"{tem['nees_per_dof']:.2f} | {tem['attitude_rmse_deg']:.3f} |")
+    if len(test) > 1:
+        print("\nheld-out position RMSE per flight (m)")
+        print("| values | " + " | ".join(f"seed {s}" for s in getattr(a, "test", [])) + " |")
+        print("|---|" + "---|" * len(test))
+        for label, v in per_flight.items():
+            print(f"| {label} | " + " | ".join(f"{x:.3f}" for x in v) + " |")
+        d = np.asarray(per_flight["gradient tuned"]) - np.asarray(per_flight["random search"])
+        se = float(np.std(d, ddof=1) / np.sqrt(len(d)))
+        print(f"gradient - random search per flight: mean {d.mean():+.3f} m (standard error "
+              f"{se:.3f} m), gradient lower on {int(np.sum(d < 0))} of {len(d)} flights")
     bad, good = rows["bad defaults (10x)"][3], rows["gradient tuned"][3]
     red = 1 - good["position_rmse_m"] / bad["position_rmse_m"]
     print(f"\nposition error reduction vs bad defaults (held out): {100 * red:.0f} % "
@@ -284,6 +301,8 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--settle", type=float, default=5.0)
     ap.add_argument("--params", default=",".join(DEFAULT_PARAMS), help="comma list or 'all'")
+    ap.add_argument("--loss", default="nll", choices=("nll", "ate", "nees", "ate+nees"),
+                    help="the loss of both the gradient tuning and the random search")
     ap.add_argument("--iterations", type=int, default=60)
     ap.add_argument("--lr", type=float, default=0.15)
     ap.add_argument("--max-decays", type=int, default=3,

@@ -44,12 +44,16 @@ def oracle_mmse(
     baro_up: np.ndarray,
     baro_ok: np.ndarray,
     cfg,
-) -> np.ndarray:
+    return_cov: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Causal MMSE positions (N, 3) NED given the exact shape and the sim's error models.
 
     ``shape`` (N, 3): truth minus its first sample at the step times; ``gps_shape`` (N, 3):
     the same at each GPS fix's own sample time; ``baro_up`` (N,): barometric altitude (m, up).
     State s = [x0 (3), b_gps (3), baro offset, baro weather error]; x(t) = x0 + shape(t).
+    ``return_cov``: also the positions' covariances (N, 3, 3) (m^2; the x0 block, the shape
+    being exact): the filter is linear with the simulator's own models, so its errors are
+    consistent with them by construction.
     """
     sig_g = np.array([cfg.gps_sigma_h_m, cfg.gps_sigma_h_m, cfg.gps_sigma_v_m])
     # Baro weather error: sigma_pa -> m near the flight's altitude (dh/dp = R T / (g p)).
@@ -62,6 +66,7 @@ def oracle_mmse(
     first = np.flatnonzero(gps_ok)[0]
     s[0:3] = gps[first] - gps_shape[first]
     out = np.zeros((len(t), 3))
+    cov = np.zeros((len(t), 3, 3))
     t_prev = t[0]
     for k in range(len(t)):
         dt = t[k] - t_prev
@@ -99,7 +104,8 @@ def oracle_mmse(
             IKH = np.eye(8) - K @ H
             P = IKH @ P @ IKH.T + K @ np.diag(r) @ K.T
         out[k] = s[0:3] + shape[k]
-    return out
+        cov[k] = P[0:3, 0:3]
+    return (out, cov) if return_cov else out
 
 
 def aligned_ate(t: np.ndarray, p: np.ndarray, gt) -> float:
