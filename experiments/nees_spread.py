@@ -40,31 +40,19 @@ def main() -> None:
     ap.add_argument("--json", action="store_true", help="print the rows as JSON too")
     a = ap.parse_args()
 
-    from position_bound import oracle_mmse
+    from position_bound import oracle_mmse, sim_flight
 
     from jvslam import enable_compilation_cache
-    from jvslam.cli._demo_cmd import _interp_gt
     from jvslam.eval import nees_band
-    from jvslam.filters import prepare_ins_measurements, run_ins
-    from jvslam.io import build_replay_steps
-    from jvslam.sim import SimConfig, simulate_flight
+    from jvslam.filters import run_ins
 
     enable_compilation_cache()
     lo, hi = (float(v) for v in nees_band(3))
     rows = []
     for seed in a.seeds:
         t_wall = time.perf_counter()
-        cfg = SimConfig(duration_s=a.duration, seed=seed)
-        ds = simulate_flight(cfg)
-        steps = build_replay_steps(ds)
-        meas = prepare_ins_measurements(steps, ds.reference_lla)
-        t = np.asarray(steps.t, float)
-        gt_stream = ds.streams["gt_pose"]
-        gt = _interp_gt(gt_stream, steps.info.t0_ns, t)
+        cfg, steps, meas, t, gt, gps_ok, t_fix, p_fix = sim_flight(seed, a.duration)
         sl = t >= t[0] + a.settle
-        gps_ok = np.asarray(meas.gps_valid, bool)
-        t_fix = t - np.asarray(meas.gps_age, float)
-        p_fix = _interp_gt(gt_stream, steps.info.t0_ns, t_fix).p
         p_or, P_or = oracle_mmse(
             t, gt.p - gt.p[0], np.asarray(meas.gps_ned, float), gps_ok, p_fix - gt.p[0],
             np.asarray(meas.baro_alt, float), np.asarray(meas.baro_valid, bool), cfg,

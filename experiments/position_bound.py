@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -108,6 +109,39 @@ def oracle_mmse(
     return (out, cov) if return_cov else out
 
 
+class SimFlight(NamedTuple):
+    """One simulated flight's INS inputs and ground truth at the replay's frame times."""
+
+    cfg: object  # jvslam.sim.SimConfig
+    steps: object  # jvslam.io.ReplaySteps
+    meas: object  # jvslam.filters.InsMeasurements
+    t: np.ndarray  # (N,) frame times (s)
+    gt: object  # jvslam.eval.Trajectory of the truth at t
+    gps_ok: np.ndarray  # (N,) a GPS fix at this step
+    t_fix: np.ndarray  # (N,) each fix's own sample time (s)
+    p_fix: np.ndarray  # (N, 3) the truth at t_fix (NED, m)
+
+
+def sim_flight(seed: int, duration: float) -> SimFlight:
+    """Simulate (frames not rendered; ``jvslam simulate``'s ``SimConfig(duration_s, seed)``, so
+    the telemetry and its errors are those of the rendered flight) and prepare one flight."""
+    from jvslam.cli._demo_cmd import _interp_gt
+    from jvslam.filters import prepare_ins_measurements
+    from jvslam.io import build_replay_steps
+    from jvslam.sim import SimConfig, simulate_flight
+
+    cfg = SimConfig(duration_s=duration, seed=seed)
+    ds = simulate_flight(cfg)
+    steps = build_replay_steps(ds)
+    meas = prepare_ins_measurements(steps, ds.reference_lla)
+    t = np.asarray(steps.t, float)
+    gt_stream = ds.streams["gt_pose"]
+    gt = _interp_gt(gt_stream, steps.info.t0_ns, t)
+    t_fix = t - np.asarray(meas.gps_age, float)
+    p_fix = _interp_gt(gt_stream, steps.info.t0_ns, t_fix).p
+    return SimFlight(cfg, steps, meas, t, gt, np.asarray(meas.gps_valid, bool), t_fix, p_fix)
+
+
 def aligned_ate(t: np.ndarray, p: np.ndarray, gt) -> float:
     """SE(3)-aligned ATE RMSE (m) of positions ``p`` at times ``t`` against ``gt``."""
     from jvslam import eval as jev
@@ -127,30 +161,17 @@ def main() -> None:
     a = ap.parse_args()
 
     from jvslam import enable_compilation_cache
-    from jvslam.cli._demo_cmd import _interp_gt
-    from jvslam.filters import prepare_ins_measurements, run_ins
-    from jvslam.io import build_replay_steps
-    from jvslam.sim import SimConfig, simulate_flight
+    from jvslam.filters import run_ins
 
     enable_compilation_cache()
     rows = []
     for seed in a.seeds:
         t_wall = time.perf_counter()
-        cfg = SimConfig(duration_s=a.duration, seed=seed)
-        ds = simulate_flight(cfg)
-        steps = build_replay_steps(ds)
-        meas = prepare_ins_measurements(steps, ds.reference_lla)
-        t = np.asarray(steps.t, float)
-        gt_stream = ds.streams["gt_pose"]
-        gt = _interp_gt(gt_stream, steps.info.t0_ns, t)
+        cfg, steps, meas, t, gt, gps_ok, t_fix, p_fix = sim_flight(seed, a.duration)
         settle = int(np.searchsorted(t, t[0] + 5.0))
         sl = slice(settle, None)
         gt_sl = gt.subset(np.arange(len(t)) >= settle)
-
-        gps_ok = np.asarray(meas.gps_valid, bool)
         gps = np.asarray(meas.gps_ned, float)
-        t_fix = t - np.asarray(meas.gps_age, float)
-        p_fix = _interp_gt(gt_stream, steps.info.t0_ns, t_fix).p
         shape = gt.p - gt.p[0]
         r = {"seed": seed, "duration_s": a.duration}
         r["gps"] = aligned_ate(t_fix[gps_ok & (t >= t[settle])], gps[gps_ok & (t >= t[settle])], gt)
