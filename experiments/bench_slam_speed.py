@@ -22,7 +22,11 @@ same run:
 Usage::
 
     python experiments/bench_slam_speed.py [FLIGHT.mcap] [--capacities 50,100,200,300,500]
-        [--frames 120]
+        [--frames 120] [--repeats R]
+
+With ``--repeats R`` each capacity runs R interleaved rounds (full, no vision, dense update):
+the machine's speed moves by up to half within minutes, so the table shows the median round
+and the spread of the full step and of its ratio to the dense update is printed after it.
 
 Without a flight it uses the demo's cached default flight (rendered on first use).
 """
@@ -78,6 +82,11 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument(
+        "--repeats", type=int, default=1,
+        help="rounds per capacity (full, no vision and the dense update interleaved in each); "
+        "the table shows the median round and the min-max range, the ratio per round",
+    )
+    ap.add_argument(
         "--no-agl-from-gps", dest="agl_from_gps", action="store_false",
         help="start with the default initial_agl_m (the session 7 / 8 runs: vision lost)",
     )
@@ -121,64 +130,75 @@ def main() -> int:
         )
 
     rows = []
+    spread = {}
     for L in [int(c) for c in args.capacities.split(",")]:
-        res = {}
-        for name, over in (("full", {}), ("no_vision", {"max_search": 0})):
-            cfg = dataclasses.replace(
-                SlamConfig(), map_capacity=L, max_new_per_step=max(6, L // 10),
-                initial_agl_m=agl0, **over,
-            )
-            out = run_slam(steps, load, meas, calib, cfg, chunk=args.chunk)
-            full = np.asarray(out.n_active) >= 0.8 * L
-            # the first chunk includes compilation-free warm-up effects: skip it
-            ms = np.asarray(out.timings["step_ms"])
-            sel = full & (np.arange(len(ms)) >= args.chunk)
-            if not np.any(sel):
-                sel = np.arange(len(ms)) >= args.chunk
-            res[name] = float(np.median(ms[sel])) if np.any(sel) else float("nan")
-            if name == "full":
-                k = int(np.median(np.asarray(out.n_searched)[sel])) if np.any(sel) else 0
-                act = float(np.median(np.asarray(out.n_active)[sel])) if np.any(sel) else 0.0
-                # RANSAC inliers per frame and the share of frames with vision paused / lost
-                inl = float(np.mean(np.asarray(out.n_inliers)[sel])) if np.any(sel) else 0.0
-                st = np.asarray(out.step_status)[sel]
-                lost = float(np.mean((st & (int(Status.LOST) | int(Status.LOW_ALTITUDE))) != 0))
-                compile_s = out.timings["compile_s"]
-                # the search alone on one frame with k landmarks, host matcher
-                k_frame = (
-                    int(np.flatnonzero(sel)[len(np.flatnonzero(sel)) // 2]) if np.any(sel) else 0
+        rounds = []
+        for _round in range(max(1, args.repeats)):
+            res = {}
+            for name, over in (("full", {}), ("no_vision", {"max_search": 0})):
+                cfg = dataclasses.replace(
+                    SlamConfig(), map_capacity=L, max_new_per_step=max(6, L // 10),
+                    initial_agl_m=agl0, **over,
                 )
-                frame = load(np.array([int(steps.frame_index[k_frame])]))[0]
-                act_idx = np.flatnonzero(
-                    np.asarray(out.lm_matched[k_frame]) | np.asarray(out.lm_visible[k_frame])
-                )[: max(k, 1)]
-                pred = np.asarray(out.lm_pixel_pred[k_frame])[act_idx]
-                Sc = np.asarray(out.lm_search_cov[k_frame])[act_idx]
-                p = cfg.patch_size
-                rng = np.random.default_rng(0)
-                patch0 = rng.integers(0, 255, (len(act_idx), p, p, 3), dtype=np.uint8)
-                patch1 = rng.integers(0, 255, (len(act_idx), p, p, 3), dtype=np.uint8)
-                t = time.perf_counter()
-                for _ in range(5):
-                    match_patches_host(
-                        frame,
-                        patch0,
-                        patch1,
-                        pred,
-                        Sc,
-                        np.ones(len(act_idx), bool),
-                        cfg.n_sigma,
-                        cfg.search_radius_px,
+                out = run_slam(steps, load, meas, calib, cfg, chunk=args.chunk)
+                full = np.asarray(out.n_active) >= 0.8 * L
+                # the first chunk includes compilation-free warm-up effects: skip it
+                ms = np.asarray(out.timings["step_ms"])
+                sel = full & (np.arange(len(ms)) >= args.chunk)
+                if not np.any(sel):
+                    sel = np.arange(len(ms)) >= args.chunk
+                res[name] = float(np.median(ms[sel])) if np.any(sel) else float("nan")
+                if name == "full":
+                    k = int(np.median(np.asarray(out.n_searched)[sel])) if np.any(sel) else 0
+                    act = float(np.median(np.asarray(out.n_active)[sel])) if np.any(sel) else 0.0
+                    # RANSAC inliers per frame and the share of frames with vision paused / lost
+                    inl = float(np.mean(np.asarray(out.n_inliers)[sel])) if np.any(sel) else 0.0
+                    st = np.asarray(out.step_status)[sel]
+                    lost = float(np.mean((st & (int(Status.LOST) | int(Status.LOW_ALTITUDE))) != 0))
+                    compile_s = out.timings["compile_s"]
+                    # the search alone on one frame with k landmarks, host matcher
+                    k_frame = (
+                        int(np.flatnonzero(sel)[len(np.flatnonzero(sel)) // 2]) if np.any(sel) else 0
                     )
-                search_ms = (time.perf_counter() - t) / 5 * 1e3
-        from jvslam.filters import slam_layout
+                    frame = load(np.array([int(steps.frame_index[k_frame])]))[0]
+                    act_idx = np.flatnonzero(
+                        np.asarray(out.lm_matched[k_frame]) | np.asarray(out.lm_visible[k_frame])
+                    )[: max(k, 1)]
+                    pred = np.asarray(out.lm_pixel_pred[k_frame])[act_idx]
+                    Sc = np.asarray(out.lm_search_cov[k_frame])[act_idx]
+                    p = cfg.patch_size
+                    rng = np.random.default_rng(0)
+                    patch0 = rng.integers(0, 255, (len(act_idx), p, p, 3), dtype=np.uint8)
+                    patch1 = rng.integers(0, 255, (len(act_idx), p, p, 3), dtype=np.uint8)
+                    t = time.perf_counter()
+                    for _ in range(5):
+                        match_patches_host(
+                            frame,
+                            patch0,
+                            patch1,
+                            pred,
+                            Sc,
+                            np.ones(len(act_idx), bool),
+                            cfg.n_sigma,
+                            cfg.search_radius_px,
+                        )
+                    search_ms = (time.perf_counter() - t) / 5 * 1e3
+            from jvslam.filters import slam_layout
 
-        n = slam_layout(cfg).dim  # robot states (INS + FC attitude error + camera) + 6 L
-        dense = dense_update_ms(n, 2 * max(k, 1))
-        rows.append(
-            (L, act, n, k, inl, lost, res["full"], res["no_vision"], search_ms, dense, compile_s)
-        )
-        print(rows[-1], file=sys.stderr)
+            n = slam_layout(cfg).dim  # robot states (INS + FC attitude error + camera) + 6 L
+            dense = dense_update_ms(n, 2 * max(k, 1))
+            rounds.append(
+                (L, act, n, k, inl, lost, res["full"], res["no_vision"], search_ms, dense, compile_s)
+            )
+            print(rounds[-1], file=sys.stderr)
+        # the median round (by full step time); compile time from the first round
+        order = np.argsort([r[6] for r in rounds])
+        mid = list(rounds[int(order[len(order) // 2])])
+        mid[10] = rounds[0][10]
+        rows.append(tuple(mid))
+        full_v = np.array([r[6] for r in rounds])
+        ratio_v = np.array([r[6] / r[9] for r in rounds])
+        spread[L] = (full_v.min(), full_v.max(), np.median(ratio_v), ratio_v.min(), ratio_v.max())
     print("EKF-SLAM step time vs map size (median over frames with the map >= 80 % full)")
     print(
         f"{'slots':>5s} {'active':>6s} {'n':>5s} {'searched':>8s} {'inliers':>7s} {'lost':>5s} "
@@ -191,6 +211,12 @@ def main() -> int:
             f"{nov:12.2f} {srch:9.2f} "
             f"{dense:21.2f} {full / dense:6.2f} {comp:9.1f}"
         )
+    if args.repeats > 1:
+        print(f"\n{args.repeats} rounds per capacity: full step ms min-max, full / dense "
+              "median (min-max) over the rounds")  # fmt: skip
+        for L, (lo, hi, rmed, rlo, rhi) in spread.items():
+            print(f"{L:5d} slots: full {lo:.2f}-{hi:.2f} ms, full / dense {rmed:.2f} "
+                  f"({rlo:.2f}-{rhi:.2f})")  # fmt: skip
     return 0
 
 
