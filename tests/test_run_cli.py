@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -41,6 +42,10 @@ def test_run_writes_every_output_and_scores_through_eval(short_flight, tmp_path,
         assert (out / f).exists(), f
     assert s == json.loads((out / "summary.json").read_text()) | {"timings": s["timings"]}
     assert s["frames"] > 100 and s["mode"] == "gps-aided"
+    # the peak memory reported is the process's own (getrusage): never below what it holds now
+    status = open("/proc/self/status").read() if sys.platform.startswith("linux") else ""
+    now = [int(ln.split()[1]) / 1024 for ln in status.splitlines() if ln.startswith("VmRSS:")]
+    assert s["timings"]["peak_rss_mb"] >= (now[0] if now else 1.0) > 0
     # the estimate never left the finite numbers, and the file holds every frame
     d = np.load(out / "diagnostics.npz")
     assert np.all(np.isfinite(d["robot_mean"]))

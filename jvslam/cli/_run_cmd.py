@@ -75,6 +75,7 @@ def print_summary(s: dict, pr=print) -> None:
             f"  speed: median step {tm['step_ms_median']:.1f} ms "
             f"({1e3 / max(tm['step_ms_median'], 1e-9):.0f} Hz), "
             f"compile {tm.get('compile_s', 0):.1f} s"
+            + (f", peak memory {tm['peak_rss_mb']:.0f} MiB" if "peak_rss_mb" in tm else "")
         )
     if m:
         pr("  error vs ground truth (after the first settle seconds):")

@@ -483,11 +483,25 @@ def run_flight(
         timings["write_s"] = time.perf_counter() - t
         summary["timings"]["write_s"] = timings["write_s"]
     summary["timings"]["total_s"] = time.perf_counter() - t_all
+    rss = peak_rss_mb()
+    if rss is not None:
+        summary["timings"]["peak_rss_mb"] = rss
     if out_dir is not None:
         from jvslam.cli._common import to_jsonable
 
         (Path(out_dir) / "summary.json").write_text(json.dumps(to_jsonable(summary), indent=2))
     return summary
+
+
+def peak_rss_mb() -> float | None:
+    """The process's peak resident memory so far (MiB; ``getrusage``: KiB on Linux, bytes on
+    macOS), or None where the platform has no ``resource`` module (Windows)."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    r = float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    return r / 2**20 if sys.platform == "darwin" else r / 2**10
 
 
 def _slam_timings(out) -> dict[str, float]:
