@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,6 +33,9 @@ def _run(argv, capsys):
 @pytest.mark.slow
 def test_run_writes_every_output_and_scores_through_eval(short_flight, tmp_path, capsys):
     out = tmp_path / "out"
+    status = Path("/proc/self/status")
+    vm = status.read_text().splitlines() if sys.platform.startswith("linux") else []
+    rss_before = next((int(ln.split()[1]) / 1024 for ln in vm if ln.startswith("VmRSS:")), 0.0)
     rc, stdout, err = _run(
         ["run", str(short_flight), "--calibration", "truth", "--out", str(out), "--json", "-q"],
         capsys,
@@ -42,10 +46,11 @@ def test_run_writes_every_output_and_scores_through_eval(short_flight, tmp_path,
         assert (out / f).exists(), f
     assert s == json.loads((out / "summary.json").read_text()) | {"timings": s["timings"]}
     assert s["frames"] > 100 and s["mode"] == "gps-aided"
-    # the peak memory reported is the process's own (getrusage): never below what it holds now
-    status = open("/proc/self/status").read() if sys.platform.startswith("linux") else ""
-    now = [int(ln.split()[1]) / 1024 for ln in status.splitlines() if ln.startswith("VmRSS:")]
-    assert s["timings"]["peak_rss_mb"] >= (now[0] if now else 1.0) > 0
+    # the peak memory reported is the process's own (getrusage): at least what it held before
+    # the run, at most its peak so far
+    from jvslam.pipeline._run import peak_rss_mb
+
+    assert rss_before <= s["timings"]["peak_rss_mb"] <= peak_rss_mb()
     # the estimate never left the finite numbers, and the file holds every frame
     d = np.load(out / "diagnostics.npz")
     assert np.all(np.isfinite(d["robot_mean"]))
