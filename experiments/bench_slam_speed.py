@@ -95,7 +95,13 @@ def main() -> int:
     import dataclasses
 
     from jvslam._status import Status
-    from jvslam.filters import CameraCalibration, SlamConfig, prepare_ins_measurements, run_slam
+    from jvslam.filters import (
+        CameraCalibration,
+        SlamConfig,
+        prepare_ins_measurements,
+        run_slam,
+        slam_layout,
+    )
     from jvslam.filters._matching import match_patches_host
     from jvslam.io import build_replay_steps, load_frames, read_mcap
 
@@ -183,8 +189,6 @@ def main() -> int:
                             cfg.search_radius_px,
                         )
                     search_ms = (time.perf_counter() - t) / 5 * 1e3
-            from jvslam.filters import slam_layout
-
             n = slam_layout(cfg).dim  # robot states (INS + FC attitude error + camera) + 6 L
             dense = dense_update_ms(n, 2 * max(k, 1))
             rounds.append(

@@ -211,11 +211,10 @@ def cost(a) -> None:
     """One gradient vs one forward replay (the same objective, value only) for batches of
     1 / 4 / 16 copies of a short flight, on every device JAX sees (``--devices 2`` forces two
     host devices, the batch sharded over them)."""
-    import resource
-
     import jax
     import jax.numpy as jnp
 
+    from jvslam.pipeline._run import peak_rss_mb
     from jvslam.tune import (
         INS_PARAMS,
         InsModel,
@@ -267,8 +266,7 @@ def cost(a) -> None:
             tg, mg, cg = timed(lambda u, b: vg(u, b)[2], batch, a.reps)
             print(f"| {len(devs)} | {nb} | {tf:.3f} | {tg:.3f} | {tg / tf:.2f} | {mf:.1f} | "
                   f"{mg:.1f} | {mg / mf:.2f} | {cf:.0f} / {cg:.0f} |", flush=True)
-        print(f"process max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB "
-              "(compilation included)")
+        print(f"process max RSS {peak_rss_mb():.0f} MiB (compilation included)")
         if not a.long:
             return
         # a 10-minute flight: the flight tiled to 10800 steps (200 Hz IMU, 18 fps)
