@@ -221,6 +221,37 @@ def test_steps_aux_match_bruteforce(ds, steps):
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0)
 
 
+def test_steps_without_imu(ds, steps):
+    """No IMU: an error by default; with ``require_imu=False`` one empty IMU slot per step,
+    the frame intervals in ``dt_frame`` and the same auxiliary samples at the same times."""
+    import dataclasses
+
+    no_imu = dataclasses.replace(ds, streams={k: v for k, v in ds.streams.items() if k != "imu"})
+    with pytest.raises(DatasetError, match="imu"):
+        build_replay_steps(no_imu, OFFSET_S)
+    s = build_replay_steps(no_imu, OFFSET_S, require_imu=False)
+    cam = ds.images["camera"]
+    assert len(s) == len(cam) and s.info.max_imu_per_step == 1 and "imu" in s.info.missing_streams
+    assert s.imu_mask.shape == (len(s), 1) and not s.imu_mask.any() and np.all(s.imu_dt == 0)
+    t_tel = _rel(cam.t_ns, s.info.t0_ns) + OFFSET_S
+    np.testing.assert_allclose(s.t, t_tel, atol=1e-9)
+    assert s.t[0] == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(s.dt_frame[1:], np.diff(t_tel), atol=1e-9)
+    assert s.dt_frame[0] == 0 and np.all(s.imu_gap[1:]) and not s.imu_gap[0]
+    # the frames the IMU replay kept see the same aux samples at the same telemetry times
+    k = np.searchsorted(s.frame_index, steps.frame_index)
+    for name in steps.aux:
+        a, b = steps.aux[name], s.aux[name]
+        t_a = steps.info.t0_ns + np.round(a.t * 1e9)
+        t_b = s.info.t0_ns + np.round(b.t[k] * 1e9)
+        same = a.valid[1:] & b.valid[k][1:]
+        assert np.mean(same) > 0.9 * np.mean(a.valid[1:])
+        np.testing.assert_allclose(t_a[1:][same], t_b[1:][same], atol=2.0)
+    # with an IMU stream present the flag changes nothing
+    s2 = build_replay_steps(ds, OFFSET_S, require_imu=False)
+    np.testing.assert_array_equal(s2.imu_dt, steps.imu_dt)
+
+
 def test_steps_static_shapes_and_k(ds, steps):
     K = steps.info.max_imu_per_step
     big = build_replay_steps(ds, OFFSET_S, max_imu_per_step=K + 7)

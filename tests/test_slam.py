@@ -832,3 +832,49 @@ def test_ground_plane_state_shares_the_altitude_error_and_enters_new_landmarks()
             assert (float(jnp.max(jnp.abs(G[5, 3:7]))) > 1e-6) == below
             if below:
                 assert float(G[5, -1]) < 0.0  # plane lower (down larger): point farther
+
+
+def test_constant_velocity_robot_transition_matches_finite_differences():
+    """The IMU-free robot (``motion_model = "constant_velocity"``): its transition Jacobian
+    equals central differences of the transition itself, Q is symmetric PSD, the position
+    moves by v dt and the attitude by w dt, and the GPS error decays as with the IMU."""
+    import types
+
+    from jvslam.filters._slam import cv_process
+    from jvslam.models._rotation import quat_exp, quat_multiply
+
+    cfg = SlamConfig(motion_model="constant_velocity", map_capacity=4, max_search=4)
+    layout = slam_layout(cfg)
+    assert "w" in dict(layout.blocks)
+    noise = cfg.ins_noise()
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(0)
+        x = jnp.asarray(rng.normal(size=layout.robot_dim))
+        q = jnp.asarray([0.9, 0.1, -0.2, 0.3])
+        x = x.at[3:7].set(q / jnp.linalg.norm(q))
+        inp = types.SimpleNamespace(step_valid=jnp.asarray(True), frame_dt=jnp.asarray(0.055))
+
+        def f(xx):
+            return cv_process(cfg, noise, xx, inp, layout)[0]
+
+        x_new, F, Q, dt = cv_process(cfg, noise, x, inp, layout)
+        assert float(dt) == pytest.approx(0.055)
+        h = 1e-6
+        fd = np.stack(
+            [(np.asarray(f(x.at[k].add(h))) - np.asarray(f(x.at[k].add(-h)))) / (2 * h)
+             for k in range(layout.robot_dim)], -1,
+        )
+        np.testing.assert_allclose(np.asarray(F), fd, atol=1e-6)
+        Qn = np.asarray(Q)
+        np.testing.assert_allclose(Qn, Qn.T, atol=1e-15)
+        assert np.linalg.eigvalsh(Qn).min() > -1e-12
+        iw = np.asarray(layout.indices("w"))
+        np.testing.assert_allclose(x_new[0:3], x[0:3] + 0.055 * x[7:10], atol=1e-12)
+        q_exp = quat_multiply(x[3:7], quat_exp(0.055 * x[iw]))
+        np.testing.assert_allclose(x_new[3:7], q_exp / jnp.linalg.norm(q_exp), atol=1e-12)
+        ig = np.asarray(layout.indices("gps_error"))
+        assert np.all(np.abs(np.asarray(x_new)[ig]) < np.abs(np.asarray(x)[ig]))
+        # a padding step does not move
+        x_pad = cv_process(cfg, noise, x, types.SimpleNamespace(
+            step_valid=jnp.asarray(False), frame_dt=jnp.asarray(0.055)), layout)[0]
+        np.testing.assert_allclose(x_pad, x, atol=1e-12)

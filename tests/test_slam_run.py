@@ -141,6 +141,43 @@ def test_faults_leave_state_finite_and_status_says_so(flight, clean):
     assert not np.any(st[others] & int(Status.NONFINITE_STATE))
 
 
+def test_without_fc_attitude_the_magnetometer_is_fused_and_a_nan_sample_rejected(sim_ds, flight):
+    """No FC attitude: the magnetometer (the simulator's field and hard iron) holds yaw (RMS
+    0.50 deg measured; without it 1.29 deg from the take-off course); a NaN sample marked
+    valid is rejected with the status saying so and the state stays finite."""
+    import json
+
+    from jvslam._quaternion_np import quat_to_rotmat_np
+    from jvslam.filters import SENSOR_NAMES, MagnetometerCalibration
+
+    steps, meas, calib, frames, _ = flight
+    truth = json.loads(sim_ds.metadata["jvslam.sim.truth"])
+    cal = MagnetometerCalibration(
+        1e6 * np.asarray(truth["mag_field_ned_t"]), 1e6 * np.asarray(truth["mag_hard_iron_t"])
+    )
+    k = 30
+    mag, mag_valid = np.array(meas.mag_body), np.array(meas.mag_valid)
+    mag[k], mag_valid[k] = np.nan, True
+    bad = meas._replace(mag_body=mag, mag_valid=mag_valid)
+    fi = np.asarray(steps.frame_index)
+    table = np.zeros(fi.max() + 1, int)
+    table[fi] = np.arange(len(fi))
+    cfg = CFG.replace(use_attitude=False)
+    out = run_slam(steps, lambda i: frames[table[i]], bad, calib, cfg, chunk=CHUNK, magnetometer=cal)
+    assert np.all(np.isfinite(out.robot_mean)) and np.all(np.isfinite(out.robot_cov_diag))
+    im, ia = SENSOR_NAMES.index("mag"), SENSOR_NAMES.index("attitude")
+    assert out.sensor_status[k, im] & int(Status.NONFINITE_INPUT)
+    assert out.step_status[k] & int(Status.NONFINITE_INPUT)
+    assert np.mean(out.nis[:, im] > 0) > 0.9 and np.all(out.nis[:, ia] == 0)
+    gt = sim_ds.streams["gt_pose"]
+    t_ns = steps.info.t0_ns + np.round(np.asarray(steps.t) * 1e9).astype(np.int64)
+    j = np.clip(np.searchsorted(gt.t_ns, t_ns), 0, len(gt.t_ns) - 1)
+    Re, Rg = quat_to_rotmat_np(out.robot_mean[:, 3:7]), quat_to_rotmat_np(gt["q_ned_from_body"][j])
+    d = np.arctan2(Re[:, 1, 0], Re[:, 0, 0]) - np.arctan2(Rg[:, 1, 0], Rg[:, 0, 0])
+    yaw_rms = np.degrees(np.sqrt(np.mean(np.angle(np.exp(1j * d)) ** 2)))
+    assert yaw_rms < 1.0, yaw_rms
+
+
 def test_black_flight_follows_telemetry_and_stays_consistent(flight):
     steps, meas, calib, frames, p_gt = flight
     out = run_slam(
@@ -197,3 +234,29 @@ def test_slam_model_is_run_slams_step_and_its_loss_terms_equal_run_slams_outputs
     e = out.robot_mean[gv, 0:3] - np.asarray(fl.ins.p_gt)[gv]
     rmse = np.sqrt(np.mean(np.sum(e * e, 1)))
     np.testing.assert_allclose(float(m0["position_rmse_m"]), rmse, rtol=1e-9)
+
+
+def test_flight_without_imu_runs_the_constant_velocity_robot(sim_ds):
+    """`jvslam run` on a flight without an IMU stream: the default picks the constant-velocity
+    robot (no INS reference: it needs the IMU); the track follows the truth from GPS, FC
+    attitude and the camera (measured on this 7 s take-off roll: attitude 2.7 deg RMS vs 1.7
+    with the IMU, position 5.3 m, the GPS's own error)."""
+    import dataclasses
+
+    from jvslam.pipeline._run import RunError, run_flight
+
+    ds = dataclasses.replace(
+        sim_ds, streams={k: v for k, v in sim_ds.streams.items() if k != "imu"}
+    )
+    with pytest.raises(RunError, match="no IMU stream"):
+        run_flight(ds, calibration="truth", config=CFG.replace(motion_model="inertial"),
+                   progress=False, log=lambda m: None)
+    s = run_flight(ds, calibration="truth", config=CFG, progress=False, settle_s=0.0,
+                   log=lambda m: None)
+    assert s["motion_model"] == "constant_velocity" and s["mode"] == "gps-aided, no IMU"
+    assert "ins" not in s["metrics"] and "slam" in s["metrics"]
+    m = s["metrics"]["slam"]
+    assert np.isfinite(m["attitude_rmse_deg"]) and m["attitude_rmse_deg"] < 5.0
+    assert m["ate_none"]["rmse"] < 9.0
+    assert s["status"].get("nonfinite_state", 0) == 0
+    assert s["map"]["n_new"] > 10, s["map"]

@@ -1,7 +1,7 @@
 """Calibration (docs/calibration.md): the camera-telemetry time offset, the camera mount
 rotation and the focal length from a flight (target-free, from flow and gyro or attitude),
-intrinsics and distortion from chessboard images, and the calibration file shared with OpenCV
-and ROS.
+intrinsics and distortion from chessboard images, the magnetometer's field and hard-iron
+offset against an attitude reference, and the calibration file shared with OpenCV and ROS.
 """
 
 from ._chessboard import BoardObservations as BoardObservations
@@ -17,3 +17,6 @@ from ._flight import CameraRotations as CameraRotations
 from ._flight import FlightCalibration as FlightCalibration
 from ._flight import calibrate_flight as calibrate_flight
 from ._flight import rotation_error_deg as rotation_error_deg
+from ._magnetometer import MagnetometerFit as MagnetometerFit
+from ._magnetometer import calibrate_magnetometer as calibrate_magnetometer
+from ._magnetometer import fit_magnetometer as fit_magnetometer

@@ -25,6 +25,8 @@ from ._ins import InsInputs as InsInputs
 from ._ins import InsMeasurements as InsMeasurements
 from ._ins import InsNoise as InsNoise
 from ._ins import InsOutput as InsOutput
+from ._ins import MagnetometerCalibration as MagnetometerCalibration
+from ._ins import MagnetometerUpdater as MagnetometerUpdater
 from ._ins import RobotUpdater as RobotUpdater
 from ._ins import apply_robot_updates as apply_robot_updates
 from ._ins import describe_ins_status as describe_ins_status
@@ -35,6 +37,7 @@ from ._ins import ins_process as ins_process
 from ._ins import prepare_ins_measurements as prepare_ins_measurements
 from ._ins import robot_update as robot_update
 from ._ins import run_ins as run_ins
+from ._ins import with_mag_columns as with_mag_columns
 from ._slam import SENSOR_NAMES as SENSOR_NAMES
 from ._slam import LandmarkSlots as LandmarkSlots
 from ._slam import PersistentMap as PersistentMap
@@ -44,6 +47,8 @@ from ._slam import SlamStepInputs as SlamStepInputs
 from ._slam import describe_slam_status as describe_slam_status
 from ._slam import detect_corners as detect_corners
 from ._slam import initial_slam_state as initial_slam_state
+from ._slam import mag_in_use as mag_in_use
+from ._slam import resolve_motion_model as resolve_motion_model
 from ._slam import run_slam as run_slam
 from ._slam import slam_layout as slam_layout
 from ._slam import slam_step as slam_step

@@ -23,7 +23,9 @@ Measurement models (``jvslam.models``), each at its sample's time ``age`` second
 frame (first-order compensation): GPS position ``p - v age + b_gps``, GPS velocity ``v - a age``
 (``a``: the last IMU sample's NED acceleration), attitude as the rotation-vector innovation
 ``log(q_pred^-1 q_fc)`` (no wrap problem at +-180 deg), barometric altitude
-``-(p_down - v_down age) + bias``.
+``-(p_down - v_down age) + bias``; optionally the magnetometer (:class:`MagnetometerUpdater`,
+not in the default set: the body-frame field ``R(q)^T m_ned`` plus a hard-iron offset from a
+:class:`MagnetometerCalibration`).
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from jvslam.filters._state import (
     normalise_quaternion_block,
     propagate_robot_block,
 )
-from jvslam.models._measurement import attitude_quat_innovation, baro_altitude
+from jvslam.models._measurement import attitude_quat_innovation, baro_altitude, mag_field_body
 from jvslam.models._motion import INS_P, InertialModel
 from jvslam.models._rotation import quat_exp, quat_multiply, quat_to_rotmat
 
@@ -61,6 +63,7 @@ __all__ = [
     "INS_GPS_ERROR",
     "InsNoise",
     "InsMeasurements",
+    "with_mag_columns",
     "InsOutput",
     "prepare_ins_measurements",
     "initial_ins_belief",
@@ -73,11 +76,14 @@ __all__ = [
     "GpsVelocityUpdater",
     "AttitudeUpdater",
     "BaroUpdater",
+    "MagnetometerUpdater",
+    "MagnetometerCalibration",
     "INS_UPDATERS",
     "robot_update",
     "apply_robot_updates",
     "apply_robot_updates_stacked",
     "ins_process",
+    "telemetry_error_transition",
 ]
 
 INS_STATE_DIM = 23
@@ -106,6 +112,9 @@ class InsNoise(eqx.Module):
         log_sigma_attitude: flight-controller attitude std per axis (rad).
         log_sigma_baro: barometric altitude std (m).
         log_sigma_baro_bias: barometer bias random walk (m/sqrt(s)).
+        log_sigma_mag: magnetometer std per axis (uT) after the hard-iron correction; it
+            covers the sensor noise and what the calibration leaves (soft iron, motor
+            currents), so it is well above the sensor's datasheet noise.
         gate_scale: chi-square gates are ``gate_scale * chi2_0.999(dof)``; 0 disables gating.
     """
 
@@ -120,6 +129,7 @@ class InsNoise(eqx.Module):
     log_sigma_attitude: Array
     log_sigma_baro: Array
     log_sigma_baro_bias: Array
+    log_sigma_mag: Array
     gate_scale: float = eqx.field(static=True, default=4.0)
 
     def __init__(
@@ -136,6 +146,7 @@ class InsNoise(eqx.Module):
         sigma_baro: float = 0.5,
         sigma_baro_bias: float = 0.05,
         gate_scale: float = 4.0,
+        sigma_mag: float = 3.0,
     ):
         self.motion = InertialModel() if motion is None else motion
         self.log_sigma_gps_h = _log(sigma_gps_h)
@@ -149,6 +160,7 @@ class InsNoise(eqx.Module):
         self.log_sigma_attitude = _log(sigma_attitude)
         self.log_sigma_baro = _log(sigma_baro)
         self.log_sigma_baro_bias = _log(sigma_baro_bias)
+        self.log_sigma_mag = _log(sigma_mag)
         self.gate_scale = float(gate_scale)
 
 
@@ -172,6 +184,19 @@ class InsMeasurements(NamedTuple):
     baro_valid: np.ndarray
     gps_vel_age: np.ndarray
     baro_age: np.ndarray
+    mag_body: np.ndarray | None = None
+    mag_valid: np.ndarray | None = None
+    mag_age: np.ndarray | None = None
+
+
+def with_mag_columns(meas: InsMeasurements) -> InsMeasurements:
+    """``meas`` with all-invalid magnetometer columns where it has none (older callers)."""
+    if meas.mag_body is not None:
+        return meas
+    n = np.asarray(meas.gps_valid).shape[0]
+    return meas._replace(
+        mag_body=np.zeros((n, 3)), mag_valid=np.zeros(n, bool), mag_age=np.zeros(n)
+    )
 
 
 class InsOutput(NamedTuple):
@@ -180,9 +205,9 @@ class InsOutput(NamedTuple):
     Attributes:
         mean: (S, 23) posterior state at each frame time.
         cov_diag: (S, 23) posterior variances.
-        status: (S, 4) int32 status bits of the gps, gps_vel, attitude, baro updates
-            (``jvslam._status.Status``; 0 also when no sample arrived).
-        nis: (S, 4) normalised innovation squared of each update (0 when none).
+        status: (S, k) int32 status bits of each updater (default: gps, gps_vel, attitude,
+            baro; ``jvslam._status.Status``; 0 also when no sample arrived).
+        nis: (S, k) normalised innovation squared of each update (0 when none).
         log_likelihood: (S,) sum of the updates' Gaussian log-likelihoods; a gated update
             counts with the heavy-tailed exponent of ``jvslam.filters.gated_exponent``.
     """
@@ -198,7 +223,8 @@ def prepare_ins_measurements(steps, ref_lla: tuple[float, float, float]) -> InsM
     """Aiding measurements from ReplaySteps aux streams, in NED around ``ref_lla`` (float64).
 
     Uses ``gps`` (lat, lon, h), ``gps_vel`` (v_ned), ``fc_attitude`` (q_ned_from_body) and
-    ``baro`` (pressure, converted to ISA altitude); absent streams give all-invalid columns.
+    ``baro`` (pressure, converted to ISA altitude) and ``mag`` (field, T, converted to uT);
+    absent streams give all-invalid columns.
     """
     from jvslam.models._geodesy import geodetic_to_ned, pressure_to_altitude
 
@@ -235,6 +261,12 @@ def prepare_ins_measurements(steps, ref_lla: tuple[float, float, float]) -> InsM
     else:
         q_att, att_valid = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), invalid
         att_age = np.zeros(n)
+    if "mag" in aux:
+        mg = aux["mag"]
+        mag = 1e6 * np.asarray(mg.values["field"], np.float64)
+        mag_valid, mag_age = np.asarray(mg.valid), np.asarray(mg.age, np.float64)
+    else:
+        mag, mag_valid, mag_age = zeros3, invalid, np.zeros(n)
     ok = lambda x: np.all(np.isfinite(x), axis=tuple(range(1, x.ndim)))  # noqa: E731
     return InsMeasurements(
         gps_ned,
@@ -249,6 +281,9 @@ def prepare_ins_measurements(steps, ref_lla: tuple[float, float, float]) -> InsM
         baro_valid & np.isfinite(baro_alt),
         np.where(gps_vel_valid, gps_vel_age, 0.0),
         np.where(baro_valid, baro_age, 0.0),
+        np.where(ok(mag)[:, None], mag, 0.0),
+        mag_valid & ok(mag),
+        np.where(mag_valid, mag_age, 0.0),
     )
 
 
@@ -324,6 +359,10 @@ class InsInputs(NamedTuple):
         q_attitude, attitude_valid, attitude_age: (S, 4) FC ``q_ned_from_body``, bool, age (s).
         baro_alt, baro_valid: (S,) barometric altitude (m), bool.
         gps_vel_age, baro_age: (S,) age (s) of the GPS velocity and baro samples.
+        mag, mag_valid, mag_age: (S, 3) magnetometer field (uT, body FRD), bool, age (s);
+            None in hand-built inputs without a magnetometer.
+        frame_dt: (S,) s since the previous frame (``ReplaySteps.dt_frame``; what a motion
+            model without IMU propagates over); None in hand-built inputs.
     """
 
     accel: Array
@@ -343,12 +382,17 @@ class InsInputs(NamedTuple):
     baro_valid: Array
     gps_vel_age: Array
     baro_age: Array
+    mag: Array | None = None
+    mag_valid: Array | None = None
+    mag_age: Array | None = None
+    frame_dt: Array | None = None
 
 
 def ins_inputs(steps, meas: InsMeasurements, dtype=jnp.float64) -> InsInputs:
     """:class:`InsInputs` from ReplaySteps and :class:`InsMeasurements` (jnp arrays)."""
     f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     b = lambda a: jnp.asarray(a, bool)  # noqa: E731
+    meas = with_mag_columns(meas)
     return InsInputs(
         f(steps.imu_accel),
         f(steps.imu_gyro),
@@ -367,6 +411,10 @@ def ins_inputs(steps, meas: InsMeasurements, dtype=jnp.float64) -> InsInputs:
         b(meas.baro_valid),
         f(meas.gps_vel_age),
         f(meas.baro_age),
+        f(meas.mag_body),
+        b(meas.mag_valid),
+        f(meas.mag_age),
+        f(steps.dt_frame),
     )
 
 
@@ -446,6 +494,13 @@ class GpsVelocityUpdater(RobotUpdater):
         return inp.gps_vel - (x[layout["v"]] - a * inp.gps_vel_age)
 
 
+def _attitude_before(x: Array, inp: InsInputs, layout: StateLayout, age: Array) -> Array:
+    """The body attitude ``age`` seconds before the step's end, rotated back by the step's last
+    bias-corrected gyro sample (first order)."""
+    w_last = _last_imu(inp.gyro, inp.mask)
+    return quat_multiply(x[layout["q"]], quat_exp(-(w_last - x[layout["bg"]]) * age))
+
+
 class AttitudeUpdater(RobotUpdater):
     """Flight-controller attitude, rotation-vector innovation ``log(q_pred^-1 q_fc)`` (no wrap
     problem at +-180 deg). The sample is ``attitude_age`` old: predicted by rotating back with
@@ -465,10 +520,7 @@ class AttitudeUpdater(RobotUpdater):
     def attitude_then(x, inp, layout):
         """The body attitude ``attitude_age`` seconds before the step's end (the FC sample's
         time), rotated back by the last bias-corrected gyro sample."""
-        w_last = _last_imu(inp.gyro, inp.mask)
-        return quat_multiply(
-            x[layout["q"]], quat_exp(-(w_last - x[layout["bg"]]) * inp.attitude_age)
-        )
+        return _attitude_before(x, inp, layout, inp.attitude_age)
 
     def residual(self, x, inp, layout):
         return attitude_quat_innovation(inp.q_attitude, self.attitude_then(x, inp, layout))
@@ -492,6 +544,48 @@ class BaroUpdater(RobotUpdater):
         bias = x[layout["baro_bias"]][0]
         p_then = x[layout["p"]] - x[layout["v"]] * inp.baro_age
         return jnp.atleast_1d(inp.baro_alt - baro_altitude(p_then, bias))
+
+
+class MagnetometerCalibration(NamedTuple):
+    """What the magnetometer update needs: the local Earth field in NED and the hard-iron
+    offset in the body frame (both uT), e.g. from
+    :func:`jvslam.calibration.calibrate_magnetometer` or a geomagnetic model (WMM) with a
+    zero offset."""
+
+    field_ned_ut: np.ndarray  # (3,)
+    hard_iron_ut: np.ndarray  # (3,)
+
+
+class MagnetometerUpdater(RobotUpdater):
+    """Three-axis magnetometer: ``z - b_hi = R(q(t - age))^T m_ned`` (uT, body FRD), the
+    attitude at the sample's time as for the FC attitude (:func:`_attitude_before`). It
+    observes yaw (and, through the field's vertical part, roll and pitch); the flight
+    controller's own attitude already contains its magnetometer, so ``jvslam run`` fuses this
+    only where no FC attitude is fused (``SlamConfig.use_mag``). Soft iron is not modelled:
+    it goes into ``InsNoise.log_sigma_mag``."""
+
+    name: ClassVar[str] = "mag"
+    dof: ClassVar[int] = 3
+    columns: ClassVar[tuple[str, ...]] = ("q", "bg")
+    field_ned: Array
+    hard_iron: Array
+
+    def __init__(self, calibration: MagnetometerCalibration):
+        f, b = calibration.field_ned_ut, calibration.hard_iron_ut
+        # numpy values on the host; traced arrays inside a compiled step
+        self.field_ned = f if isinstance(f, jax.Array) else np.asarray(f, np.float64).reshape(3)
+        self.hard_iron = b if isinstance(b, jax.Array) else np.asarray(b, np.float64).reshape(3)
+
+    def valid(self, inp):
+        return inp.mag_valid
+
+    def noise_cov(self, noise, dtype):
+        return _s2(noise.log_sigma_mag, dtype) * jnp.eye(3, dtype=dtype)
+
+    def residual(self, x, inp, layout):
+        q_then = _attitude_before(x, inp, layout, inp.mag_age)
+        m = jnp.asarray(self.field_ned, x.dtype)
+        return (inp.mag - jnp.asarray(self.hard_iron, x.dtype)) - mag_field_body(q_then, m)
 
 
 #: The INS's sensors, in the order they are applied (and of the status / NIS columns).
@@ -654,6 +748,16 @@ def ins_process(
     F = jnp.eye(n, dtype=x.dtype).at[:ns, :ns].set(Phi)
     Q = jnp.zeros((n, n), x.dtype).at[:ns, :ns].set(Qd)
     dt_total = jnp.sum(jnp.where(mask, inp.dt, 0.0))
+    return telemetry_error_transition(noise, x.at[:ns].set(xi), F, Q, dt_total, layout)
+
+
+def telemetry_error_transition(
+    noise: InsNoise, x_new: Array, F: Array, Q: Array, dt_total: Array, layout: StateLayout
+) -> tuple[Array, Array, Array]:
+    """The telemetry error states over ``dt_total`` s, on top of a robot transition
+    ``(x_new, F, Q)``: the baro bias's random walk and the GPS error's exact first-order
+    Gauss-Markov discretisation ``b' = exp(-dt/tau) b`` (shared by every motion model)."""
+    x = x_new
     q_baro = jnp.exp(2.0 * noise.log_sigma_baro_bias).astype(x.dtype) * dt_total
     ib = layout["baro_bias"].start
     Q = Q.at[ib, ib].set(q_baro)
@@ -664,30 +768,38 @@ def ins_process(
     idx = jnp.asarray(layout.indices("gps_error"))
     F = F.at[idx, idx].set(phi)
     Q = Q.at[idx, idx].set(var_b.astype(x.dtype) * (1.0 - phi**2))
-    x_new = x.at[:ns].set(xi).at[idx].set(phi * x[idx])
-    return x_new, F, Q
+    return x.at[idx].set(phi * x[idx]), F, Q
 
 
-def _step(noise: InsNoise, belief: Gaussian, inp: InsInputs) -> tuple[Gaussian, tuple]:
+def _step(
+    noise: InsNoise, belief: Gaussian, inp: InsInputs, updaters=INS_UPDATERS
+) -> tuple[Gaussian, tuple]:
     layout = INS_LAYOUT
     x_new, F, Q = ins_process(noise, belief.mean[: layout.robot_dim], inp, layout)
     belief = propagate_robot_block(belief, layout, x_new, F, Q)
-    belief, status, nis, ll = apply_robot_updates(noise, belief, layout, INS_UPDATERS, inp)
+    belief, status, nis, ll = apply_robot_updates(noise, belief, layout, updaters, inp)
     out = (belief.mean, jnp.diagonal(belief.cov), status, nis, ll)
     return belief, out
 
 
 @eqx.filter_jit
-def _run(noise: InsNoise, belief: Gaussian, inputs) -> InsOutput:
-    _, out = jax.lax.scan(lambda b, i: _step(noise, b, i), belief, inputs)
+def _run(noise: InsNoise, belief: Gaussian, inputs, updaters=INS_UPDATERS) -> InsOutput:
+    _, out = jax.lax.scan(lambda b, i: _step(noise, b, i, updaters), belief, inputs)
     return InsOutput(*out)
 
 
 def run_ins(
-    steps, meas: InsMeasurements, noise: InsNoise | None = None, belief0: Gaussian | None = None
+    steps,
+    meas: InsMeasurements,
+    noise: InsNoise | None = None,
+    belief0: Gaussian | None = None,
+    updaters: tuple[RobotUpdater, ...] = INS_UPDATERS,
 ) -> InsOutput:
     """Run the INS EKF over every step (one jit-compiled ``lax.scan``).
 
+    ``updaters``: the aiding sensors in order (the status / NIS columns; default GPS, GPS
+    velocity, FC attitude, baro; add ``MagnetometerUpdater(calibration)`` for the
+    magnetometer, or leave out ``AttitudeUpdater()`` for a flight without FC attitude).
     Runs in float64 (the caller's x64 setting is restored afterwards). Status bits per sensor
     tell what was gated or rejected; no NaN can enter the state (see ``ekf_update``).
     """
@@ -700,7 +812,7 @@ def run_ins(
         noise64 = jax.tree.map(
             lambda a: jnp.asarray(a, jnp.float64) if eqx.is_inexact_array(a) else a, noise
         )
-        out = _run(noise64, belief0, ins_inputs(steps, meas, jnp.float64))
+        out = _run(noise64, belief0, ins_inputs(steps, meas, jnp.float64), tuple(updaters))
         return jax.tree.map(np.asarray, out)
 
 
@@ -718,7 +830,8 @@ def ins_negative_log_likelihood(noise: InsNoise, belief0: Gaussian, inputs: InsI
 def describe_ins_status(
     status: np.ndarray, names: tuple[str, ...] | None = None
 ) -> dict[str, dict[str, int]]:
-    """Counts of each status bit per sensor over a run (for summaries)."""
+    """Counts of each status bit per sensor over a run (for summaries); ``names``: the
+    updaters' names (default the four of ``INS_UPDATERS``)."""
     res = {}
     for k, name in enumerate(names or _SENSORS):
         col = np.asarray(status)[:, k]

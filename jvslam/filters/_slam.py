@@ -10,7 +10,8 @@ mean and zero rows and columns in P.
 One step per camera frame (:func:`slam_step`):
 
 1. propagate the robot block through the IMU samples (``P_rr``, ``P_rm`` only);
-2. fuse the telemetry that arrived (GPS position / velocity, FC attitude, baro; each optional);
+2. fuse the telemetry that arrived (GPS position / velocity, FC attitude, baro, magnetometer;
+   each optional);
 3. image checks (black / flat, frozen); predict every slot's pixel with its Jacobians by
    ``jax.jacfwd`` per block (robot pose 7 + the landmark's own 6, vmapped over slots) and its
    2x2 innovation covariance; active search of the most uncertain visible landmarks
@@ -48,10 +49,14 @@ from jvslam.filters._ins import (
     InsInputs,
     InsMeasurements,
     InsNoise,
+    MagnetometerCalibration,
+    MagnetometerUpdater,
     apply_robot_updates_stacked,
     initial_ins_belief,
     ins_inputs,
     ins_process,
+    telemetry_error_transition,
+    with_mag_columns,
 )
 from jvslam.filters._matching import (
     extract_patches,
@@ -74,7 +79,7 @@ from jvslam.models._landmark import (
     linearity_index,
 )
 from jvslam.models._measurement import attitude_quat_innovation, camera_pose_in_ned
-from jvslam.models._motion import quat_tangent_jacobian
+from jvslam.models._motion import ConstantVelocityModel, quat_tangent_jacobian
 from jvslam.models._rotation import quat_exp, quat_multiply, quat_to_rotmat
 
 Array = jax.Array
@@ -86,6 +91,8 @@ __all__ = [
     "SlamStepInputs",
     "SlamOutput",
     "SENSOR_NAMES",
+    "mag_in_use",
+    "resolve_motion_model",
     "slam_layout",
     "initial_slam_state",
     "slam_step",
@@ -97,7 +104,8 @@ __all__ = [
 
 LANDMARK_DIM = 6
 #: columns of ``SlamOutput.sensor_status``
-SENSOR_NAMES = ("gps", "gps_vel", "attitude", "baro", "vision")
+SENSOR_NAMES = ("gps", "gps_vel", "attitude", "baro", "mag", "vision")
+_TELEMETRY = SENSOR_NAMES[:-1]
 _POSE = np.concatenate([np.arange(0, 3), np.arange(3, 7)]).astype(np.int32)  # p, q
 
 
@@ -166,8 +174,9 @@ class SlamOutput(NamedTuple):
         lm_matched: (S, L) matched by the active search; lm_inlier: (S, L) used in the update.
         lm_innovation: (S, L, 2) matched pixel minus prediction (px; 0 when not matched).
         step_status: (S,) int32 ``jvslam._status.Status`` bits of the step.
-        sensor_status: (S, 5) int32 status bits of gps, gps_vel, attitude, baro, vision.
-        nis: (S, 5) normalised innovation squared of those updates (0 when none).
+        sensor_status: (S, 6) int32 status bits of gps, gps_vel, attitude, baro, mag,
+            vision (``SENSOR_NAMES``).
+        nis: (S, 6) normalised innovation squared of those updates (0 when none).
         log_likelihood: (S,) sum of the step's innovation log-likelihoods (telemetry and
             visual updates; gated telemetry under the heavy tail of
             ``jvslam.filters.gated_exponent``; 0 for a step that was not kept).
@@ -226,9 +235,12 @@ class SlamOutput(NamedTuple):
 
 
 def slam_layout(config: SlamConfig) -> StateLayout:
-    """The INS robot blocks (plus the FC attitude error when ``fc_attitude_error_state``)
-    and ``config.map_capacity`` inverse-depth slots."""
+    """The INS robot blocks (plus the body angular rate ``w`` for the constant-velocity robot,
+    the FC attitude error when ``fc_attitude_error_state``, ...) and ``config.map_capacity``
+    inverse-depth slots."""
     blocks = INS_LAYOUT.blocks
+    if config.motion_model == "constant_velocity":
+        blocks = blocks + (("w", 3),)
     if config.fc_attitude_error_state:
         blocks = blocks + (("att_error", 3),)
     if config.mount_error_state:
@@ -273,7 +285,7 @@ class AttitudeErrorUpdater(AttitudeUpdater):
         return attitude_quat_innovation(inp.q_attitude, q_fc_pred)
 
 
-def _updaters(config: SlamConfig):
+def _updaters(config: SlamConfig, mag: MagnetometerCalibration | None = None):
     u = []
     att = (
         AttitudeErrorUpdater(white_sigma=float(config.fc_att_white_sigma))
@@ -288,6 +300,8 @@ def _updaters(config: SlamConfig):
     ):
         if use:
             u.append(upd)
+    if config.use_mag and mag is not None:
+        u.append(MagnetometerUpdater(mag))
     return tuple(u)
 
 
@@ -301,6 +315,8 @@ class _Static(NamedTuple):
     R_cam_from_body: Array
     p_cam_in_body: Array
     pixel_sigma: Array | None = None
+    mag_field_ned: Array | None = None  # (3,) uT, with ``config.use_mag``
+    mag_hard_iron: Array | None = None  # (3,) uT
 
 
 def _pixel_var(config: SlamConfig, geo: _Static, dtype) -> Array:
@@ -792,6 +808,30 @@ def _convert_rows(
 # The step
 
 
+def cv_process(
+    config: SlamConfig, noise: InsNoise, x_robot: Array, inp: InsInputs, layout: StateLayout
+) -> tuple[Array, Array, Array, Array]:
+    """Robot transition without an IMU (``motion_model = "constant_velocity"``): MonoSLAM's
+    constant linear and angular velocity (:class:`jvslam.models.ConstantVelocityModel`) on
+    ``[p, q, v, w]`` over the frame interval, white linear acceleration ``cv_sigma_accel``
+    (NED) and angular acceleration ``cv_sigma_alpha`` (body); the telemetry error states as
+    with the IMU; the IMU bias and gravity states stay (unobserved, unchanged). Returns
+    ``(x_new, F, Q, dt)`` (robot_dim)."""
+    x = x_robot
+    dt = jnp.where(inp.step_valid, jnp.maximum(inp.frame_dt, 0.0), 0.0).astype(x.dtype)
+    model = ConstantVelocityModel(config.cv_sigma_accel, config.cv_sigma_alpha)
+    sub = jnp.asarray(np.concatenate([np.arange(0, 10), np.asarray(layout.indices("w"))]))
+    xs = x[sub]
+    xs_new = model.propagate(xs, None, dt)
+    Fs, G = model.jacobians(xs, None, dt)
+    Qs = G @ model.noise_cov(dt, x.dtype) @ G.T
+    n = layout.robot_dim
+    F = jnp.eye(n, dtype=x.dtype).at[sub[:, None], sub[None, :]].set(Fs)
+    Q = jnp.zeros((n, n), x.dtype).at[sub[:, None], sub[None, :]].set(symmetrize(Qs))
+    x_new, F, Q = telemetry_error_transition(noise, x.at[sub].set(xs_new), F, Q, dt, layout)
+    return x_new, F, Q, dt
+
+
 def _sanitize_imu(inp: InsInputs) -> tuple[InsInputs, Array]:
     """Non-finite IMU samples are replaced by the mean of the step's finite ones (or masked
     out when none is finite). Returns the inputs and whether anything was replaced."""
@@ -841,13 +881,18 @@ def slam_step(
     ins, imu_bad = _sanitize_imu(inp.ins)
     st_step = st_step | jnp.where(imu_bad, int(Status.NONFINITE_INPUT), 0)
     belief = state.belief
-    x_r, F, Q = ins_process(noise, belief.mean[:r_dim], ins, layout)
+    if config.motion_model == "constant_velocity":
+        x_r, F, Q, dt_cv = cv_process(config, noise, belief.mean[:r_dim], ins, layout)
+    else:
+        x_r, F, Q = ins_process(noise, belief.mean[:r_dim], ins, layout)
     prop_ok = jnp.all(jnp.isfinite(x_r)) & jnp.all(jnp.isfinite(F)) & jnp.all(jnp.isfinite(Q))
     x_r = jnp.where(prop_ok, x_r, belief.mean[:r_dim])
     F = jnp.where(prop_ok, F, jnp.eye(r_dim, dtype=F.dtype))
     Q = jnp.where(prop_ok, Q, 0.0)
     st_step = st_step | jnp.where(prop_ok, 0, int(Status.NONFINITE_INPUT))
     dt_tot = jnp.sum(jnp.where(ins.mask & ins.step_valid, ins.dt, 0.0))  # step length (s)
+    if config.motion_model == "constant_velocity":
+        dt_tot = dt_cv
     if config.fc_attitude_error_state:
         # Gauss-Markov FC attitude error: exact first-order discretisation over the step
         ia = jnp.asarray(layout.indices("att_error"))
@@ -866,18 +911,20 @@ def slam_step(
     belief = propagate_robot_block(belief, layout, x_r, F, Q)
 
     # 2. telemetry ----------------------------------------------------------------------
-    ups = _updaters(config)
-    full_st = jnp.zeros((4,), jnp.int32)
-    full_nis = jnp.zeros((4,), belief.mean.dtype)
+    mag = None
+    if geo.mag_field_ned is not None:
+        mag = MagnetometerCalibration(geo.mag_field_ned, geo.mag_hard_iron)
+    ups = _updaters(config, mag)
+    full_st = jnp.zeros((len(_TELEMETRY),), jnp.int32)
+    full_nis = jnp.zeros((len(_TELEMETRY),), belief.mean.dtype)
     ll_tel = jnp.zeros((), belief.mean.dtype)
     if ups:
         belief, st_tel, nis_tel, ll_tel = apply_robot_updates_stacked(
             noise, belief, layout, ups, ins, symmetrize_result=False
         )
-    names = ("gps", "gps_vel", "attitude", "baro")
     for i, u in enumerate(ups):
-        full_st = full_st.at[names.index(u.name)].set(st_tel[i])
-        full_nis = full_nis.at[names.index(u.name)].set(nis_tel[i])
+        full_st = full_st.at[_TELEMETRY.index(u.name)].set(st_tel[i])
+        full_nis = full_nis.at[_TELEMETRY.index(u.name)].set(nis_tel[i])
     st_step = st_step | jnp.where(
         jnp.any((full_st & int(Status.NONFINITE_INPUT)) != 0), int(Status.NONFINITE_INPUT), 0
     )
@@ -1523,7 +1570,7 @@ def detect_corners(frames: np.ndarray, n: int, min_distance: float = 10.0):
 
 def _robot_only_measurements(meas: InsMeasurements, config: SlamConfig) -> InsMeasurements:
     """Unused sensors are marked invalid (also for the initial belief)."""
-    m = meas
+    m = with_mag_columns(meas)
     if not config.use_gps:
         m = m._replace(gps_valid=np.zeros_like(m.gps_valid))
     if not config.use_gps_vel:
@@ -1532,7 +1579,39 @@ def _robot_only_measurements(meas: InsMeasurements, config: SlamConfig) -> InsMe
         m = m._replace(attitude_valid=np.zeros_like(m.attitude_valid))
     if not config.use_baro:
         m = m._replace(baro_valid=np.zeros_like(m.baro_valid))
+    if not config.use_mag:
+        m = m._replace(mag_valid=np.zeros_like(m.mag_valid))
     return m
+
+
+def resolve_motion_model(config: SlamConfig, steps) -> SlamConfig:
+    """``config`` with ``motion_model = "auto"`` resolved: ``"inertial"`` when the replay has
+    IMU samples, else ``"constant_velocity"``. An inertial model on a replay without IMU
+    samples raises ValueError."""
+    has_imu = bool(np.any(np.asarray(steps.imu_mask)))
+    mm = config.motion_model
+    if mm == "auto":
+        mm = "inertial" if has_imu else "constant_velocity"
+    if mm == "inertial" and not has_imu:
+        raise ValueError(
+            "run_slam: the replay has no IMU samples; use motion_model = 'constant_velocity' "
+            "(or 'auto')"
+        )
+    return config if mm == config.motion_model else config.replace(motion_model=mm)
+
+
+def mag_in_use(
+    config: SlamConfig, meas: InsMeasurements, magnetometer: MagnetometerCalibration | None
+) -> bool:
+    """Whether :func:`run_slam` fuses the magnetometer: ``config.use_mag``, a calibration, at
+    least one valid sample, and no FC attitude fused (its own estimate already contains the
+    flight controller's magnetometer: fusing both counts that twice) unless
+    ``config.mag_with_attitude``."""
+    meas = with_mag_columns(meas)
+    if not config.use_mag or magnetometer is None or not np.any(meas.mag_valid):
+        return False
+    attitude_fused = config.use_attitude and bool(np.any(meas.attitude_valid))
+    return bool(config.mag_with_attitude or not attitude_fused)
 
 
 def _level_attitude(steps) -> np.ndarray | None:
@@ -1550,17 +1629,43 @@ def _level_attitude(steps) -> np.ndarray | None:
     return np.array([cr * cp, sr * cp, cr * sp, -sr * sp])
 
 
-def _initial_without_attitude(b0: Gaussian, steps, meas, config: SlamConfig) -> Gaussian:
+def _mag_yaw(q_level: np.ndarray, meas, mag: MagnetometerCalibration) -> float | None:
+    """Heading (rad) from the first valid magnetometer sample, tilt-compensated with the
+    level attitude ``q_level`` (roll, pitch; yaw 0): ``R_rp (z - b) = Rz(yaw)^T m_ned``."""
+    meas = with_mag_columns(meas)
+    ok = np.flatnonzero(np.asarray(meas.mag_valid))
+    if ok.size == 0:
+        return None
+    from jvslam._quaternion_np import quat_to_rotmat_np
+
+    u = quat_to_rotmat_np(q_level) @ (
+        np.asarray(meas.mag_body)[ok[0]] - np.asarray(mag.hard_iron_ut, float)
+    )
+    m = np.asarray(mag.field_ned_ut, float)
+    if np.hypot(u[0], u[1]) < 1e-6 or np.hypot(m[0], m[1]) < 1e-6:
+        return None
+    return float(np.arctan2(m[1], m[0]) - np.arctan2(u[1], u[0]))
+
+
+def _initial_without_attitude(
+    b0: Gaussian, steps, meas, config: SlamConfig, mag: MagnetometerCalibration | None = None
+) -> Gaussian:
     """Initial attitude without an attitude sensor: roll and pitch from the accelerometer, yaw
-    from the first GPS velocity above 3 m/s (else 0). With GPS the yaw gets a 35 deg std; in
-    visual-inertial mode (no GPS) yaw and position are the gauge (0, with 0.01 rad / 0.01 m)."""
+    from the magnetometer when one is fused (``mag``; 6 deg std), else from the first GPS
+    velocity above 3 m/s (else 0). With GPS the course gives yaw a 35 deg std; in
+    visual-inertial mode (no GPS, no magnetometer) yaw and position are the gauge (0, with
+    0.01 rad / 0.01 m)."""
     q = _level_attitude(steps)
-    if q is None:
-        return b0
+    level_sd = 0.05
+    if q is None:  # no IMU: level, 0.1 rad std in roll and pitch
+        q, level_sd = np.array([1.0, 0.0, 0.0, 0.0]), 0.1
     yaw = 0.0
+    yaw_mag = None if mag is None else _mag_yaw(q, meas, mag)
     v = np.asarray(meas.gps_vel_ned)[np.asarray(meas.gps_vel_valid)]
     fast = v[np.linalg.norm(v[:, :2], axis=1) > 3.0] if v.size else v
-    if len(fast):
+    if yaw_mag is not None:
+        yaw = yaw_mag
+    elif len(fast):
         yaw = float(np.arctan2(fast[0, 1], fast[0, 0]))
     qy = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
     w1, x1, y1, z1 = qy
@@ -1572,7 +1677,8 @@ def _initial_without_attitude(b0: Gaussian, steps, meas, config: SlamConfig) -> 
         w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
     ])  # yaw first (ZYX: q = q_yaw q_roll_pitch)
     has_gps = bool(np.any(np.asarray(meas.gps_valid)))
-    sd = np.array([0.05, 0.05, 0.6 if has_gps else 0.01])  # roll, pitch, yaw (rad)
+    yaw_sd = 0.1 if yaw_mag is not None else (0.6 if has_gps else 0.01)
+    sd = np.array([level_sd, level_sd, yaw_sd])  # roll, pitch, yaw (rad)
     J = np.asarray(quat_tangent_jacobian(jnp.asarray(q)))
     P = np.array(b0.cov)
     P[3:7, :] = 0.0
@@ -1591,15 +1697,24 @@ def _initial_without_attitude(b0: Gaussian, steps, meas, config: SlamConfig) -> 
 _CHUNK_CACHE: dict = {}
 
 
-def slam_initial_belief(steps, meas_used: InsMeasurements, noise: InsNoise, config: SlamConfig):
-    """Initial robot belief: the INS's (attitude from the accelerometer and GPS course when no
-    attitude sensor is used), plus the FC attitude error block at its stationary variance when
-    ``fc_attitude_error_state`` and the zero mount correction at ``mount_error_sigma_deg`` when
-    ``mount_error_state``."""
+def slam_initial_belief(
+    steps,
+    meas_used: InsMeasurements,
+    noise: InsNoise,
+    config: SlamConfig,
+    magnetometer: MagnetometerCalibration | None = None,
+):
+    """Initial robot belief: the INS's (attitude from the accelerometer and the magnetometer
+    or GPS course when no attitude sensor is used), plus the FC attitude error block at its
+    stationary variance when ``fc_attitude_error_state`` and the zero mount correction at
+    ``mount_error_sigma_deg`` when ``mount_error_state``."""
     b0 = initial_ins_belief(meas_used, noise, baro_bias_from_fix=config.baro_bias_from_fix)
     if not config.use_attitude or not np.any(meas_used.attitude_valid):
-        b0 = _initial_without_attitude(b0, steps, meas_used, config)
+        mag = magnetometer if config.use_mag else None
+        b0 = _initial_without_attitude(b0, steps, meas_used, config, mag)
     extra = []  # zero-mean blocks after the INS's, in slam_layout's order
+    if config.motion_model == "constant_velocity":
+        extra.append(np.full(3, np.radians(config.cv_rate_sigma_dps) ** 2))
     if config.fc_attitude_error_state:
         extra.append(np.radians(np.asarray(config.fc_att_error_sigma_deg, np.float64)) ** 2)
     if config.mount_error_state:
@@ -1666,6 +1781,7 @@ def run_slam(
     progress: Callable[[int, int], None] | None = None,
     chunk: int = 64,
     return_state: bool = False,
+    magnetometer: MagnetometerCalibration | None = None,
 ) -> SlamOutput:
     """Run the EKF-SLAM over a whole flight: chunks of ``chunk`` frames, each one jitted
     ``lax.scan`` carrying the state (one compilation per configuration and chunk length).
@@ -1678,6 +1794,9 @@ def run_slam(
         calib: :class:`CameraCalibration`; config: :class:`SlamConfig`.
         progress: called with ``(steps_done, steps_total)`` after each chunk.
         return_state: also return the final :class:`SlamState` (``(output, state)``).
+        magnetometer: field and hard-iron offset
+            (:func:`jvslam.calibration.calibrate_magnetometer`); fused as
+            :func:`mag_in_use` says (``config.use_mag`` is switched off otherwise).
 
     Runs in float64 (the caller's x64 setting is restored afterwards).
     """
@@ -1686,6 +1805,13 @@ def run_slam(
     S_total = len(steps)
     if S_total == 0:
         raise ValueError("run_slam: the replay has no steps")
+    config = resolve_motion_model(config, steps)
+    meas = with_mag_columns(meas)
+    use_mag = mag_in_use(config, meas, magnetometer)
+    if config.use_mag != use_mag:
+        config = config.replace(use_mag=use_mag)
+    if not use_mag:
+        magnetometer = None
     meas_used = _robot_only_measurements(meas, config)
     t_start = time.perf_counter()
     frames_s = 0.0
@@ -1694,11 +1820,15 @@ def run_slam(
         noise = jax.tree.map(
             lambda a: jnp.asarray(a, jnp.float64) if isinstance(a, jax.Array) else a, noise
         )
-        b0 = slam_initial_belief(steps, meas_used, noise, config)
+        b0 = slam_initial_belief(steps, meas_used, noise, config, magnetometer)
         geo = _Static(
             calib.camera(),
             jnp.asarray(calib.R_cam_from_body, jnp.float64),
             jnp.asarray(calib.p_cam_in_body, jnp.float64),
+            mag_field_ned=None if magnetometer is None
+            else jnp.asarray(magnetometer.field_ned_ut, jnp.float64),
+            mag_hard_iron=None if magnetometer is None
+            else jnp.asarray(magnetometer.hard_iron_ut, jnp.float64),
         )
         state = initial_slam_state(b0, config, (calib.height, calib.width))
         outs = []

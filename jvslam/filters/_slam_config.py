@@ -18,6 +18,7 @@ import numpy as np
 __all__ = ["SlamConfig", "CameraCalibration", "DEPTH_PRIORS"]
 
 DEPTH_PRIORS = ("ground", "single")
+MOTION_MODELS = ("auto", "inertial", "constant_velocity")
 MATCHERS = ("host", "xla")
 LANDMARK_JACOBIANS = ("current", "first", "converged")
 
@@ -161,8 +162,24 @@ class SlamConfig:
         min_image_std: frames whose RGB std (0..1) is below this are unusable (black, flat).
         frozen_threshold: frames whose mean absolute change from the previous frame is below
             this (0..1) are frozen (a repeated frame) and not used.
+    Robot motion:
+        motion_model: ``"inertial"`` (strapdown through the IMU samples), ``"constant_velocity"``
+            (MonoSLAM's constant linear and angular velocity, for flights without an IMU: the
+            state gains the body angular rate ``w``; GPS velocity, FC attitude, magnetometer
+            and the camera observe it) or ``"auto"`` (inertial when the replay has IMU
+            samples, else constant velocity; ``run_slam`` resolves it).
+        cv_sigma_accel: constant-velocity model's white linear acceleration (m/s^2/sqrt(Hz),
+            NED): a small UAV's turns and gusts.
+        cv_sigma_alpha: its white angular acceleration (rad/s^2/sqrt(Hz), body).
+        cv_rate_sigma_dps: initial std of the angular rate (deg/s per axis).
     Telemetry (each optional: all False = visual-inertial mode):
         use_gps, use_gps_vel, use_attitude, use_baro: fuse that sensor.
+        use_mag: fuse the three-axis magnetometer (``mag`` stream) with a field and hard-iron
+            calibration (``jvslam run`` fits both on the flight:
+            :func:`jvslam.calibration.calibrate_magnetometer`), but only where no FC attitude
+            is fused: the flight controller's attitude already contains its own
+            magnetometer, and fusing both counts that information twice.
+        mag_with_attitude: fuse the magnetometer next to the FC attitude anyway.
         fc_attitude_error_state: model the flight controller's attitude error as a robot
             state (3, body side) following a first-order Gauss-Markov process of std
             ``fc_att_error_sigma_deg`` (roll, pitch, yaw; deg) and correlation time
@@ -242,10 +259,16 @@ class SlamConfig:
     map_att_sigma_deg: tuple[float, ...] = (0.2, 0.2, 0.3)
     min_image_std: float = 0.01
     frozen_threshold: float = 1e-4
+    motion_model: str = "auto"
+    cv_sigma_accel: float = 2.0
+    cv_sigma_alpha: float = 0.5
+    cv_rate_sigma_dps: float = 10.0
     use_gps: bool = True
     use_gps_vel: bool = True
     use_attitude: bool = True
     use_baro: bool = True
+    use_mag: bool = True
+    mag_with_attitude: bool = False
     baro_bias_from_fix: bool = False
     fc_attitude_error_state: bool = True
     fc_att_error_sigma_deg: tuple[float, ...] = (0.8, 0.8, 1.8)
@@ -271,6 +294,7 @@ class SlamConfig:
     ins_sigma_attitude: float = 0.03
     ins_sigma_baro: float = 0.5
     ins_sigma_baro_bias: float = 0.05
+    ins_sigma_mag: float = 3.0
     ins_gate_scale: float = 4.0
 
     def __post_init__(self) -> None:
@@ -313,6 +337,14 @@ class SlamConfig:
                 "map_att_sigma_deg must be three finite values > 0 (deg; roll, pitch, yaw), got "
                 f"{self.map_att_sigma_deg!r}"
             )
+        if self.motion_model not in MOTION_MODELS:
+            raise ValueError(
+                f"motion_model must be one of {MOTION_MODELS}, got {self.motion_model!r}"
+            )
+        for name in ("cv_sigma_accel", "cv_sigma_alpha", "cv_rate_sigma_dps"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite value > 0, got {v}")
         if self.matcher not in MATCHERS:
             raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
         if self.patch_size < 5 or self.patch_size % 2 == 0:
@@ -356,6 +388,7 @@ class SlamConfig:
             sigma_attitude=self.ins_sigma_attitude,
             sigma_baro=self.ins_sigma_baro,
             sigma_baro_bias=self.ins_sigma_baro_bias,
+            sigma_mag=self.ins_sigma_mag,
             gate_scale=self.ins_gate_scale,
         )
 

@@ -555,6 +555,104 @@ def _latest(
     return hi - 1, valid, (hi - lo).astype(np.int32)
 
 
+def _aux_samples(
+    dataset: Dataset, streams: Sequence[str], t0: int, t_prev: np.ndarray, t_k: np.ndarray
+) -> tuple[dict[str, AuxSamples], list[str]]:
+    """The latest new sample of each auxiliary stream per step, and the streams missing."""
+    aux: dict[str, AuxSamples] = {}
+    missing: list[str] = []
+    for name in dict.fromkeys(streams):
+        if name == "imu":
+            continue
+        st_ = dataset.streams.get(name)
+        if st_ is None or len(st_) == 0:
+            missing.append(name)
+            continue
+        _check_sorted(st_.t_ns, name)
+        u = _rel_s(st_.t_ns, t0)
+        last, valid, count = _latest(u, t_prev, t_k)
+        # Slots without a new sample hold the most recent earlier one (or sample 0): finite.
+        src_idx = np.clip(last, 0, len(st_) - 1)
+        values = {f: _field_dtype(v)[src_idx] for f, v in st_.fields.items()}
+        t_s = np.where(valid, u[src_idx], t_k)
+        aux[name] = AuxSamples(
+            values=values,
+            valid=valid,
+            age=np.where(valid, t_k - t_s, 0.0),
+            t=t_s,
+            index=np.where(valid, src_idx, -1).astype(np.int32),
+            count=count,
+        )
+    return aux, missing
+
+
+def _steps_without_imu(
+    dataset: Dataset,
+    off: float,
+    streams: Sequence[str],
+    camera: str,
+    t0_ns: int | None,
+    window_ns: tuple[int | None, int | None] | None,
+) -> ReplaySteps:
+    """:func:`build_replay_steps` for a flight without an IMU: one empty IMU slot per step
+    (``imu_mask`` False, ``imu_dt`` 0, ``imu_gap`` True where the frame interval is > 0), time
+    origin the first frame on the telemetry clock; ``dt_frame`` is what a motion model without
+    inputs (constant velocity) propagates over."""
+    cam = dataset.images[camera]
+    _check_sorted(cam.t_ns, camera)
+    src = dataset.source or "dataset"
+    if len(cam) == 0:
+        raise DatasetError(f"{src}: image stream {camera!r} has no frames")
+    t0 = int(cam.t_ns[0] + round(off * 1e9)) if t0_ns is None else int(t0_ns)
+    t_cam_all = _rel_s(cam.t_ns, t0)
+    t_all = t_cam_all + off
+    keep = np.ones(t_all.shape, bool)
+    if window_ns is not None:
+        w0, w1 = window_ns
+        if w0 is not None:
+            keep &= t_all >= (int(w0) - t0) * 1e-9
+        if w1 is not None:
+            keep &= t_all < (int(w1) - t0) * 1e-9
+    frame_index = np.flatnonzero(keep)
+    n = frame_index.shape[0]
+    if n == 0:
+        raise DatasetError(f"{src}: no frames inside the window")
+    t_k = t_all[frame_index]
+    t_prev = np.concatenate([t_k[:1], t_k[:-1]])
+    dt_frame = t_k - t_prev
+    aux, missing = _aux_samples(dataset, streams, t0, t_prev, t_k)
+    info = ReplayInfo(
+        t0_ns=t0,
+        t_offset_cam_to_imu=off,
+        camera=camera,
+        max_imu_per_step=1,
+        k_computed=True,
+        aux_streams=tuple(aux),
+        n_frames_total=len(cam),
+        missing_streams=tuple(missing) + ("imu",),
+        warnings=("no IMU stream: every step's IMU slot is empty",),
+    )
+    z3 = np.zeros((n, 1, 3))
+    return ReplaySteps(
+        frame_index=frame_index.astype(np.int32),
+        t=t_k,
+        t_cam=t_cam_all[frame_index],
+        dt_frame=dt_frame,
+        step_valid=np.ones(n, bool),
+        imu_accel=z3,
+        imu_gyro=z3.copy(),
+        imu_dt=np.zeros((n, 1)),
+        imu_mask=np.zeros((n, 1), bool),
+        imu_t_start=t_k[:, None].copy(),
+        imu_t_end=t_k[:, None].copy(),
+        imu_index=np.full((n, 1), -1, np.int32),
+        imu_count=np.zeros(n, np.int32),
+        imu_gap=dt_frame > 0,
+        aux=aux,
+        info=info,
+    )
+
+
 def build_replay_steps(
     dataset: Dataset,
     t_offset_cam_to_imu: float = 0.0,
@@ -566,11 +664,15 @@ def build_replay_steps(
     imu_max_hold_s: float | None = None,
     window_ns: tuple[int | None, int | None] | None = None,
     imu_stamp: str | None = None,
+    require_imu: bool = True,
 ) -> ReplaySteps:
     """Fixed-shape per-frame steps for jit-compiled filters (see :class:`ReplaySteps`).
 
     Args:
         dataset: needs ``streams["imu"]`` (accel, gyro) and ``images[camera]``.
+        require_imu: False lets a dataset without an ``imu`` stream through: every step then
+            has one empty IMU slot (for motion models without inputs, e.g. the SLAM's
+            constant-velocity robot); the time origin is the first frame.
         t_offset_cam_to_imu: seconds, ``t_imu = t_cam + t_offset_cam_to_imu``.
         max_imu_per_step: K; None computes it from the data (the largest step). If given and a
             step needs more slots, DatasetError names the step.
@@ -591,11 +693,16 @@ def build_replay_steps(
     Frames before the first IMU stamp or after the end of IMU coverage are dropped; the counts
     are in ``info`` and a ``UserWarning`` is issued.
     """
-    dataset.require("imu")
+    if require_imu or "imu" in dataset.streams:
+        dataset.require("imu")
     if camera not in dataset.images:
         raise DatasetError(
             f"{dataset.source or 'dataset'}: no image stream {camera!r} "
             f"(have: {sorted(dataset.images)})"
+        )
+    if "imu" not in dataset.streams:
+        return _steps_without_imu(
+            dataset, float(t_offset_cam_to_imu), streams, camera, t0_ns, window_ns
         )
     imu = dataset.streams["imu"]
     for f in ("accel", "gyro"):
@@ -692,30 +799,7 @@ def build_replay_steps(
     st = np.where(mask, st, t_k[:, None])
     en = np.where(mask, en, t_k[:, None])
 
-    aux: dict[str, AuxSamples] = {}
-    missing: list[str] = []
-    for name in dict.fromkeys(streams):
-        if name == "imu":
-            continue
-        st_ = dataset.streams.get(name)
-        if st_ is None or len(st_) == 0:
-            missing.append(name)
-            continue
-        _check_sorted(st_.t_ns, name)
-        u = _rel_s(st_.t_ns, t0)
-        last, valid, count = _latest(u, t_prev, t_k)
-        # Slots without a new sample hold the most recent earlier one (or sample 0): finite.
-        src_idx = np.clip(last, 0, len(st_) - 1)
-        values = {f: _field_dtype(v)[src_idx] for f, v in st_.fields.items()}
-        t_s = np.where(valid, u[src_idx], t_k)
-        aux[name] = AuxSamples(
-            values=values,
-            valid=valid,
-            age=np.where(valid, t_k - t_s, 0.0),
-            t=t_s,
-            index=np.where(valid, src_idx, -1).astype(np.int32),
-            count=count,
-        )
+    aux, missing = _aux_samples(dataset, streams, t0, t_prev, t_k)
     n_imu_before = int(np.searchsorted(start, t_k[0], side="left"))
     info = ReplayInfo(
         t0_ns=t0,

@@ -6,7 +6,9 @@
 2. resolves the camera calibration: a calibration YAML (``jvslam calibrate``), ``"truth"``
    (a simulated file's recorded calibration, for ablations), or None: the file's camera_info
    plus the time offset and mount rotation estimated by :mod:`jvslam.calibration`;
-3. builds the fixed-shape replay at the calibrated clock offset and runs
+3. where a magnetometer is fused (no FC attitude fused, :func:`jvslam.filters.mag_in_use`),
+   calibrates its field and hard-iron offset on the flight (:func:`magnetometer_for_run`);
+   builds the fixed-shape replay at the calibrated clock offset and runs
    :func:`jvslam.filters.run_slam` chunk by chunk (frames decoded per chunk: memory bounded);
 4. runs the INS-only filter on the same replay and takes the GPS fixes and the flight
    controller's attitude as they are, as references;
@@ -39,7 +41,7 @@ from jvslam.pipeline._truth import (
     quat_angle_deg,
 )
 
-__all__ = ["run_flight", "resolve_calibration", "score_run", "RunError"]
+__all__ = ["run_flight", "resolve_calibration", "magnetometer_for_run", "score_run", "RunError"]
 
 
 class RunError(Exception):
@@ -166,6 +168,96 @@ def _calibration_from_file(cal: Any, ds) -> Any:
             **kw,
         )
     raise RunError(f"{ds.source}: cannot use a calibration of type {type(cal).__name__}")
+
+
+def magnetometer_for_run(
+    ds, steps, meas, cfg, log: Callable[[str], None] = _log
+) -> tuple[Any, dict]:
+    """The magnetometer calibration ``run_slam`` fuses (or None) and a summary entry.
+
+    Only where :func:`jvslam.filters.mag_in_use` would fuse it (``use_mag``, a ``mag`` stream,
+    no FC attitude fused unless ``mag_with_attitude``). The attitude reference of the fit
+    (:func:`jvslam.calibration.calibrate_magnetometer`): with GPS, the INS solution without FC
+    attitude and magnetometer after its first 30 s (its yaw comes from the GPS velocity and
+    the accelerometer; on simulated flights it calibrates the declination to 0.1 deg, the FC
+    attitude only to its own ~1.3 deg yaw error: experiments/bench_mag.py); without GPS or
+    IMU, the FC attitude stream. A fit that fails or sees less than 120 deg of headings is not
+    used, with a warning.
+    """
+    from jvslam.filters import (
+        INS_UPDATERS,
+        MagnetometerCalibration,
+        initial_ins_belief,
+        mag_in_use,
+        run_ins,
+    )
+
+    probe = MagnetometerCalibration(np.zeros(3), np.zeros(3))
+    if not cfg.use_mag or "mag" not in ds.streams:
+        return None, {"used": False, "reason": "no magnetometer" if cfg.use_mag else "use_mag off"}
+    if not mag_in_use(cfg, meas, probe):
+        why = "FC attitude fused (it contains the FC's own magnetometer; set mag_with_attitude)"
+        if not np.any(meas.mag_valid):
+            why = "no valid magnetometer sample"
+        return None, {"used": False, "reason": why}
+    from jvslam.calibration import CalibrationError, calibrate_magnetometer
+    from jvslam.filters._slam import _initial_without_attitude
+
+    t0 = time.perf_counter()
+    try:
+        has_imu = bool(np.any(np.asarray(steps.imu_mask)))
+        if has_imu and np.any(meas.gps_valid) and np.any(meas.gps_vel_valid):
+            no_att = meas._replace(attitude_valid=np.zeros_like(meas.attitude_valid))
+            b0 = _initial_without_attitude(initial_ins_belief(no_att), steps, no_att, cfg)
+            ups = tuple(u for u in INS_UPDATERS if u.name != "attitude")
+            ins = run_ins(steps, no_att, cfg.ins_noise(), b0, updaters=ups)
+            t_ns = steps.info.t0_ns + np.round(np.asarray(steps.t) * 1e9).astype(np.int64)
+            ok = np.asarray(steps.step_valid)
+            fit = calibrate_magnetometer(
+                ds, (t_ns[ok], np.asarray(ins.mean)[ok, 3:7]), skip_s=30.0,
+                source="INS (GPS, IMU, baro) without FC attitude",
+            )
+        else:
+            fit = calibrate_magnetometer(ds)
+    except CalibrationError as e:
+        log(f"warning: magnetometer not used: its calibration failed ({e})")
+        return None, {"used": False, "reason": f"calibration failed: {e}"}
+    entry = {"used": True, **fit.to_dict(), "calibration_s": time.perf_counter() - t0}
+    if fit.heading_span_deg < 120.0:
+        log(
+            f"warning: magnetometer not used: the flight covered {fit.heading_span_deg:.0f} deg "
+            "of headings, too few to separate the field from the hard-iron offset"
+        )
+        return None, entry | {"used": False, "reason": "heading span below 120 deg"}
+    log(
+        f"  magnetometer calibrated against the {fit.source}: {fit.strength_ut:.1f} uT, "
+        f"declination {fit.declination_deg:+.1f} deg, inclination {fit.inclination_deg:.1f} "
+        f"deg, hard iron {np.round(fit.hard_iron_ut, 1).tolist()} uT, residual "
+        f"{fit.residual_rms_ut:.2f} uT RMS"
+    )
+    return fit.calibration(), entry
+
+
+def ins_reference(steps, meas, cfg, magnetometer=None):
+    """The INS-only comparison run: the SLAM's robot model and the telemetry it fuses (the
+    same ``use_*`` switches, ``ins_*`` noise levels and magnetometer; the FC attitude as white
+    noise, the INS having no attitude-error state), no camera. Returns ``(InsOutput, the
+    updaters' names)``."""
+    from jvslam.filters import INS_UPDATERS, MagnetometerUpdater, initial_ins_belief, run_ins
+    from jvslam.filters._slam import _initial_without_attitude, _robot_only_measurements
+
+    use = {"gps": cfg.use_gps, "gps_vel": cfg.use_gps_vel, "attitude": cfg.use_attitude,
+           "baro": cfg.use_baro}
+    ups = tuple(u for u in INS_UPDATERS if use[u.name])
+    mag = magnetometer if cfg.use_mag else None
+    if mag is not None:
+        ups = ups + (MagnetometerUpdater(mag),)
+    m = _robot_only_measurements(meas, cfg.replace(use_mag=mag is not None))
+    noise = cfg.ins_noise()
+    b0 = initial_ins_belief(m, noise, baro_bias_from_fix=cfg.baro_bias_from_fix)
+    if not cfg.use_attitude or not np.any(m.attitude_valid):
+        b0 = _initial_without_attitude(b0, steps, m, cfg, mag)
+    return run_ins(steps, m, noise, b0, updaters=ups), tuple(u.name for u in ups)
 
 
 def _camera_info(ds):
@@ -297,15 +389,10 @@ def run_flight(
         compare: also run the INS-only filter and score GPS alone / the flight controller.
         settle_s: seconds at the start left out of the scores (initial convergence).
     """
-    from jvslam.filters import (
-        describe_ins_status,
-        initial_ins_belief,
-        prepare_ins_measurements,
-        run_ins,
-    )
+    from jvslam.filters import describe_ins_status, prepare_ins_measurements
 
     try:
-        from jvslam.filters import SlamConfig, run_slam
+        from jvslam.filters import SlamConfig, resolve_motion_model, run_slam
     except ImportError as e:  # pragma: no cover - a build without the SLAM filter
         raise RunError(f"this jvslam build has no EKF-SLAM filter ({e})") from e
     from jvslam.io import Dataset, build_replay_steps, load_frames, read_mcap
@@ -323,8 +410,6 @@ def run_flight(
         timings["read_s"] = time.perf_counter() - t
     if not ds.images:
         raise RunError(f"{ds.source}: no camera stream; EKF-SLAM needs frames")
-    if "imu" not in ds.streams:
-        raise RunError(f"{ds.source}: no IMU stream; EKF-SLAM here propagates with the IMU")
     if config is None:
         cfg = SlamConfig()
     elif isinstance(config, str | Path):
@@ -334,14 +419,33 @@ def run_flight(
         cfg = SlamConfig.from_toml(p)
     else:
         cfg = config
+    if "imu" not in ds.streams and cfg.motion_model == "inertial":
+        raise RunError(
+            f"{ds.source}: no IMU stream for motion_model = 'inertial'; use 'constant_velocity' "
+            "or 'auto' (the default picks it for flights without an IMU)"
+        )
     calib, calib_source = resolve_calibration(ds, calibration, log)
-    steps = build_replay_steps(ds, t_offset_cam_to_imu=float(calib.t_offset_cam_to_imu))
+    steps = build_replay_steps(
+        ds, t_offset_cam_to_imu=float(calib.t_offset_cam_to_imu), require_imu=False
+    )
+    try:
+        cfg = resolve_motion_model(cfg, steps)
+    except ValueError as e:
+        raise RunError(f"{ds.source}: {e}") from e
+    has_imu = cfg.motion_model == "inertial"
     ref = ds.reference_lla if ds.reference_lla is not None else (0.0, 0.0, 0.0)
     meas = prepare_ins_measurements(steps, ref)
     mode = "gps-aided" if bool(np.any(meas.gps_valid)) else "visual-inertial"
+    if not has_imu:
+        mode = ("gps-aided" if bool(np.any(meas.gps_valid)) else "visual") + ", no IMU"
+    t = time.perf_counter()
+    mag_cal, mag_entry = magnetometer_for_run(ds, steps, meas, cfg, log)
+    if mag_entry.get("used"):
+        timings["magnetometer_s"] = time.perf_counter() - t
     log(
-        f"{ds.source}: {len(steps)} frames, {mode}, calibration {calib_source}; "
-        f"map {cfg.map_capacity} EKF slots / {cfg.persistent_capacity} persistent landmarks"
+        f"{ds.source}: {len(steps)} frames, {mode}, {cfg.motion_model.replace('_', '-')} robot, "
+        f"calibration {calib_source}; map {cfg.map_capacity} EKF slots / "
+        f"{cfg.persistent_capacity} persistent landmarks"
     )
 
     bar = None
@@ -367,6 +471,7 @@ def run_flight(
             calib,
             cfg,
             progress=on_progress,
+            magnetometer=mag_cal,
         )
     )
     timings["slam_s"] = time.perf_counter() - t
@@ -383,16 +488,16 @@ def run_flight(
         }
     }
     ins = None
-    if compare:
+    if compare and has_imu:  # the INS-only reference needs the IMU
         t = time.perf_counter()
-        b_ins = initial_ins_belief(meas, baro_bias_from_fix=cfg.baro_bias_from_fix)
-        ins = _LOAD["ins"] if _LOAD else run_ins(steps, meas, belief0=b_ins)
+        ins, ins_names = (_LOAD["ins"], None) if _LOAD else ins_reference(steps, meas, cfg, mag_cal)
         timings["ins_s"] = time.perf_counter() - t
         tracks["ins"] = {
             "t_ns": t_ns[valid],
             "p": np.asarray(ins.mean)[valid, 0:3],
             "q": np.asarray(ins.mean)[valid, 3:7],
         }
+    if compare:
         g = gps_track(ds)
         if g is not None and mode == "gps-aided":
             tracks["gps"] = {"t_ns": g.t_ns, "p": g.p_ned, "q": None}
@@ -416,12 +521,14 @@ def run_flight(
         "flight": str(ds.source),
         "frames": int(np.sum(valid)),
         "mode": mode,
+        "motion_model": cfg.motion_model,
         "calibration": {
             "source": calib_source,
             "t_offset_cam_to_imu_s": float(calib.t_offset_cam_to_imu),
             "R_cam_from_body": np.asarray(calib.R_cam_from_body).tolist(),
             **_online_calibration(out, calib, cfg, valid),
         },
+        "magnetometer": mag_entry,
         "config": cfg.to_dict(),
         "metrics": scores,
         "ratios": _ratios(scores),
@@ -459,7 +566,7 @@ def run_flight(
             f"(fx {cal['fx_refined']:.1f} px){k1}"
         )
     if ins is not None:
-        summary["ins_status"] = describe_ins_status(np.asarray(ins.status))
+        summary["ins_status"] = describe_ins_status(np.asarray(ins.status), ins_names)
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
