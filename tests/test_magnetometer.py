@@ -203,3 +203,26 @@ def test_mag_in_use_follows_the_fc_attitude():
     assert mag_in_use(SlamConfig(use_attitude=False), meas, cal)
     assert not mag_in_use(SlamConfig(use_attitude=False), meas, None)
     assert not mag_in_use(SlamConfig(use_attitude=False, use_mag=False), meas, cal)
+
+
+def test_run_calibrates_the_magnetometer_only_where_it_is_fused(sim):
+    """``jvslam run``'s step: with the FC attitude fused the magnetometer is left out (and
+    says why); without it the field is fitted against the INS without FC attitude, whose
+    declination is closer to the truth than the FC attitude's own."""
+    from jvslam.pipeline._run import magnetometer_for_run
+
+    ds, steps, meas, true = sim
+    cal, entry = magnetometer_for_run(ds, steps, meas, SlamConfig(), log=lambda m: None)
+    assert cal is None and not entry["used"] and "FC attitude fused" in entry["reason"]
+    cal, entry = magnetometer_for_run(
+        ds, steps, meas, SlamConfig(use_attitude=False), log=lambda m: None
+    )
+    assert entry["used"] and entry["source"].startswith("INS")
+    decl = lambda m: np.degrees(np.arctan2(m[1], m[0]))  # noqa: E731
+    err = abs(decl(cal.field_ned_ut) - decl(true.field_ned_ut))
+    assert err < 0.5, entry
+    assert np.linalg.norm(np.asarray(cal.hard_iron_ut) - true.hard_iron_ut) < 0.5
+    off, entry = magnetometer_for_run(
+        ds, steps, meas, SlamConfig(use_attitude=False, use_mag=False), log=lambda m: None
+    )
+    assert off is None and entry["reason"] == "use_mag off"

@@ -1,4 +1,4 @@
-"""``jvslam run``: EKF-SLAM over a flight (camera + IMU + GPS / attitude / baro), with outputs.
+"""``jvslam run``: EKF-SLAM over a flight (camera + IMU + GPS / attitude / baro / magnetometer).
 
 Writes to --out: trajectory.tum (body pose in NED, telemetry clock), slam.mcap (open it in
 Foxglove: poses, landmarks, the camera image with search ellipses), summary.json (metrics,
@@ -10,6 +10,11 @@ flight controller's attitude.
 Calibration: --calibration CALIB.yaml (from 'jvslam calibrate'), --calibration truth (a
 simulated file's recorded calibration: ablations only), or nothing: the time offset and camera
 mount rotation are then estimated from the flight.
+
+Sensors: each telemetry stream is used when present (switches in --config). The magnetometer is
+fused where no flight-controller attitude is (that attitude already contains the FC's own
+magnetometer), after fitting its field and hard-iron offset on the flight. A flight without an
+IMU runs a constant-velocity robot (motion_model = "auto"; no INS reference then).
 """
 
 from __future__ import annotations
@@ -63,6 +68,16 @@ def print_summary(s: dict, pr=print) -> None:
     m = s.get("metrics", {})
     pr(f"jvslam run: {s['flight']} ({s['frames']} frames, {s['mode']})")
     pr(f"  calibration: {s['calibration']['source']}")
+    mg = s.get("magnetometer") or {}
+    if mg.get("used"):
+        pr(
+            f"  magnetometer: fused; {mg['strength_ut']:.1f} uT, declination "
+            f"{mg['declination_deg']:+.1f} deg, hard iron "
+            + ", ".join(f"{v:.1f}" for v in mg["hard_iron_ut"])
+            + f" uT (fitted against the {mg['source']})"
+        )
+    elif mg.get("reason") and mg.get("reason") != "no magnetometer":
+        pr(f"  magnetometer: not fused ({mg['reason']})")
     mp = s.get("map", {})
     pr(
         f"  map: median {mp.get('active_median')} active landmarks, {mp.get('n_new', 0)} created, "

@@ -496,9 +496,13 @@ class GpsVelocityUpdater(RobotUpdater):
 
 def _attitude_before(x: Array, inp: InsInputs, layout: StateLayout, age: Array) -> Array:
     """The body attitude ``age`` seconds before the step's end, rotated back by the step's last
-    bias-corrected gyro sample (first order)."""
-    w_last = _last_imu(inp.gyro, inp.mask)
-    return quat_multiply(x[layout["q"]], quat_exp(-(w_last - x[layout["bg"]]) * age))
+    bias-corrected gyro sample (first order), or by the state's angular rate ``w`` where the
+    layout has one (the constant-velocity robot, no IMU)."""
+    if "w" in dict(layout.blocks):
+        rate = x[layout["w"]]
+    else:
+        rate = _last_imu(inp.gyro, inp.mask) - x[layout["bg"]]
+    return quat_multiply(x[layout["q"]], quat_exp(-rate * age))
 
 
 class AttitudeUpdater(RobotUpdater):

@@ -285,13 +285,28 @@ class AttitudeErrorUpdater(AttitudeUpdater):
         return attitude_quat_innovation(inp.q_attitude, q_fc_pred)
 
 
+class _RateAttitudeUpdater(AttitudeUpdater):
+    """FC attitude at its sample time through the state's angular rate (no IMU)."""
+
+    columns: ClassVar[tuple[str, ...]] = ("q", "w")
+
+
+class _RateAttitudeErrorUpdater(AttitudeErrorUpdater):
+    columns: ClassVar[tuple[str, ...]] = ("q", "att_error", "w")
+
+
+class _RateMagnetometerUpdater(MagnetometerUpdater):
+    columns: ClassVar[tuple[str, ...]] = ("q", "w")
+
+
 def _updaters(config: SlamConfig, mag: MagnetometerCalibration | None = None):
+    cv = config.motion_model == "constant_velocity"  # attitude samples back through w
     u = []
-    att = (
-        AttitudeErrorUpdater(white_sigma=float(config.fc_att_white_sigma))
-        if config.fc_attitude_error_state
-        else AttitudeUpdater()
-    )
+    if config.fc_attitude_error_state:
+        cls = _RateAttitudeErrorUpdater if cv else AttitudeErrorUpdater
+        att = cls(white_sigma=float(config.fc_att_white_sigma))
+    else:
+        att = _RateAttitudeUpdater() if cv else AttitudeUpdater()
     for use, upd in (
         (config.use_gps, GpsPositionUpdater()),
         (config.use_gps_vel, GpsVelocityUpdater()),
@@ -301,7 +316,7 @@ def _updaters(config: SlamConfig, mag: MagnetometerCalibration | None = None):
         if use:
             u.append(upd)
     if config.use_mag and mag is not None:
-        u.append(MagnetometerUpdater(mag))
+        u.append(_RateMagnetometerUpdater(mag) if cv else MagnetometerUpdater(mag))
     return tuple(u)
 
 

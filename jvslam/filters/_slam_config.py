@@ -260,8 +260,8 @@ class SlamConfig:
     min_image_std: float = 0.01
     frozen_threshold: float = 1e-4
     motion_model: str = "auto"
-    cv_sigma_accel: float = 2.0
-    cv_sigma_alpha: float = 0.5
+    cv_sigma_accel: float = 5.0
+    cv_sigma_alpha: float = 2.0
     cv_rate_sigma_dps: float = 10.0
     use_gps: bool = True
     use_gps_vel: bool = True

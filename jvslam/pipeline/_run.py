@@ -435,9 +435,10 @@ def run_flight(
     has_imu = cfg.motion_model == "inertial"
     ref = ds.reference_lla if ds.reference_lla is not None else (0.0, 0.0, 0.0)
     meas = prepare_ins_measurements(steps, ref)
-    mode = "gps-aided" if bool(np.any(meas.gps_valid)) else "visual-inertial"
+    gps_aided = bool(np.any(meas.gps_valid))
+    mode = "gps-aided" if gps_aided else "visual-inertial"
     if not has_imu:
-        mode = ("gps-aided" if bool(np.any(meas.gps_valid)) else "visual") + ", no IMU"
+        mode = ("gps-aided" if gps_aided else "visual") + ", no IMU"
     t = time.perf_counter()
     mag_cal, mag_entry = magnetometer_for_run(ds, steps, meas, cfg, log)
     if mag_entry.get("used"):
@@ -499,7 +500,7 @@ def run_flight(
         }
     if compare:
         g = gps_track(ds)
-        if g is not None and mode == "gps-aided":
+        if g is not None and gps_aided:
             tracks["gps"] = {"t_ns": g.t_ns, "p": g.p_ned, "q": None}
         a = fc_attitude_track(ds)
         if a is not None:
