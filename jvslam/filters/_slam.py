@@ -1182,7 +1182,15 @@ def slam_step(
     )
     good = n_match >= config.persist_min_matches
     out_long = slots.active & (n_unseen >= config.out_of_view_steps)
-    delete = (too_big | neg_rho | bad_ratio | ((behind | out_long) & ~good)) & slots.active
+    # a slot whose own variances went negative or non-finite (rounding in a badly conditioned
+    # P) is removed: marginalising it out is exact for the rest of the state
+    d_lm = jnp.diagonal(P)[lm_idx]  # (L, 6)
+    degenerate = slots.active & (
+        jnp.any(~jnp.isfinite(d_lm), 1) | jnp.any(d_lm < -1e-9 * (1.0 + jnp.abs(d_lm).max()), 1)
+    )
+    delete = (
+        too_big | neg_rho | bad_ratio | degenerate | ((behind | out_long) & ~good)
+    ) & slots.active
     leave = slots.active & ~delete & (behind | out_long) & good
 
     # persistent-map candidates for re-entry (predicted visible, not in the EKF)
@@ -1601,8 +1609,9 @@ def _robot_only_measurements(meas: InsMeasurements, config: SlamConfig) -> InsMe
 
 def resolve_motion_model(config: SlamConfig, steps) -> SlamConfig:
     """``config`` with ``motion_model = "auto"`` resolved: ``"inertial"`` when the replay has
-    IMU samples, else ``"constant_velocity"``. An inertial model on a replay without IMU
-    samples raises ValueError."""
+    IMU samples, else ``"constant_velocity"`` (which re-enters persistent landmarks with
+    ``reentry = "relative"`` instead of ``"map_frame"``, see docs/slam.md "Flights without an
+    IMU"). An inertial model on a replay without IMU samples raises ValueError."""
     has_imu = bool(np.any(np.asarray(steps.imu_mask)))
     mm = config.motion_model
     if mm == "auto":
@@ -1612,7 +1621,13 @@ def resolve_motion_model(config: SlamConfig, steps) -> SlamConfig:
             "run_slam: the replay has no IMU samples; use motion_model = 'constant_velocity' "
             "(or 'auto')"
         )
-    return config if mm == config.motion_model else config.replace(motion_model=mm)
+    kw = {} if mm == config.motion_model else {"motion_model": mm}
+    if mm == "constant_velocity" and config.reentry == "map_frame":
+        # the map-frame consider state broke the covariance's conditioning without IMU
+        # (seed 104: P indefinite after 290 s, then divergence; "relative" kept it): the
+        # constant-velocity robot re-enters landmarks relative to its current position
+        kw["reentry"] = "relative"
+    return config.replace(**kw) if kw else config
 
 
 def mag_in_use(

@@ -123,6 +123,8 @@ class SlamConfig:
             frozen point has become a bad linearisation); 0 never re-linearises.
         reparam_threshold: inverse depth -> Euclidean when the linearity index is below this
             (Civera et al. 2008: 0.1).
+            A landmark whose own variances turn negative or non-finite (rounding in a badly
+            conditioned covariance) is deleted.
         kill_ratio: delete after ``kill_min_searches`` searches when matched/searched < this.
         kill_min_searches: see above.
         out_of_view_steps: a landmark not predicted visible for this many frames leaves the
@@ -167,7 +169,9 @@ class SlamConfig:
             (MonoSLAM's constant linear and angular velocity, for flights without an IMU: the
             state gains the body angular rate ``w``; GPS velocity, FC attitude, magnetometer
             and the camera observe it) or ``"auto"`` (inertial when the replay has IMU
-            samples, else constant velocity; ``run_slam`` resolves it).
+            samples, else constant velocity; ``run_slam`` resolves it). The constant-velocity
+            robot re-enters persistent landmarks with ``reentry = "relative"``: with
+            ``"map_frame"`` its covariance became indefinite on one of five 5-minute flights.
         cv_sigma_accel: constant-velocity model's white linear acceleration (m/s^2/sqrt(Hz),
             NED): a small UAV's turns and gusts.
         cv_sigma_alpha: its white angular acceleration (rad/s^2/sqrt(Hz), body).

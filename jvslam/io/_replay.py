@@ -586,6 +586,20 @@ def _aux_samples(
     return aux, missing
 
 
+def _in_window(
+    t_all: np.ndarray, t0: int, window_ns: tuple[int | None, int | None] | None
+) -> np.ndarray:
+    """Frames (telemetry-clock times ``t_all``, s since ``t0``) inside ``start <= t < stop``."""
+    keep = np.ones(t_all.shape, bool)
+    if window_ns is not None:
+        w0, w1 = window_ns
+        if w0 is not None:
+            keep &= t_all >= (int(w0) - t0) * 1e-9
+        if w1 is not None:
+            keep &= t_all < (int(w1) - t0) * 1e-9
+    return keep
+
+
 def _steps_without_imu(
     dataset: Dataset,
     off: float,
@@ -606,13 +620,7 @@ def _steps_without_imu(
     t0 = int(cam.t_ns[0] + round(off * 1e9)) if t0_ns is None else int(t0_ns)
     t_cam_all = _rel_s(cam.t_ns, t0)
     t_all = t_cam_all + off
-    keep = np.ones(t_all.shape, bool)
-    if window_ns is not None:
-        w0, w1 = window_ns
-        if w0 is not None:
-            keep &= t_all >= (int(w0) - t0) * 1e-9
-        if w1 is not None:
-            keep &= t_all < (int(w1) - t0) * 1e-9
+    keep = _in_window(t_all, t0, window_ns)
     frame_index = np.flatnonzero(keep)
     n = frame_index.shape[0]
     if n == 0:
@@ -736,13 +744,7 @@ def build_replay_steps(
     # Frames on the telemetry clock; keep those inside IMU coverage [s_0, end_last].
     t_cam_all = _rel_s(cam.t_ns, t0)
     t_all = t_cam_all + off
-    keep = np.ones(t_all.shape, bool)
-    if window_ns is not None:
-        w0, w1 = window_ns
-        if w0 is not None:
-            keep &= t_all >= (int(w0) - t0) * 1e-9
-        if w1 is not None:
-            keep &= t_all < (int(w1) - t0) * 1e-9
+    keep = _in_window(t_all, t0, window_ns)
     before = keep & (t_all < start[0])
     after = keep & (t_all > end[-1])
     keep &= ~before & ~after
