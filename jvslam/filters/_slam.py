@@ -761,8 +761,11 @@ def _write_rows(
 ) -> tuple[Array, Array]:
     """Write full rows ``rows`` (k, n) of P at state indices ``idx`` (k,) (``n``: dropped)
     with write order ``level`` (their columns are synced by :func:`_sync_columns`). With
-    ``pose_idx`` the camera-pose rows' entries in these columns are updated too (later
-    blocks of the step are built from the pose rows)."""
+    ``pose_idx`` those rows' entries in these columns are updated too: the rows that later
+    blocks of the step are built from (camera pose, map_att, ground plane), which must see
+    every earlier write of the step (until session 17 the map_att and ground rows did not:
+    a re-entry after a conversion in the same step mixed the converted slot's old and new
+    coordinates in its cross-covariance, and P could become indefinite)."""
     P = P.at[idx, :].set(rows, mode="drop")
     order = order.at[idx].set(level, mode="drop")
     if pose_idx is not None:
@@ -1163,11 +1166,17 @@ def slam_step(
     # Covariance writes below are row writes: each block rewritten this step (conversions,
     # re-entries, new landmarks) writes its full rows with a write order; the columns are
     # synced once at the end (_sync_columns, fused with the symmetrisation and the zeroing
-    # of removed slots). Between writes the only other rows read are the camera-pose rows,
-    # which are kept current explicitly.
+    # of removed slots). Between writes the only other rows read are the camera pose, the
+    # map_att and the ground-plane rows, which are kept current explicitly (read_rows).
     order = jnp.zeros((n,), jnp.int8)
+    # rows read after the writes below (re-entry: p and map_att; new landmarks: the camera
+    # pose and the ground plane) are kept current through every write of this step
+    names_l = dict(layout.blocks)
+    read_rows = np.unique(np.concatenate(
+        [pidx] + [np.asarray(layout.indices(b)) for b in ("map_att", "ground") if b in names_l]
+    )).astype(np.int32)
     P, x, order, convert, pieces_ok = _convert_rows(
-        P, x, order, layout, convert, 2 * config.max_new_per_step, pidx
+        P, x, order, layout, convert, 2 * config.max_new_per_step, read_rows
     )
     euclid = euclid | convert
     lms = layout.landmarks(x)
@@ -1385,7 +1394,7 @@ def slam_step(
             P, re_idx, jnp.asarray(layout.indices("p")), blk, config.reentry == "relative"
         )
     pieces_ok = pieces_ok & jnp.all(jnp.isfinite(rows_re))
-    P, order = _write_rows(P, order, re_idx.reshape(-1), rows_re, 2, pidx)
+    P, order = _write_rows(P, order, re_idx.reshape(-1), rows_re, 2, read_rows)
     re_w = jnp.where(re_ok, re_slot, L)
     active = active.at[re_w].set(True, mode="drop")
     euclid = euclid.at[re_w].set(True, mode="drop")
@@ -1609,9 +1618,8 @@ def _robot_only_measurements(meas: InsMeasurements, config: SlamConfig) -> InsMe
 
 def resolve_motion_model(config: SlamConfig, steps) -> SlamConfig:
     """``config`` with ``motion_model = "auto"`` resolved: ``"inertial"`` when the replay has
-    IMU samples, else ``"constant_velocity"`` (which re-enters persistent landmarks with
-    ``reentry = "relative"`` instead of ``"map_frame"``, see docs/slam.md "Flights without an
-    IMU"). An inertial model on a replay without IMU samples raises ValueError."""
+    IMU samples, else ``"constant_velocity"``. An inertial model on a replay without IMU
+    samples raises ValueError."""
     has_imu = bool(np.any(np.asarray(steps.imu_mask)))
     mm = config.motion_model
     if mm == "auto":
@@ -1621,13 +1629,7 @@ def resolve_motion_model(config: SlamConfig, steps) -> SlamConfig:
             "run_slam: the replay has no IMU samples; use motion_model = 'constant_velocity' "
             "(or 'auto')"
         )
-    kw = {} if mm == config.motion_model else {"motion_model": mm}
-    if mm == "constant_velocity" and config.reentry == "map_frame":
-        # the map-frame consider state broke the covariance's conditioning without IMU
-        # (seed 104: P indefinite after 290 s, then divergence; "relative" kept it): the
-        # constant-velocity robot re-enters landmarks relative to its current position
-        kw["reentry"] = "relative"
-    return config.replace(**kw) if kw else config
+    return config if mm == config.motion_model else config.replace(motion_model=mm)
 
 
 def mag_in_use(

@@ -169,9 +169,7 @@ class SlamConfig:
             (MonoSLAM's constant linear and angular velocity, for flights without an IMU: the
             state gains the body angular rate ``w``; GPS velocity, FC attitude, magnetometer
             and the camera observe it) or ``"auto"`` (inertial when the replay has IMU
-            samples, else constant velocity; ``run_slam`` resolves it). The constant-velocity
-            robot re-enters persistent landmarks with ``reentry = "relative"``: with
-            ``"map_frame"`` its covariance became indefinite on one of five 5-minute flights.
+            samples, else constant velocity; ``run_slam`` resolves it).
         cv_sigma_accel: constant-velocity model's white linear acceleration (m/s^2/sqrt(Hz),
             NED): a small UAV's turns and gusts.
         cv_sigma_alpha: its white angular acceleration (rad/s^2/sqrt(Hz), body).
