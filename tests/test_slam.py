@@ -878,3 +878,75 @@ def test_constant_velocity_robot_transition_matches_finite_differences():
         x_pad = cv_process(cfg, noise, x, types.SimpleNamespace(
             step_valid=jnp.asarray(False), frame_dt=jnp.asarray(0.055)), layout)[0]
         np.testing.assert_allclose(x_pad, x, atol=1e-12)
+
+
+def test_reentry_after_a_conversion_in_the_same_step_equals_the_dense_sequence():
+    """A landmark converted to Euclidean and a persistent landmark re-entering (map frame) in
+    one step: the row-write scheme gives exactly the dense sequence T P T^T, then the
+    re-entry's linear map plus its own block, and stays positive semi-definite. Until session
+    17 the map_att rows were not kept current after the conversion, so the re-entry read the
+    converted slot's old coordinates (P indefinite after 290 s on a flight without IMU)."""
+    from jvslam._numerics import skew
+    from jvslam.filters._slam import (
+        _convert_rows,
+        _sync_columns,
+        _write_rows,
+        pose_indices,
+        reentry_rows,
+    )
+    from jvslam.models import idp_to_euclidean
+
+    cfg = SlamConfig(map_capacity=4, max_search=4)
+    layout = slam_layout(cfg)
+    assert "map_att" in dict(layout.blocks)
+    r, n = layout.robot_dim, layout.dim
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(3)
+        A = rng.normal(size=(n, n)) * 0.3
+        P = A @ A.T + 0.1 * np.eye(n)
+        s2 = np.asarray(layout.landmark_indices(2))
+        P[s2, :] = 0.0
+        P[:, s2] = 0.0  # the re-entering slot is empty
+        x = rng.normal(size=n)
+        x[3:7] = [1.0, 0.0, 0.0, 0.0]
+        s0 = np.asarray(layout.landmark_indices(0))
+        x[s0] = [10.0, -5.0, -40.0, 0.3, -0.2, 0.02]  # inverse depth, 50 m
+        x[s2] = 0.0
+        P, x = jnp.asarray(P), jnp.asarray(x)
+        pidx = pose_indices(layout)
+        read = np.unique(np.concatenate([pidx, layout.indices("map_att")])).astype(np.int32)
+        order = jnp.zeros((n,), jnp.int8)
+        convert = jnp.asarray([True, False, False, False])
+        P1, x1, order, conv, ok = _convert_rows(P, x, order, layout, convert, 2, read)
+        assert bool(conv[0]) and bool(ok)
+        ir = jnp.asarray(layout.indices("p", "map_att"))
+        pm_pt = jnp.asarray([[300.0, 40.0, 5.0]])
+        lev = pm_pt - x1[0:3]
+        J_re = jnp.concatenate([jnp.eye(3)[None], -skew(lev)], axis=2)  # (1, 3, 6)
+        blk = jnp.zeros((1, 6, 6)).at[0, 0:3, 0:3].set(jnp.diag(jnp.asarray([4.0, 5.0, 6.0])))
+        re_idx = jnp.asarray(s2)[None, :]
+        rows = reentry_rows(P1, re_idx, ir, blk, True, J_re)
+        P2, order = _write_rows(P1, order, re_idx.reshape(-1), rows, 2, read)
+        keep = jnp.ones((n,), bool)
+        Ps = np.asarray(_sync_columns(P2, order, keep, jnp.asarray(True), P))
+
+        # dense reference
+        T = np.eye(n)
+        Jc = np.asarray(jax.jacfwd(idp_to_euclidean)(x[s0]))
+        T[np.ix_(s0, s0)] = 0.0
+        T[np.ix_(s0[:3], s0)] = Jc
+        Pc = T @ np.asarray(P) @ T.T
+        M = np.eye(n)
+        M[s2, :] = 0.0
+        M[np.ix_(s2[:3], np.asarray(ir))] = np.asarray(J_re[0])
+        Pref = M @ Pc @ M.T
+        Pref[np.ix_(s2, s2)] += np.asarray(blk[0])
+        np.testing.assert_allclose(Ps, Pref, atol=1e-9 * np.abs(Pref).max())
+        assert np.linalg.eigvalsh(Ps).min() > -1e-9
+        # with only the camera pose rows kept current (the session-16 scheme) it differs
+        order = jnp.zeros((n,), jnp.int8)
+        P1o, _, order, _, _ = _convert_rows(P, x, order, layout, convert, 2, pidx)
+        rows_o = reentry_rows(P1o, re_idx, ir, blk, True, J_re)
+        P2o, order = _write_rows(P1o, order, re_idx.reshape(-1), rows_o, 2, pidx)
+        Pso = np.asarray(_sync_columns(P2o, order, keep, jnp.asarray(True), P))
+        assert np.abs(Pso - Pref).max() > 1e-3 * np.abs(Pref).max()
