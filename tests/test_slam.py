@@ -899,7 +899,7 @@ def test_reentry_after_a_conversion_in_the_same_step_equals_the_dense_sequence()
     cfg = SlamConfig(map_capacity=4, max_search=4)
     layout = slam_layout(cfg)
     assert "map_att" in dict(layout.blocks)
-    r, n = layout.robot_dim, layout.dim
+    n = layout.dim
     with jax.enable_x64(True):
         rng = np.random.default_rng(3)
         A = rng.normal(size=(n, n)) * 0.3
