@@ -1195,7 +1195,8 @@ def slam_step(
     # P) is removed: marginalising it out is exact for the rest of the state
     d_lm = jnp.diagonal(P)[lm_idx]  # (L, 6)
     degenerate = slots.active & (
-        jnp.any(~jnp.isfinite(d_lm), 1) | jnp.any(d_lm < -1e-9 * (1.0 + jnp.abs(d_lm).max()), 1)
+        jnp.any(~jnp.isfinite(d_lm), 1)
+        | jnp.any(d_lm < -1e-9 * (1.0 + jnp.abs(d_lm).max(1, keepdims=True)), 1)
     )
     delete = (
         too_big | neg_rho | bad_ratio | degenerate | ((behind | out_long) & ~good)
