@@ -48,6 +48,7 @@ from ._slam import describe_slam_status as describe_slam_status
 from ._slam import detect_corners as detect_corners
 from ._slam import initial_slam_state as initial_slam_state
 from ._slam import mag_in_use as mag_in_use
+from ._slam import mag_wanted as mag_wanted
 from ._slam import resolve_motion_model as resolve_motion_model
 from ._slam import run_slam as run_slam
 from ._slam import slam_layout as slam_layout

@@ -434,6 +434,14 @@ class RobotUpdater(eqx.Module):
     dof: ClassVar[int]
     columns: ClassVar[tuple[str, ...]]
 
+    def columns_in(self, layout: StateLayout) -> tuple[str, ...]:
+        """The blocks the residual depends on in ``layout``: ``columns``, with the gyro bias
+        replaced by the angular rate ``w`` where the layout has one (the attitude at a
+        sample's own time, :func:`_attitude_before`, then rotates back through ``w``)."""
+        if "w" in dict(layout.blocks) and "bg" in self.columns:
+            return tuple(c for c in self.columns if c != "bg") + ("w",)
+        return self.columns
+
     def valid(self, inp: InsInputs) -> Array:
         raise NotImplementedError
 
@@ -615,7 +623,7 @@ def robot_update(
     x = belief.mean
     rdim = layout.robot_dim
     xr = x[:rdim]
-    cols = layout.indices(*updater.columns)
+    cols = layout.indices(*updater.columns_in(layout))
 
     def res(xc):
         return updater.residual(xr.at[cols].set(xc), inp, layout)
@@ -676,7 +684,7 @@ def apply_robot_updates_stacked(
     xr = x[:rdim]
     rs, Hs, Rs, valids, finite = [], [], [], [], []
     for u in updaters:
-        cols = layout.indices(*u.columns)
+        cols = layout.indices(*u.columns_in(layout))
 
         def res(xc, u=u, cols=cols):
             return u.residual(xr.at[cols].set(xc), inp, layout)

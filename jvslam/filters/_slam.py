@@ -92,6 +92,7 @@ __all__ = [
     "SlamOutput",
     "SENSOR_NAMES",
     "mag_in_use",
+    "mag_wanted",
     "resolve_motion_model",
     "slam_layout",
     "initial_slam_state",
@@ -285,28 +286,13 @@ class AttitudeErrorUpdater(AttitudeUpdater):
         return attitude_quat_innovation(inp.q_attitude, q_fc_pred)
 
 
-class _RateAttitudeUpdater(AttitudeUpdater):
-    """FC attitude at its sample time through the state's angular rate (no IMU)."""
-
-    columns: ClassVar[tuple[str, ...]] = ("q", "w")
-
-
-class _RateAttitudeErrorUpdater(AttitudeErrorUpdater):
-    columns: ClassVar[tuple[str, ...]] = ("q", "att_error", "w")
-
-
-class _RateMagnetometerUpdater(MagnetometerUpdater):
-    columns: ClassVar[tuple[str, ...]] = ("q", "w")
-
-
 def _updaters(config: SlamConfig, mag: MagnetometerCalibration | None = None):
-    cv = config.motion_model == "constant_velocity"  # attitude samples back through w
     u = []
-    if config.fc_attitude_error_state:
-        cls = _RateAttitudeErrorUpdater if cv else AttitudeErrorUpdater
-        att = cls(white_sigma=float(config.fc_att_white_sigma))
-    else:
-        att = _RateAttitudeUpdater() if cv else AttitudeUpdater()
+    att = (
+        AttitudeErrorUpdater(white_sigma=float(config.fc_att_white_sigma))
+        if config.fc_attitude_error_state
+        else AttitudeUpdater()
+    )
     for use, upd in (
         (config.use_gps, GpsPositionUpdater()),
         (config.use_gps_vel, GpsVelocityUpdater()),
@@ -316,7 +302,7 @@ def _updaters(config: SlamConfig, mag: MagnetometerCalibration | None = None):
         if use:
             u.append(upd)
     if config.use_mag and mag is not None:
-        u.append(_RateMagnetometerUpdater(mag) if cv else MagnetometerUpdater(mag))
+        u.append(MagnetometerUpdater(mag))
     return tuple(u)
 
 
@@ -1633,18 +1619,24 @@ def resolve_motion_model(config: SlamConfig, steps) -> SlamConfig:
     return config if mm == config.motion_model else config.replace(motion_model=mm)
 
 
-def mag_in_use(
-    config: SlamConfig, meas: InsMeasurements, magnetometer: MagnetometerCalibration | None
-) -> bool:
-    """Whether :func:`run_slam` fuses the magnetometer: ``config.use_mag``, a calibration, at
+def mag_wanted(config: SlamConfig, meas: InsMeasurements) -> bool:
+    """Whether the magnetometer is to be fused, given a calibration: ``config.use_mag``, at
     least one valid sample, and no FC attitude fused (its own estimate already contains the
     flight controller's magnetometer: fusing both counts that twice) unless
     ``config.mag_with_attitude``."""
     meas = with_mag_columns(meas)
-    if not config.use_mag or magnetometer is None or not np.any(meas.mag_valid):
+    if not config.use_mag or not np.any(meas.mag_valid):
         return False
     attitude_fused = config.use_attitude and bool(np.any(meas.attitude_valid))
     return bool(config.mag_with_attitude or not attitude_fused)
+
+
+def mag_in_use(
+    config: SlamConfig, meas: InsMeasurements, magnetometer: MagnetometerCalibration | None
+) -> bool:
+    """Whether :func:`run_slam` fuses the magnetometer: :func:`mag_wanted` and a
+    calibration."""
+    return magnetometer is not None and mag_wanted(config, meas)
 
 
 def _level_attitude(steps) -> np.ndarray | None:

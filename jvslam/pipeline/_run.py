@@ -175,42 +175,31 @@ def magnetometer_for_run(
 ) -> tuple[Any, dict]:
     """The magnetometer calibration ``run_slam`` fuses (or None) and a summary entry.
 
-    Only where :func:`jvslam.filters.mag_in_use` would fuse it (``use_mag``, a ``mag`` stream,
-    no FC attitude fused unless ``mag_with_attitude``). The attitude reference of the fit
-    (:func:`jvslam.calibration.calibrate_magnetometer`): with GPS, the INS solution without FC
-    attitude and magnetometer after its first 30 s (its yaw comes from the GPS velocity and
-    the accelerometer; on simulated flights it calibrates the declination to 0.1 deg, the FC
-    attitude only to its own ~1.3 deg yaw error: experiments/bench_mag.py); without GPS or
-    IMU, the FC attitude stream. A fit that fails or sees less than 120 deg of headings is not
-    used, with a warning.
+    Only where :func:`jvslam.filters.mag_wanted` says it is to be fused (``use_mag``, a
+    ``mag`` stream, no FC attitude fused unless ``mag_with_attitude``). The attitude
+    reference of the fit (:func:`jvslam.calibration.calibrate_magnetometer`): with GPS and
+    IMU, the INS solution without FC attitude and magnetometer (:func:`ins_reference`) after
+    its first 30 s (its yaw comes from the GPS velocity and the accelerometer; on simulated
+    flights it calibrates the declination to 0.1 deg, the FC attitude only to its own ~1.3
+    deg yaw error: experiments/bench_mag.py); otherwise the FC attitude stream. A fit that
+    fails or sees less than 120 deg of headings is not used, with a warning.
     """
-    from jvslam.filters import (
-        INS_UPDATERS,
-        MagnetometerCalibration,
-        initial_ins_belief,
-        mag_in_use,
-        run_ins,
-    )
+    from jvslam.filters import mag_wanted
 
-    probe = MagnetometerCalibration(np.zeros(3), np.zeros(3))
     if not cfg.use_mag or "mag" not in ds.streams:
         return None, {"used": False, "reason": "no magnetometer" if cfg.use_mag else "use_mag off"}
-    if not mag_in_use(cfg, meas, probe):
+    if not mag_wanted(cfg, meas):
         why = "FC attitude fused (it contains the FC's own magnetometer; set mag_with_attitude)"
         if not np.any(meas.mag_valid):
             why = "no valid magnetometer sample"
         return None, {"used": False, "reason": why}
     from jvslam.calibration import CalibrationError, calibrate_magnetometer
-    from jvslam.filters._slam import _initial_without_attitude
 
     t0 = time.perf_counter()
     try:
         has_imu = bool(np.any(np.asarray(steps.imu_mask)))
         if has_imu and np.any(meas.gps_valid) and np.any(meas.gps_vel_valid):
-            no_att = meas._replace(attitude_valid=np.zeros_like(meas.attitude_valid))
-            b0 = _initial_without_attitude(initial_ins_belief(no_att), steps, no_att, cfg)
-            ups = tuple(u for u in INS_UPDATERS if u.name != "attitude")
-            ins = run_ins(steps, no_att, cfg.ins_noise(), b0, updaters=ups)
+            ins, _ = ins_reference(steps, meas, cfg.replace(use_attitude=False, use_mag=False))
             t_ns = steps.info.t0_ns + np.round(np.asarray(steps.t) * 1e9).astype(np.int64)
             ok = np.asarray(steps.step_valid)
             fit = calibrate_magnetometer(
